@@ -13,7 +13,9 @@ A10S = load_a10s()
 
 
 def nx_lambda2(g: nx.Graph, weight: str | None = "weight") -> float:
-    return nx.algebraic_connectivity(g, weight=weight, normalized=False, tol=1e-12, method="lanczos")
+    return nx.algebraic_connectivity(
+        g, weight=weight, normalized=False, tol=1e-12, method="lanczos"
+    )
 
 
 def test_a10s_parsed():

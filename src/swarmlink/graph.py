@@ -293,7 +293,8 @@ def hop_distances(edges: EdgeList, sources: ArrayLike | None = None) -> NDArray[
     unreachable and 0 on the diagonal.
     """
     idx = None if sources is None else np.asarray(sources, dtype=np.int64)
-    return csgraph.shortest_path(_csr_adjacency(edges), directed=False, unweighted=True, indices=idx)
+    adjacency = _csr_adjacency(edges)
+    return csgraph.shortest_path(adjacency, directed=False, unweighted=True, indices=idx)
 
 
 def connected_components(edges: EdgeList) -> tuple[int, NDArray[np.int64]]:
