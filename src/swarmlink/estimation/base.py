@@ -1,0 +1,168 @@
+"""What every λ2 estimator reads and writes.
+
+An estimator is a per-robot state machine. Its state holds one row per *local* robot
+(all robots in the swarm engine, a single robot in its own process). A step reads only:
+
+* the robot's own state row, and
+* what the robot received from its 1-hop neighbours: the latest value each neighbour
+  broadcast (:class:`NeighborValues`, one row per directed edge *receiver ← sender*,
+  with the value's age in steps) and, for flooding estimators, the multi-hop records
+  delivered this step (:class:`FloodRecords`).
+
+Receivers are *local* indices ``0..n_local-1``; senders and flood origins are *global*
+robot ids (what a robot would read in a packet header). In the swarm engine local index
+and global id coincide. One robot's view is the same arrays restricted to its own star.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmlink.graph import EdgeList
+
+__all__ = ["Broadcast", "Estimator", "FloodRecords", "MissingPolicy", "NeighborValues"]
+
+
+class MissingPolicy(StrEnum):
+    """What a robot uses for a neighbour whose value did not arrive this step.
+
+    ``hold``: the last value received from it (its age grows) until ``max_age_steps``;
+    ``drop``: leave that neighbour's term out of this step's update.
+    """
+
+    HOLD = "hold"
+    DROP = "drop"
+
+
+@dataclass(frozen=True)
+class NeighborValues:
+    """Latest value each receiver holds from each 1-hop neighbour.
+
+    Attributes:
+        receiver: (E,) local receiver index, non-decreasing.
+        sender: (E,) global id of the neighbour.
+        weight: (E,) link weight ``a_ij`` as the receiver believes it (from its own
+            range measurement), 0..1 for Gaussian weights, 1 for binary graphs.
+        values: (E, k) the neighbour's last broadcast estimator values (k per estimator).
+        age: (E,) int, steps since that value arrived (0 = this step).
+        n_receivers: number of local robots.
+    """
+
+    receiver: NDArray[np.int64]
+    sender: NDArray[np.int64]
+    weight: NDArray[np.float64]
+    values: NDArray[np.float64]
+    age: NDArray[np.int64]
+    n_receivers: int
+
+    @classmethod
+    def from_edges(
+        cls,
+        edges: EdgeList,
+        values: NDArray[np.float64],
+        weight: NDArray[np.float64] | None = None,
+        age: NDArray[np.int64] | None = None,
+    ) -> NeighborValues:
+        """Per-edge view built from an edge list (values already gathered per edge)."""
+        n_e = edges.n_edges
+        vals = np.asarray(values, dtype=np.float64).reshape(n_e, -1)
+        return cls(
+            receiver=edges.receiver,
+            sender=edges.sender,
+            weight=np.ones(n_e) if weight is None else np.asarray(weight, dtype=np.float64),
+            values=vals,
+            age=np.zeros(n_e, dtype=np.int64) if age is None else np.asarray(age, np.int64),
+            n_receivers=edges.n_nodes,
+        )
+
+    def select(self, mask: NDArray[np.bool_]) -> NeighborValues:
+        """The edges where ``mask`` holds (order kept)."""
+        return NeighborValues(
+            self.receiver[mask],
+            self.sender[mask],
+            self.weight[mask],
+            self.values[mask],
+            self.age[mask],
+            self.n_receivers,
+        )
+
+    def star(self, robot: int) -> NeighborValues:
+        """Robot ``robot``'s own star, re-indexed as a single local robot (receiver 0)."""
+        mask = self.receiver == robot
+        sub = self.select(mask)
+        return NeighborValues(
+            np.zeros(int(mask.sum()), dtype=np.int64),
+            sub.sender,
+            sub.weight,
+            sub.values,
+            sub.age,
+            1,
+        )
+
+
+@dataclass(frozen=True)
+class FloodRecords:
+    """Multi-hop ``(origin, epoch, values)`` records delivered to local receivers.
+
+    Attributes:
+        receiver: (R,) local receiver index.
+        origin: (R,) global id of the robot whose value this is.
+        epoch: (R,) int, the originator's iteration/epoch counter when it was made.
+        values: (R, k) the record's payload.
+    """
+
+    receiver: NDArray[np.int64]
+    origin: NDArray[np.int64]
+    epoch: NDArray[np.int64]
+    values: NDArray[np.float64]
+
+    @classmethod
+    def empty(cls, width: int) -> FloodRecords:
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, z.copy(), z.copy(), np.zeros((0, width)))
+
+    @property
+    def n_records(self) -> int:
+        return int(self.receiver.size)
+
+
+@dataclass(frozen=True)
+class Broadcast:
+    """What the local robots send this step.
+
+    Attributes:
+        values: (n_local, k) each robot's own per-step values (one message per robot,
+            ``topic``), received by neighbours into :class:`NeighborValues`.
+        topic: Buzz topic of that message.
+        records: flood records to (re)broadcast this step; ``records.receiver`` holds the
+            *local sender* index here.
+        record_topic: Buzz topic of the flood records.
+    """
+
+    values: NDArray[np.float64]
+    topic: str
+    records: FloodRecords = field(default_factory=lambda: FloodRecords.empty(1))
+    record_topic: str = "floatcounter"
+
+
+class Estimator(Protocol):
+    """The protocol every λ2 estimator implements (state is a frozen dataclass)."""
+
+    def init(self, robot_ids: NDArray[np.int64], rng: np.random.Generator): ...
+
+    def outgoing(self, state) -> Broadcast: ...
+
+    def step(self, state, neighbors: NeighborValues, records: FloodRecords): ...
+
+    def lambda2(self, state) -> NDArray[np.float64]: ...
+
+    def fiedler_entry(self, state) -> NDArray[np.float64]: ...
+
+    def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
+        """(E,) each receiver's view of each neighbour's Fiedler entry, from its values."""
+        ...
