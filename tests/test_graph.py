@@ -163,3 +163,8 @@ def test_segment_sum_matches_loop():
     vals = np.arange(10.0).reshape(5, 2)
     out = graph.segment_sum(vals, rec, 4)
     np.testing.assert_array_equal(out, [[2, 4], [0, 0], [18, 21], [0, 0]])
+
+
+def test_segment_sum_empty():
+    out = graph.segment_sum(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), 2)
+    np.testing.assert_array_equal(out, np.zeros((2, 3)))

@@ -126,7 +126,9 @@ def segment_sum(values: ArrayLike, receiver: NDArray[np.int64], n_receivers: int
     vals = np.asarray(values, dtype=np.float64)
     if vals.ndim == 1:
         return np.bincount(receiver, weights=vals, minlength=n_receivers)
-    out = np.empty((n_receivers, *vals.shape[1:]), dtype=np.float64)
+    out = np.zeros((n_receivers, *vals.shape[1:]), dtype=np.float64)
+    if vals.shape[0] == 0:
+        return out
     flat = vals.reshape(vals.shape[0], -1)
     out_flat = out.reshape(n_receivers, -1)
     for col in range(flat.shape[1]):

@@ -1,0 +1,52 @@
+"""Control-law kernels: connectivity u_c, robustness u_r, coverage u_LJ, combined law.
+
+Every kernel is a pure function over edges grouped by receiver (``receiver`` (E,) local
+index, per-edge payloads as the receiver perceives/received them). The swarm engine calls
+it on all edges at once; one robot calls it on its own star with ``n_receivers=1``.
+"""
+
+from swarmlink.law.combined import (
+    GHEDINI_PRESETS,
+    LawGains,
+    SwarmControl,
+    combined_control,
+    saturate,
+    swarm_control,
+)
+from swarmlink.law.connectivity import (
+    DEFAULT_BELOW_EPSILON_GAIN,
+    connectivity_control,
+    energy_derivative,
+    lambda2_gradient,
+)
+from swarmlink.law.coverage import (
+    coverage_control,
+    lennard_jones_magnitude,
+    lennard_jones_potential,
+)
+from swarmlink.law.robustness import (
+    RobustnessTerms,
+    TwoHopReports,
+    oracle_two_hop_reports,
+    robustness_control,
+)
+
+__all__ = [
+    "DEFAULT_BELOW_EPSILON_GAIN",
+    "GHEDINI_PRESETS",
+    "LawGains",
+    "RobustnessTerms",
+    "SwarmControl",
+    "TwoHopReports",
+    "combined_control",
+    "connectivity_control",
+    "coverage_control",
+    "energy_derivative",
+    "lambda2_gradient",
+    "lennard_jones_magnitude",
+    "lennard_jones_potential",
+    "oracle_two_hop_reports",
+    "robustness_control",
+    "saturate",
+    "swarm_control",
+]

@@ -1,0 +1,220 @@
+"""Connectivity-maintenance term u_c (SPEC §3; Sabattini et al. 2013, Ghedini et al. 2017).
+
+``V(λ2) = coth(λ2 − ε)``; each robot descends it with its *own* estimates of λ2 and of
+the Fiedler vector v:
+
+    u_c,i = −V'(λ̂2,i) · ∂λ2/∂p_i,   ∂λ2/∂p_i = Σ_{j∈N(i)} (∂a_ij/∂p_i) (v̂_i − v̂_j)²,
+
+with ``∂a_ij/∂p_i = a_ij (p_j − p_i)/s²`` for the Gaussian weights of SPEC §2. The
+gradient needs only what robot ``i`` perceives of its neighbours (offsets from range and
+bearing) and the Fiedler entries they broadcast.
+
+Kernels take edges grouped by receiver: ``receiver`` (E,) local index in
+``[0, n_receivers)`` and per-edge payloads aligned with it. One robot's controller is the
+same call on its own star with ``n_receivers=1``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from swarmlink.graph import gaussian_weights_gradient, segment_sum
+
+__all__ = [
+    "DEFAULT_BELOW_EPSILON_GAIN",
+    "connectivity_control",
+    "energy_derivative",
+    "lambda2_gradient",
+]
+
+#: Gain used in place of ``csch²(λ2 − ε)`` when the estimate is at or below ε (and the
+#: cap on csch² just above ε). The value 100 is the constant of Ghedini's reference MATLAB.
+DEFAULT_BELOW_EPSILON_GAIN = 100.0
+
+
+def _check_star(
+    receiver: ArrayLike, offsets_m: ArrayLike, n_receivers: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Validate a receiver-grouped edge star; returns ``(receiver, offsets)`` as arrays.
+
+    Shared by every kernel in :mod:`swarmlink.law`: ``receiver`` (E,) ints in
+    ``[0, n_receivers)``, ``offsets_m`` (E, m) finite with m = 2 or 3.
+    """
+    if isinstance(n_receivers, bool) or int(n_receivers) != n_receivers or n_receivers < 0:
+        raise ValueError(f"n_receivers must be a non-negative integer, got {n_receivers!r}")
+    rec = np.asarray(receiver)
+    if rec.ndim != 1:
+        raise ValueError(f"receiver must be 1-D (E,), got shape {rec.shape}")
+    if rec.size == 0:
+        rec = rec.astype(np.int64)
+    if not np.issubdtype(rec.dtype, np.integer):
+        raise ValueError(f"receiver must hold integer indices, got dtype {rec.dtype}")
+    rec = rec.astype(np.int64, copy=False)
+    if rec.size and (rec.min() < 0 or rec.max() >= n_receivers):
+        raise ValueError(
+            f"receiver indices must lie in [0, n_receivers={n_receivers}), "
+            f"got range [{rec.min()}, {rec.max()}]"
+        )
+    off = np.asarray(offsets_m, dtype=np.float64)
+    if off.ndim != 2 or off.shape[1] not in (2, 3):
+        raise ValueError(f"offsets_m must be (E, m) with m = 2 or 3, got shape {off.shape}")
+    if off.shape[0] != rec.size:
+        raise ValueError(f"offsets_m has {off.shape[0]} rows but receiver has {rec.size} edges")
+    if not np.all(np.isfinite(off)):
+        bad = np.flatnonzero(~np.all(np.isfinite(off), axis=1))
+        raise ValueError(f"offsets_m must be finite; non-finite rows (edges) {bad[:10].tolist()}")
+    return rec, off
+
+
+def _norm_and_unit(
+    vectors: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Row norms and unit rows without under/overflow; zero rows get norm 0, unit 0."""
+    if vectors.shape[0] == 0:
+        return np.zeros(0), np.zeros_like(vectors)
+    biggest = np.abs(vectors).max(axis=1)
+    nonzero = biggest > 0
+    scaled = vectors / np.where(nonzero, biggest, 1.0)[:, None]
+    scaled_norm = np.linalg.norm(scaled, axis=1)
+    unit = scaled / np.where(nonzero, scaled_norm, 1.0)[:, None]
+    return biggest * scaled_norm, unit
+
+
+def _check_per_receiver(name: str, values: ArrayLike, n_receivers: int) -> NDArray[np.float64]:
+    """(n_receivers,) finite floats; a scalar is broadcast."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n_receivers, float(arr))
+    if arr.shape != (n_receivers,):
+        raise ValueError(f"{name} must be a scalar or ({n_receivers},), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        raise ValueError(f"{name} must be finite; non-finite at receivers {bad[:10].tolist()}")
+    return arr
+
+
+def _check_width(width_m: float, comm_range_m: float | None) -> None:
+    if not (np.isfinite(width_m) and width_m > 0):
+        raise ValueError(f"width_m must be finite and > 0, got {width_m}")
+    if comm_range_m is not None and not comm_range_m > 0:
+        raise ValueError(f"comm_range_m must be > 0 (or None), got {comm_range_m}")
+
+
+def energy_derivative(
+    lambda2_est: ArrayLike,
+    epsilon: float,
+    below_epsilon_gain: float = DEFAULT_BELOW_EPSILON_GAIN,
+) -> NDArray[np.float64]:
+    """Connectivity gain ``−V'(λ2) = csch²(λ2 − ε)``, capped at ``below_epsilon_gain``.
+
+    ``V(λ2) = coth(λ2 − ε)`` is only defined above ε. Like Ghedini's reference code we
+    use the constant ``below_epsilon_gain`` (default 100) whenever the estimate is at or
+    below ε. We also cap csch² at that same constant just above ε, i.e. the gain is
+    ``min(csch²(λ2 − ε), G)`` for λ2 > ε and ``G`` otherwise. Because csch² → ∞ as
+    λ2 → ε⁺ the result is continuous in λ2 (it equals G on ``λ2 ≤ ε + asinh(1/√G)``,
+    ≈ ε + 0.0998 for G = 100), always finite and positive, and decreasing toward 0 as
+    λ2 grows. ``λ2 = +inf`` gives 0.
+
+    Args:
+        lambda2_est: λ2 estimate(s), any shape; NaN is rejected.
+        epsilon: the threshold ε (SPEC default 0.2).
+        below_epsilon_gain: G > 0, the gain at/below ε and the cap above it.
+
+    Returns:
+        Array of the same shape as ``lambda2_est`` (0-d for a scalar).
+    """
+    lam = np.asarray(lambda2_est, dtype=np.float64)
+    if np.any(np.isnan(lam)):
+        raise ValueError("lambda2_est contains NaN (an estimator produced no value)")
+    if not np.isfinite(epsilon):
+        raise ValueError(f"epsilon must be finite, got {epsilon}")
+    if not (np.isfinite(below_epsilon_gain) and below_epsilon_gain > 0):
+        raise ValueError(f"below_epsilon_gain must be finite and > 0, got {below_epsilon_gain}")
+    excess = lam - float(epsilon)
+    gain = np.full(lam.shape, float(below_epsilon_gain))
+    above = excess > 0
+    x = excess[above]
+    # csch²(x) = 4 e^{-2x} / (1 − e^{-2x})²: no overflow for large x, accurate for small x.
+    with np.errstate(divide="ignore", over="ignore"):
+        csch2 = 4.0 * np.exp(-2.0 * x) / np.square(np.expm1(-2.0 * x))
+    gain[above] = np.minimum(csch2, float(below_epsilon_gain))
+    return gain
+
+
+def lambda2_gradient(
+    receiver: ArrayLike,
+    offsets_m: ArrayLike,
+    own_fiedler: ArrayLike,
+    neighbor_fiedler: ArrayLike,
+    width_m: float,
+    n_receivers: int,
+    comm_range_m: float | None = None,
+) -> NDArray[np.float64]:
+    """``∂λ2/∂p_i = Σ_j (∂a_ij/∂p_i)(v_i − v_j)²`` per receiver, in 1/m.
+
+    Exact for a simple λ2 when ``v`` is the unit-norm Fiedler vector of the Gaussian
+    weighted Laplacian (SPEC §2); with estimates it is the robot's belief of it.
+
+    Args:
+        receiver: (E,) local receiver index in ``[0, n_receivers)``.
+        offsets_m: (E, m) ``p_neighbour − p_receiver`` as the receiver perceives it (m).
+        own_fiedler: (n_receivers,) each receiver's own Fiedler entry ``v_i``.
+        neighbor_fiedler: (E,) the receiver's view of the neighbour's entry ``v_j``.
+        width_m: Gaussian width s (m), see :func:`swarmlink.graph.weight_width`.
+        n_receivers: number of local robots.
+        comm_range_m: if given, edges perceived beyond it carry weight 0.
+
+    Returns:
+        (n_receivers, m); a receiver without edges gets zeros. Coincident robots
+        (zero offset) contribute zero.
+    """
+    rec, off = _check_star(receiver, offsets_m, n_receivers)
+    _check_width(width_m, comm_range_m)
+    own = _check_per_receiver("own_fiedler", own_fiedler, n_receivers)
+    nbr = np.asarray(neighbor_fiedler, dtype=np.float64)
+    if nbr.shape != (rec.size,):
+        raise ValueError(f"neighbor_fiedler must be ({rec.size},), got shape {nbr.shape}")
+    if not np.all(np.isfinite(nbr)):
+        raise ValueError("neighbor_fiedler must be finite")
+    diff2 = np.square(own[rec] - nbr)
+    per_edge = gaussian_weights_gradient(off, width_m, comm_range_m) * diff2[:, None]
+    return segment_sum(per_edge, rec, n_receivers)
+
+
+def connectivity_control(
+    receiver: ArrayLike,
+    offsets_m: ArrayLike,
+    own_lambda2: ArrayLike,
+    own_fiedler: ArrayLike,
+    neighbor_fiedler: ArrayLike,
+    width_m: float,
+    epsilon: float,
+    n_receivers: int,
+    comm_range_m: float | None = None,
+    below_epsilon_gain: float = DEFAULT_BELOW_EPSILON_GAIN,
+) -> NDArray[np.float64]:
+    """Connectivity term ``u_c,i = csch²(λ̂2,i − ε) · ∂λ2/∂p_i`` (SPEC §3).
+
+    Args:
+        receiver, offsets_m, own_fiedler, neighbor_fiedler, width_m, n_receivers,
+            comm_range_m: as in :func:`lambda2_gradient`.
+        own_lambda2: (n_receivers,) or scalar, each receiver's own λ2 estimate.
+        epsilon: ε of ``V = coth(λ2 − ε)``.
+        below_epsilon_gain: gain at/below ε and cap just above it
+            (see :func:`energy_derivative`).
+
+    Returns:
+        (n_receivers, m) velocity contribution (gradient units 1/m times the
+        dimensionless gain; the combined law's gain σ scales it).
+    """
+    grad = lambda2_gradient(
+        receiver, offsets_m, own_fiedler, neighbor_fiedler, width_m, n_receivers, comm_range_m
+    )
+    lam = np.asarray(own_lambda2, dtype=np.float64)
+    if lam.ndim == 0:
+        lam = np.full(grad.shape[0], float(lam))
+    if lam.shape != (grad.shape[0],):
+        raise ValueError(f"own_lambda2 must be a scalar or ({grad.shape[0]},), got {lam.shape}")
+    gain = energy_derivative(lam, epsilon, below_epsilon_gain)
+    return gain[:, None] * grad
