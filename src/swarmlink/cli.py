@@ -1,15 +1,48 @@
-"""The ``swarmlink`` command line."""
+"""The ``swarmlink`` command line (typer + rich)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from rich.console import Console
+from rich.table import Table
 
-app = typer.Typer(help="Decentralized connectivity control of robot swarms over lossy radios.")
+app = typer.Typer(
+    help="Decentralized connectivity control of robot swarms over lossy radios.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+console = Console()
+err = Console(stderr=True)
 
 
-@app.callback()
-def main() -> None:
-    """swarmlink: simulate, run and analyse connectivity-controlled robot swarms."""
+def _load(scenario: str, overrides: list[str] | None, seed: int | None):
+    from swarmlink.sim.scenario import ScenarioError, load_scenario
+
+    sets = list(overrides or [])
+    if seed is not None:
+        sets.append(f"seed={seed}")
+    try:
+        return load_scenario(scenario, sets)
+    except ScenarioError as exc:
+        err.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+
+
+def _summary_table(summary: dict, title: str) -> Table:
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column("metric", style="cyan")
+    table.add_column("value", justify="right")
+    for key, value in summary.items():
+        if isinstance(value, float):
+            text = f"{value:.4g}"
+        else:
+            text = "—" if value is None else str(value)
+        table.add_row(key, text)
+    return table
 
 
 @app.command()
@@ -18,3 +51,97 @@ def version() -> None:
     from swarmlink import __version__
 
     typer.echo(__version__)
+
+
+@app.command()
+def scenarios() -> None:
+    """List the scenario presets shipped with swarmlink."""
+    from swarmlink.sim.scenario import list_presets
+
+    table = Table(title="Scenario presets (swarmlink run NAME)", title_justify="left")
+    table.add_column("name", style="cyan", no_wrap=True)
+    table.add_column("description")
+    for name, description in list_presets():
+        table.add_row(name, description)
+    console.print(table)
+
+
+@app.command()
+def run(
+    scenario: Annotated[str, typer.Argument(help="Preset name or path to a scenario TOML file")],
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a field: --set robots.count=100 (repeatable)"),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Run directory to write")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Override the scenario seed")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar or table")] = False,
+) -> None:
+    """Simulate a scenario and write its run directory (truth, radio, field logs, summary)."""
+    from swarmlink.sim.run import run_scenario
+
+    sc = _load(scenario, set_, seed)
+    out_dir = out if out is not None else Path("runs") / sc.name
+    result = run_scenario(sc, out_dir, progress=not quiet)
+    if quiet:
+        typer.echo(json.dumps({"out": str(out_dir), "steps_per_s": result.summary["steps_per_s"]}))
+        return
+    console.print(_summary_table(result.summary, f"{sc.name}: summary"))
+    console.print(f"run directory: [bold]{out_dir}[/bold]")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Run directory to write")] = Path("runs/demo"),
+) -> None:
+    """Run the control law on Ghedini's 20-robot layout and print λ2 over time.
+
+    Decentralized PI-consensus λ2 estimates against the exact (oracle) λ2 of the true
+    graph, every 5 s of a 60 s run, over an ideal radio with the 190-byte field stack.
+    """
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from swarmlink.sim.run import run_scenario
+
+    sc = _load("ghedini-2017", [], None)
+    result = run_scenario(sc, out)
+    table = pq.read_table(
+        out / "truth.parquet", columns=["step", "time_s", "lambda2_est", "lambda2_true"]
+    )
+    step = table.column("step").to_numpy()
+    time_s = table.column("time_s").to_numpy()
+    est = table.column("lambda2_est").to_numpy()
+    true = table.column("lambda2_true").to_numpy()
+    view = Table(
+        title="ghedini-2017: λ2 over time (20 robots, R = 16 m, gains σ=2 ψ=1 ζ=1)",
+        title_justify="left",
+    )
+    for name in ("t [s]", "true λ2", "median est.", "min est.", "max est.", "median rel. err"):
+        view.add_column(name, justify="right")
+    every = round(5.0 * sc.loop_rate_hz)
+    for k in np.unique(step)[::every]:
+        sel = step == k
+        lam = float(true[sel][0])
+        e = est[sel]
+        rel = float(np.median(np.abs(e - lam) / lam)) if lam > 0 else float("nan")
+        view.add_row(
+            f"{time_s[sel][0]:.1f}",
+            f"{lam:.4f}",
+            f"{np.median(e):.4f}",
+            f"{e.min():.4f}",
+            f"{e.max():.4f}",
+            f"{rel:.1%}",
+        )
+    console.print(view)
+    s = result.summary
+    console.print(
+        f"connected {s['connected_fraction']:.0%} of the time · final λ2 = "
+        f"{s['final_lambda2']:.4f} · delivery ratio {s['delivery_ratio']:.3f} · "
+        f"{s['steps_per_s']:.0f} steps/s"
+    )
+    console.print(f"run directory: [bold]{out}[/bold]")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,137 @@
+"""Run directories: what ``swarmlink run`` writes, streamed to disk as the run goes.
+
+Layout of a run directory::
+
+    scenario.toml        the resolved scenario (every field, overrides applied)
+    truth.parquet        per step and robot: step, time_s, robot, x_m, y_m, z_m, lat, lon,
+                         alive, lambda2_est; per step (repeated on its rows):
+                         lambda2_true, components
+    radio.parquet        per step and robot: transmitted, n_messages, payload_bytes,
+                         frame_bytes, queue_length, queue_bytes, rejected_oversize,
+                         dropped_queue_full, packets_received, messages_received
+    links.parquet        per channel attempt: step, sender, receiver, distance_m, delivered
+    field/               the four MessagePassing CSV logs per robot (SPEC §9)
+    rosbuzz/             logger_<id>_0.log per robot
+    summary.json         robots, steps, wall_s, steps_per_s, connected_fraction,
+                         final_lambda2, lambda2_median_rel_error, delivery_ratio, …
+
+Tables are written in row groups of ``chunk_steps`` steps, so memory stays bounded on
+long runs, and everything already written stays readable if a run stops early.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+__all__ = ["ParquetStream", "write_summary"]
+
+
+class ParquetStream:
+    """Appends column batches to one Parquet file, flushing every ``chunk_rows`` rows."""
+
+    def __init__(self, path: Path, schema: pa.Schema, chunk_rows: int = 200_000) -> None:
+        self.path = Path(path)
+        self.schema = schema
+        self.chunk_rows = int(chunk_rows)
+        self._writer: pq.ParquetWriter | None = pq.ParquetWriter(self.path, schema)
+        self._pending: list[dict[str, np.ndarray]] = []
+        self._pending_rows = 0
+        self.rows = 0
+
+    def append(self, columns: dict[str, np.ndarray]) -> None:
+        n = len(next(iter(columns.values())))
+        if n == 0:
+            return
+        self._pending.append(columns)
+        self._pending_rows += n
+        if self._pending_rows >= self.chunk_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._pending or self._writer is None:
+            return
+        merged = {
+            name: np.concatenate([part[name] for part in self._pending])
+            for name in self.schema.names
+        }
+        table = pa.table(
+            {name: pa.array(merged[name], type=self.schema.field(name).type) for name in merged},
+            schema=self.schema,
+        )
+        self._writer.write_table(table)
+        self.rows += table.num_rows
+        self._pending.clear()
+        self._pending_rows = 0
+
+    def close(self) -> None:
+        self.flush()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+TRUTH_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("time_s", pa.float64()),
+        ("robot", pa.int32()),
+        ("x_m", pa.float64()),
+        ("y_m", pa.float64()),
+        ("z_m", pa.float64()),
+        ("lat", pa.float64()),
+        ("lon", pa.float64()),
+        ("alive", pa.bool_()),
+        ("lambda2_est", pa.float64()),
+        ("lambda2_true", pa.float64()),
+        ("components", pa.int32()),
+    ]
+)
+
+RADIO_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("robot", pa.int32()),
+        ("transmitted", pa.bool_()),
+        ("n_messages", pa.int32()),
+        ("payload_bytes", pa.int32()),
+        ("frame_bytes", pa.int32()),
+        ("queue_length", pa.int32()),
+        ("queue_bytes", pa.int32()),
+        ("rejected_oversize", pa.int32()),
+        ("dropped_queue_full", pa.int32()),
+        ("packets_received", pa.int32()),
+        ("messages_received", pa.int32()),
+    ]
+)
+
+LINKS_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("sender", pa.int32()),
+        ("receiver", pa.int32()),
+        ("distance_m", pa.float32()),
+        ("delivered", pa.bool_()),
+    ]
+)
+
+
+def write_summary(path: Path, summary: dict) -> None:
+    """``summary.json`` with floats rounded for readability (NaN written as null)."""
+
+    def clean(value):
+        if isinstance(value, float | np.floating):
+            return None if not np.isfinite(value) else round(float(value), 6)
+        if isinstance(value, np.integer):
+            return int(value)
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [clean(v) for v in value]
+        return value
+
+    Path(path).write_text(json.dumps(clean(summary), indent=2) + "\n", encoding="utf-8")

@@ -1,0 +1,231 @@
+"""The latest value each robot received from each neighbour, with its arrival step.
+
+:class:`NeighborCache` is the one implementation of "what do I currently hold from
+neighbour j" used by the swarm engine and the estimator benchmark. It is an immutable
+table keyed by ``(receiver, sender)``: receivers are *local* robot indices, senders
+*global* robot ids (what a packet header says). Deliveries are merged in vectorized
+batches; a view for one step turns the table into the :class:`NeighborValues` an
+estimator reads, with each value's age and the missing-value policy applied.
+
+Edges may appear and disappear over time (mobile robots): the cache stores whatever was
+delivered, the view selects the edges the caller currently believes in (its neighbour
+table), and :meth:`NeighborCache.purge` forgets values nobody will use again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from swarmlink.estimation.base import MissingPolicy, NeighborValues
+from swarmlink.graph import EdgeList
+
+__all__ = ["MAX_ROBOT_ID", "NeighborCache"]
+
+#: Receivers and senders must lie in ``[0, MAX_ROBOT_ID]`` (they share one int64 key).
+MAX_ROBOT_ID = 2**31 - 1
+
+_SHIFT = np.int64(32)
+
+
+def _encode(receiver: NDArray[np.int64], sender: NDArray[np.int64]) -> NDArray[np.int64]:
+    return (receiver << _SHIFT) | sender
+
+
+def _check_ids(name: str, ids: NDArray[np.int64]) -> None:
+    if ids.size and (ids.min() < 0 or ids.max() > MAX_ROBOT_ID):
+        raise ValueError(f"{name} ids must lie in [0, {MAX_ROBOT_ID}]")
+
+
+@dataclass(frozen=True)
+class NeighborCache:
+    """Latest delivered value per ``(receiver, sender)``.
+
+    Attributes:
+        key: (M,) int64, ``receiver << 32 | sender``, strictly increasing.
+        values: (M, k) float64, the last value delivered on that link.
+        arrived: (M,) int64, the step at which it was delivered.
+    """
+
+    key: NDArray[np.int64]
+    values: NDArray[np.float64]
+    arrived: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        if self.key.ndim != 1 or self.arrived.shape != self.key.shape:
+            raise ValueError("key and arrived must be 1-D arrays of the same length")
+        if self.values.ndim != 2 or self.values.shape[0] != self.key.size:
+            raise ValueError(f"values must be (M, k) with M = {self.key.size}")
+        if self.key.size > 1 and np.any(np.diff(self.key) <= 0):
+            raise ValueError("keys must be strictly increasing (build caches with merge)")
+
+    @classmethod
+    def empty(cls, width: int) -> NeighborCache:
+        """A cache holding nothing, for values of ``width`` floats."""
+        if width < 0:
+            raise ValueError(f"width must be >= 0, got {width}")
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, np.zeros((0, width)), z.copy())
+
+    @property
+    def width(self) -> int:
+        return int(self.values.shape[1])
+
+    @property
+    def size(self) -> int:
+        return int(self.key.size)
+
+    @property
+    def receiver(self) -> NDArray[np.int64]:
+        """(M,) local receiver index of each entry."""
+        return self.key >> _SHIFT
+
+    @property
+    def sender(self) -> NDArray[np.int64]:
+        """(M,) global sender id of each entry."""
+        return self.key & np.int64(0xFFFFFFFF)
+
+    def merge(
+        self,
+        receiver: ArrayLike,
+        sender: ArrayLike,
+        values: ArrayLike,
+        step: int,
+    ) -> NeighborCache:
+        """Store deliveries made at ``step``; returns the new cache.
+
+        Args:
+            receiver: (D,) local receiver index of each delivery.
+            sender: (D,) global sender id.
+            values: (D, k) delivered values (k = :attr:`width`).
+            step: the step of delivery; it must not precede a stored arrival it replaces.
+
+        Several deliveries on one link in the same call: the last one (in input order)
+        wins. A delivery replaces the stored value of its link.
+        """
+        rec = np.asarray(receiver, dtype=np.int64).ravel()
+        snd = np.asarray(sender, dtype=np.int64).ravel()
+        vals = np.asarray(values, dtype=np.float64)
+        if rec.shape != snd.shape:
+            raise ValueError(f"receiver {rec.shape} and sender {snd.shape} differ in length")
+        if rec.size == 0:
+            return self
+        vals = vals.reshape(rec.size, -1)
+        if vals.shape != (rec.size, self.width):
+            raise ValueError(f"values must be ({rec.size}, {self.width}), got {vals.shape}")
+        _check_ids("receiver", rec)
+        _check_ids("sender", snd)
+        if rec.size == 0:
+            return self
+        if self.arrived.size and step < int(self.arrived.max()):
+            raise ValueError(f"step {step} precedes stored arrivals (latest {self.arrived.max()})")
+        new_key = _encode(rec, snd)
+        all_key = np.concatenate([self.key, new_key])
+        # Old entries first, then deliveries in input order: the last of each key wins.
+        order = np.argsort(all_key, kind="stable")
+        sorted_key = all_key[order]
+        last = np.ones(sorted_key.size, dtype=bool)
+        last[:-1] = sorted_key[1:] != sorted_key[:-1]
+        pick = order[last]
+        all_vals = np.concatenate([self.values, vals])
+        all_arr = np.concatenate([self.arrived, np.full(rec.size, step, dtype=np.int64)])
+        return NeighborCache(all_key[pick], all_vals[pick], all_arr[pick])
+
+    def view(
+        self,
+        step: int,
+        receiver: ArrayLike,
+        sender: ArrayLike,
+        weight: ArrayLike | None = None,
+        *,
+        n_receivers: int,
+        policy: MissingPolicy = MissingPolicy.HOLD,
+        max_age_steps: int | None = None,
+    ) -> NeighborValues:
+        """What each receiver holds at ``step`` from the neighbours it believes it has.
+
+        Args:
+            step: current step (ages are ``step − arrival``).
+            receiver, sender: (E,) the believed neighbour links (local receiver, global
+                sender), e.g. from the neighbour table.
+            weight: (E,) believed link weights (1 if None).
+            n_receivers: number of local robots.
+            policy: ``HOLD`` keeps values up to ``max_age_steps`` old (None: any age);
+                ``DROP`` keeps only values that arrived this step.
+            max_age_steps: age limit for ``HOLD``.
+
+        Returns:
+            The believed links that have a value passing the policy, sorted by
+            ``(receiver, sender)``. Links never heard from are left out.
+        """
+        rec = np.asarray(receiver, dtype=np.int64).ravel()
+        snd = np.asarray(sender, dtype=np.int64).ravel()
+        if rec.shape != snd.shape:
+            raise ValueError(f"receiver {rec.shape} and sender {snd.shape} differ in length")
+        w = np.ones(rec.size) if weight is None else np.asarray(weight, np.float64).ravel()
+        if w.shape != rec.shape:
+            raise ValueError(f"weight must have shape {rec.shape}, got {w.shape}")
+        if rec.size and (rec.min() < 0 or rec.max() >= n_receivers):
+            raise ValueError(f"receiver indices must lie in [0, {n_receivers})")
+        _check_ids("sender", snd)
+        if max_age_steps is not None and max_age_steps < 0:
+            raise ValueError(f"max_age_steps must be >= 0, got {max_age_steps}")
+        policy = MissingPolicy(policy)
+        want = _encode(rec, snd)
+        order = np.argsort(want, kind="stable")
+        want, w = want[order], w[order]
+        pos = np.searchsorted(self.key, want)
+        pos_c = np.minimum(pos, max(self.size - 1, 0))
+        found = (pos < self.size) & (self.key[pos_c] == want) if self.size else pos < 0
+        age = step - self.arrived[pos_c] if self.size else np.zeros(want.size, np.int64)
+        if np.any(found & (age < 0)):
+            raise ValueError(f"view at step {step} precedes stored arrivals")
+        if policy is MissingPolicy.DROP:
+            keep = found & (age == 0)
+        elif max_age_steps is None:
+            keep = found
+        else:
+            keep = found & (age <= max_age_steps)
+        # Duplicated believed links would double-count a neighbour.
+        dup = np.zeros(want.size, dtype=bool)
+        dup[1:] = want[1:] == want[:-1]
+        keep &= ~dup
+        key = want[keep]
+        idx = pos_c[keep]
+        return NeighborValues(
+            receiver=key >> _SHIFT,
+            sender=key & np.int64(0xFFFFFFFF),
+            weight=w[keep],
+            values=self.values[idx] if self.size else np.zeros((0, self.width)),
+            age=age[keep].astype(np.int64),
+            n_receivers=int(n_receivers),
+        )
+
+    def view_edges(
+        self,
+        step: int,
+        edges: EdgeList,
+        weights: ArrayLike | None = None,
+        *,
+        policy: MissingPolicy = MissingPolicy.HOLD,
+        max_age_steps: int | None = None,
+    ) -> NeighborValues:
+        """:meth:`view` over an :class:`EdgeList` (local index = global id, swarm engine)."""
+        return self.view(
+            step,
+            edges.receiver,
+            edges.sender,
+            weights,
+            n_receivers=edges.n_nodes,
+            policy=policy,
+            max_age_steps=max_age_steps,
+        )
+
+    def purge(self, older_than_step: int) -> NeighborCache:
+        """Forget values that arrived before ``older_than_step``."""
+        keep = self.arrived >= older_than_step
+        if keep.all():
+            return self
+        return NeighborCache(self.key[keep], self.values[keep], self.arrived[keep])

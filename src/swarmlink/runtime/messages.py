@@ -1,0 +1,200 @@
+"""Columnar batches of Buzz-like ``(topic, value)`` messages.
+
+The engine never builds Python objects per message: a :class:`MessageBatch` holds many
+messages as parallel arrays. Every message has a *kind* (which fixes its Buzz topic
+suffix and value layout), an *origin* (the robot id the topic names, e.g. ``24`` in
+``"24floatcounter"``), an integer *epoch* and up to ``VALUE_WIDTH`` float values. Its
+byte size is what the Buzz serialisation of that topic and value costs
+(:mod:`swarmlink.radio.codec`), so the packet stack charges real bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["SUFFIX", "VALUE_WIDTH", "MessageBatch", "MessageKind", "PayloadStore"]
+
+#: Float values a message can carry (the widest kind: a law neighbour-list chunk).
+VALUE_WIDTH = 19
+
+
+class MessageKind(IntEnum):
+    """What a message is. The Buzz topic is ``f"{origin}{suffix}"`` (see :data:`SUFFIX`)."""
+
+    FLOATCOUNTER = 0  # field alg traffic: one float (the originator's counter), relayed
+    SECONDHOP = 1  # field rob traffic: string ",<id>,<id>…" of the sender's neighbours
+    STIGMERGY = 2  # virtual-stigmergy write (field background traffic)
+    MEMBERSHIP = 3  # swarm-membership message (field background traffic)
+    ESTIMATE = 4  # λ2 estimator per-step values (a table of floats)
+    FLOOD = 5  # λ2 estimator flood record (origin, epoch, floats), relayed
+    NEIGHBORS = 6  # law 2-hop chunk: table of (id, range, azimuth) triples
+    USER = 7  # user-script message (Python value, small swarms only)
+
+
+SUFFIX = {
+    MessageKind.FLOATCOUNTER: "floatcounter",
+    MessageKind.SECONDHOP: "secondhop",
+    MessageKind.STIGMERGY: "vstig",
+    MessageKind.MEMBERSHIP: "swarm",
+    MessageKind.ESTIMATE: "lambda",
+    MessageKind.FLOOD: "lflood",
+    MessageKind.NEIGHBORS: "nbrs",
+    MessageKind.USER: "",
+}
+
+
+@dataclass(frozen=True)
+class MessageBatch:
+    """Messages as parallel arrays.
+
+    Attributes:
+        sender: (n,) local index of the robot that enqueued (or will send) the message.
+        kind: (n,) :class:`MessageKind` codes.
+        origin: (n,) global robot id named by the topic (the originator for relays).
+        epoch: (n,) originator's counter/epoch the values belong to.
+        values: (n, VALUE_WIDTH) float payload, NaN-padded.
+        n_values: (n,) how many of ``values`` are meaningful.
+        size: (n,) serialized Buzz size in bytes (topic + value + 1).
+        ref: (n,) global message id, unique over a run (assigned by :class:`PayloadStore`).
+    """
+
+    sender: NDArray[np.int64]
+    kind: NDArray[np.int64]
+    origin: NDArray[np.int64]
+    epoch: NDArray[np.int64]
+    values: NDArray[np.float64]
+    n_values: NDArray[np.int64]
+    size: NDArray[np.int64]
+    ref: NDArray[np.int64]
+
+    @classmethod
+    def empty(cls) -> MessageBatch:
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, z, z, z, np.zeros((0, VALUE_WIDTH)), z, z, z)
+
+    @classmethod
+    def build(
+        cls,
+        sender: NDArray[np.int64],
+        kind: MessageKind | NDArray[np.int64],
+        origin: NDArray[np.int64],
+        values: NDArray[np.float64],
+        size: NDArray[np.int64],
+        epoch: NDArray[np.int64] | None = None,
+        n_values: NDArray[np.int64] | int | None = None,
+    ) -> MessageBatch:
+        """Messages with ``values`` (n, k ≤ VALUE_WIDTH); refs are assigned on enqueue."""
+        n = int(np.asarray(sender).size)
+        vals = np.asarray(values, dtype=np.float64)
+        vals = vals.reshape(n, -1) if n else vals.reshape(0, vals.shape[-1] if vals.ndim else 0)
+        if vals.shape[1] > VALUE_WIDTH:
+            raise ValueError(f"a message carries at most {VALUE_WIDTH} floats")
+        padded = np.full((n, VALUE_WIDTH), np.nan)
+        padded[:, : vals.shape[1]] = vals
+        nv = vals.shape[1] if n_values is None else n_values
+        return cls(
+            sender=np.asarray(sender, dtype=np.int64),
+            kind=np.broadcast_to(np.asarray(kind, dtype=np.int64), (n,)).copy(),
+            origin=np.asarray(origin, dtype=np.int64).reshape(n),
+            epoch=np.zeros(n, np.int64) if epoch is None else np.asarray(epoch, np.int64),
+            values=padded,
+            n_values=np.broadcast_to(np.asarray(nv, dtype=np.int64), (n,)).copy(),
+            size=np.broadcast_to(np.asarray(size, dtype=np.int64), (n,)).copy(),
+            ref=np.full(n, -1, dtype=np.int64),
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.sender.size)
+
+    def take(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> MessageBatch:
+        """The messages at ``index`` (integer or boolean)."""
+        return MessageBatch(
+            self.sender[index],
+            self.kind[index],
+            self.origin[index],
+            self.epoch[index],
+            self.values[index],
+            self.n_values[index],
+            self.size[index],
+            self.ref[index],
+        )
+
+    @staticmethod
+    def concat(batches: list[MessageBatch]) -> MessageBatch:
+        """One batch of all messages, in the given order."""
+        batches = [b for b in batches if b.count]
+        if not batches:
+            return MessageBatch.empty()
+        return MessageBatch(*(np.concatenate([getattr(b, f) for b in batches]) for f in _FIELDS))
+
+    def with_refs(self, first_ref: int) -> MessageBatch:
+        return replace(self, ref=np.arange(first_ref, first_ref + self.count, dtype=np.int64))
+
+
+_FIELDS = ("sender", "kind", "origin", "epoch", "values", "n_values", "size", "ref")
+
+
+class PayloadStore:
+    """Keeps enqueued messages' payloads until they leave every queue.
+
+    The packet stack only moves ``ref`` integers; the payloads stay here, in the batches
+    they were enqueued with (refs are consecutive per batch), and batches are released
+    once no queued ref points into them.
+    """
+
+    def __init__(self) -> None:
+        self._next_ref = 0
+        self._first: list[int] = []
+        self._batches: list[MessageBatch] = []
+
+    def add(self, batch: MessageBatch) -> MessageBatch:
+        """Assign refs to ``batch``, store it, and return it with its refs."""
+        batch = batch.with_refs(self._next_ref)
+        self._next_ref += batch.count
+        if batch.count:
+            self._first.append(int(batch.ref[0]))
+            self._batches.append(batch)
+        return batch
+
+    def get(self, refs: NDArray[np.int64]) -> MessageBatch:
+        """The stored messages with these refs, in the order given."""
+        refs = np.asarray(refs, dtype=np.int64)
+        if refs.size == 0:
+            return MessageBatch.empty()
+        if not self._batches:
+            raise KeyError("no stored messages")
+        which = np.searchsorted(np.asarray(self._first), refs, side="right") - 1
+        if np.any(which < 0):
+            raise KeyError("message ref was released")
+        parts, order = [], []
+        for b in np.unique(which):
+            sel = np.flatnonzero(which == b)
+            batch = self._batches[b]
+            local = refs[sel] - self._first[b]
+            if np.any(local >= batch.count):
+                raise KeyError("unknown message ref")
+            parts.append(batch.take(local))
+            order.append(sel)
+        merged = MessageBatch.concat(parts)
+        inverse = np.empty(refs.size, dtype=np.int64)
+        inverse[np.concatenate(order)] = np.arange(refs.size)
+        return merged.take(inverse)
+
+    def release_below(self, oldest_live_ref: int) -> None:
+        """Forget batches whose refs are all below ``oldest_live_ref``."""
+        keep = 0
+        while keep < len(self._batches) and (
+            self._first[keep] + self._batches[keep].count <= oldest_live_ref
+        ):
+            keep += 1
+        if keep:
+            del self._first[:keep], self._batches[:keep]
+
+    @property
+    def stored(self) -> int:
+        return sum(b.count for b in self._batches)

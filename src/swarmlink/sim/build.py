@@ -1,0 +1,265 @@
+"""Build a ready-to-step :class:`~swarmlink.sim.engine.Engine` from a validated scenario."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarmlink import graph
+from swarmlink.estimation import (
+    MissingPolicy,
+    Oracle,
+    PIConsensus,
+    PIConsensusParams,
+    PowerIteration,
+    PowerIterationParams,
+    PowerReadout,
+)
+from swarmlink.radio import channel as radio_channel
+from swarmlink.radio import latency as radio_latency
+from swarmlink.radio import rng as radio_rng
+from swarmlink.radio import stack as radio_stack
+from swarmlink.runtime.field_traffic import FieldTraffic, FieldTrafficParams
+from swarmlink.runtime.law_program import LawParams, LawProgram
+from swarmlink.runtime.neighbors import NeighborTable
+from swarmlink.sim.engine import Engine
+from swarmlink.sim.failures import failure_times_from_scenario
+from swarmlink.sim.scenario import Scenario, initial_positions, stream_rng
+from swarmlink.sim.trajectories import trajectory_from_scenario
+
+__all__ = ["build_channel", "build_engine", "build_estimator", "n_steps", "true_graph_range_m"]
+
+
+def n_steps(scenario: Scenario) -> int:
+    """Loop steps in the scenario's duration."""
+    return max(round(scenario.duration_s * scenario.loop_rate_hz), 1)
+
+
+def true_graph_range_m(scenario: Scenario) -> float:
+    """Range (m) of the ground-truth graph behind the metrics (λ2, connectivity).
+
+    Law mode: the controller's ``law.comm_range_m``. Scripted mode: the radio's range —
+    the disk radius of disk channels, or where a log-distance link delivers half its
+    packets.
+    """
+    if scenario.mode == "law":
+        return float(scenario.law.comm_range_m)
+    model, _ = build_channel(scenario)
+    if isinstance(model, radio_channel.LogDistance):
+        return float(model.range_for_probability(0.5))
+    base = getattr(model, "base", None) or model
+    return float(getattr(base, "range_m", scenario.law.comm_range_m))
+
+
+def build_channel(scenario: Scenario):
+    """(channel model, latency model) of ``scenario.radio``."""
+    cfg = scenario.radio.channel
+    stack_cfg = scenario.radio.stack
+    comm_range = cfg.comm_range_m if cfg.comm_range_m is not None else scenario.law.comm_range_m
+    latency = radio_latency.LatencyModel(
+        rf_data_rate_bps=cfg.bit_rate_bps, processing_delay_s=stack_cfg.processing_delay_s
+    )
+    if cfg.kind == "ideal":
+        model = radio_channel.IdealDisk(range_m=comm_range)
+    elif cfg.kind == "bernoulli":
+        model = radio_channel.BernoulliDisk(range_m=comm_range, loss_probability=cfg.loss_prob)
+    elif cfg.kind == "gilbert_elliott":
+        model = radio_channel.GilbertElliott(
+            base=radio_channel.IdealDisk(range_m=comm_range),
+            p_good_to_bad=cfg.p_good_to_bad,
+            p_bad_to_good=cfg.p_bad_to_good,
+            loss_good=cfg.loss_good,
+            loss_bad=cfg.loss_bad,
+        )
+    elif cfg.preset == "xbee868":
+        preset = radio_channel.xbee868()
+        model = preset.channel
+        latency = radio_latency.LatencyModel(
+            rf_data_rate_bps=preset.latency.rf_data_rate_bps,
+            frame_overhead_s=preset.latency.frame_overhead_s,
+            serial_baud=preset.latency.serial_baud,
+            processing_delay_s=stack_cfg.processing_delay_s,
+        )
+    else:
+        model = radio_channel.LogDistance(
+            tx_power_dbm=cfg.tx_power_dbm,
+            sensitivity_dbm=cfg.sensitivity_dbm,
+            path_loss_exponent=cfg.path_loss_exponent,
+            reference_loss_db=cfg.reference_loss_db,
+            reference_distance_m=cfg.reference_distance_m,
+            shadowing_sigma_db=cfg.shadowing_sigma_db,
+        )
+    return model, latency
+
+
+def build_estimator(scenario: Scenario):
+    """The scenario's λ2 estimator, or None (``kind = "none"``)."""
+    est = scenario.estimator
+    policy = MissingPolicy(est.missing_policy)
+    if est.kind == "none":
+        return None
+    if est.kind == "pi_consensus":
+        c = est.pi_consensus
+        return PIConsensus(
+            PIConsensusParams(
+                k1=c.k1,
+                k2=c.k2,
+                k3=c.k3,
+                gamma=c.gamma,
+                kp=c.kp,
+                ki=c.ki,
+                h=c.step_h,
+                n_robots=scenario.robots.count,
+                policy=policy,
+                max_age_steps=est.max_age_steps,
+            )
+        )
+    if est.kind == "power_iteration":
+        c = est.power_iteration
+        return PowerIteration(
+            PowerIterationParams(
+                correction_period_steps=c.mean_correction_period,
+                flood_wait_steps=c.flood_wait_steps,
+                resend_per_step=c.resend_per_step,
+                gamma=None if c.gamma == "auto" else float(c.gamma),
+                readout=PowerReadout(c.readout),
+                policy=policy,
+                max_age_steps=est.max_age_steps,
+            )
+        )
+    return Oracle()
+
+
+def build_engine(scenario: Scenario) -> Engine:
+    """Everything the scenario describes, wired into an engine at step 0."""
+    robots = scenario.robots
+    n = robots.count
+    dim = robots.dimension
+    period = 1.0 / scenario.loop_rate_hz
+    ids = np.asarray(robots.ids if robots.ids is not None else np.arange(n), dtype=np.int64)
+    if np.any(np.diff(ids) <= 0):
+        order_ok = np.array_equal(np.sort(ids), ids)
+        if not order_ok:
+            raise ValueError("robots.ids must be listed in increasing order")
+
+    engine_rng = stream_rng(scenario.seed, "engine")
+    phase_rng = stream_rng(scenario.seed, "phase")
+    phase = phase_rng.uniform(0.0, period, n) if robots.loop_phase == "random" else np.zeros(n)
+
+    trajectory = None
+    if scenario.mode == "scripted":
+        traj = trajectory_from_scenario(scenario)
+        start = np.asarray(traj.positions_at(np.array([0.0])))[0]
+        trajectory = _as_enu3(traj.positions_at, robots.altitude_m)
+    else:
+        start = initial_positions(scenario)
+    positions = np.zeros((n, 3))
+    positions[:, : start.shape[1]] = start
+    if start.shape[1] == 2:
+        positions[:, 2] = robots.altitude_m
+
+    if scenario.failures.kind == "targeted":
+        edges = graph.range_edges(positions[:, :dim], scenario.law.comm_range_m)
+        failures = failure_times_from_scenario(scenario, graph=edges)
+    else:
+        failures = failure_times_from_scenario(scenario)
+
+    channel, latency = build_channel(scenario)
+    st = scenario.radio.stack
+    stack = radio_stack.StackConfig(
+        payload_budget_bytes=st.payload_budget_bytes,
+        max_queue_messages=st.queue_limit or None,
+        max_frame_bytes=st.max_frame_bytes or None,
+        min_frame_interval_s=st.min_frame_interval_s,
+    )
+    table = NeighborTable(
+        purge=scenario.neighbors.purge,
+        purge_period_steps=max(round(scenario.neighbors.purge_period_s / period), 1),
+        planar=dim == 2 or scenario.mode == "scripted",
+    )
+
+    traffic = None
+    t = scenario.traffic
+    if t.alg or t.rob or t.lej or t.tel:
+        traffic = FieldTraffic(
+            FieldTrafficParams(
+                alg=t.alg,
+                rob=t.rob,
+                lej=t.lej,
+                tel=t.tel,
+                stigmergy_every_steps=t.stigmergy_every_steps,
+                stigmergy_bytes=t.stigmergy_bytes,
+                membership_every_steps=t.membership_every_steps,
+                membership_bytes=t.membership_bytes,
+            )
+        )
+    start_skew = getattr(t, "start_skew_s", 0.0)
+    traffic_start = np.floor(
+        stream_rng(scenario.seed, "traffic-start").uniform(0.0, start_skew, n) / period
+    ).astype(np.int64)
+
+    law = None
+    estimator = build_estimator(scenario)
+    if scenario.mode == "law":
+        if estimator is None:
+            raise ValueError("estimator.kind = 'none' needs mode = 'scripted'")
+        lw = scenario.law
+        law = LawProgram(
+            estimator,
+            LawParams(
+                sigma=lw.sigma,
+                psi=lw.psi,
+                zeta=lw.zeta,
+                comm_range_m=lw.comm_range_m,
+                width_m=graph.weight_width(lw.comm_range_m, lw.edge_weight),
+                epsilon=lw.epsilon,
+                below_epsilon_gain=lw.below_epsilon_gain,
+                lj_a=lw.a,
+                lj_b=lw.b,
+                lj_delta_m=lw.delta_m,
+                lj_iota=lw.iota,
+                beta=lw.beta,
+                threshold=None if lw.threshold == "stochastic" else float(lw.threshold),
+                robustness_gain=lw.robustness_gain,
+                single_neighbor_vulnerable=lw.single_neighbor_vulnerable,
+                v_max_mps=robots.v_max_mps,
+                dimension=dim,
+                missing_policy=MissingPolicy(scenario.estimator.missing_policy),
+                max_age_steps=scenario.estimator.max_age_steps,
+                payload_budget_bytes=stack.effective_budget_bytes,
+            ),
+        )
+
+    return Engine(
+        ids=ids,
+        positions_m=positions,
+        period_s=period,
+        phase_s=phase,
+        jitter_s=robots.period_jitter_s,
+        stack=stack,
+        channel=channel,
+        channel_seed=radio_rng.seed_key(np.random.SeedSequence(scenario.seed, spawn_key=(7,))),
+        latency_model=latency,
+        table=table,
+        position_noise_m=scenario.neighbors.position_noise_m,
+        failure_time_s=failures,
+        law=law,
+        traffic=traffic,
+        traffic_start_step=traffic_start,
+        trajectory=trajectory,
+        dimension=dim,
+        rng=engine_rng,
+    )
+
+
+def _as_enu3(positions_at, altitude_m: float):
+    """Wrap a trajectory's ``positions_at`` so it always returns (T, N, 3) ENU metres."""
+
+    def at(times_s):
+        pos = np.asarray(positions_at(times_s), dtype=np.float64)
+        if pos.shape[-1] == 3:
+            return pos
+        out = np.full((*pos.shape[:-1], 3), float(altitude_m))
+        out[..., :2] = pos
+        return out
+
+    return at

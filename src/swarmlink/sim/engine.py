@@ -1,0 +1,453 @@
+"""The vectorized swarm engine.
+
+One global step ``k`` (time ``k·T``; robot ``i`` ticks at ``φ_i + k·T`` plus jitter) runs,
+for every robot at once and in the order of the Buzz loop (SPEC §8):
+
+1. **deliver** the packets whose arrival precedes this tick: headers fill the neighbour
+   tables, messages go to the programs' listeners (arrival order, then sender id);
+2. **step** the robot programs (the control law and/or the field-traffic emulation) on
+   what each robot holds — never on the true state;
+3. **enqueue** their broadcasts in each robot's FIFO and **pack** one byte-capped packet
+   per robot (frame check, 100 ms pacing);
+4. the **channel** draws, per directed link in range, whether the packet arrives (draws
+   keyed by seed, step, sender and receiver — independent of processing order); the
+   latency model gives each arrival its receiver step (never earlier than ``k + 1``);
+5. **move**: single integrators with ``‖u‖ ≤ v_max`` (law mode) or the scripted
+   trajectory; **fail** robots whose failure time has come (they stop sending,
+   receiving and moving).
+
+The engine owns no physics of its own beyond this loop: radio, runtime, law and
+estimators are the library's kernels.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from swarmlink import graph
+from swarmlink.radio import latency as radio_latency
+from swarmlink.radio import stack as radio_stack
+from swarmlink.runtime.field_traffic import FieldTraffic, LogLines
+from swarmlink.runtime.messages import MessageBatch, PayloadStore
+from swarmlink.runtime.neighbors import NeighborEntries, NeighborTable
+
+__all__ = ["Engine", "StepRecord"]
+
+
+@dataclass
+class _Transmission:
+    """Packets sent at one step, waiting for their links' delivery steps."""
+
+    result: radio_stack.PackResult
+    payload: MessageBatch  # aligned with result.sent_*
+    header_position_m: NDArray[np.float64]  # (N, 3) sender positions in the headers
+    send_time_s: NDArray[np.float64]  # (N,)
+    link_sender: NDArray[np.int64]
+    link_receiver: NDArray[np.int64]
+    link_deliver_step: NDArray[np.int64]
+    link_arrival_s: NDArray[np.float64]
+    packet_number: NDArray[np.int64]  # (N,) each sender's packet count incl. this one
+
+    @property
+    def last_step(self) -> int:
+        return int(self.link_deliver_step.max(initial=-1))
+
+
+@dataclass
+class StepRecord:
+    """What one step did (for loggers and metrics); arrays are per robot unless noted."""
+
+    step: int
+    time_s: float
+    tick_time_s: NDArray[np.float64]
+    positions_m: NDArray[np.float64]
+    alive: NDArray[np.bool_]
+    table: NeighborEntries
+    inbox_receiver: NDArray[np.int64]
+    inbox: MessageBatch
+    packets_receiver: NDArray[np.int64]  # (P,) delivered packets this step
+    packets_sender: NDArray[np.int64]
+    packets_send_time_s: NDArray[np.float64]
+    packets_arrival_s: NDArray[np.float64]
+    packets_bytes: NDArray[np.int64]
+    packets_number: NDArray[np.int64]
+    pack: radio_stack.PackResult
+    attempts_sender: NDArray[np.int64]  # (L,) links tried by the channel this step
+    attempts_receiver: NDArray[np.int64]
+    attempts_distance_m: NDArray[np.float64]
+    attempts_delivered: NDArray[np.bool_]
+    enqueue_rejected: NDArray[np.int64]  # per robot, this step
+    enqueue_dropped: NDArray[np.int64]
+    lambda2_estimate: NDArray[np.float64] | None = None
+    traffic_lines: LogLines | None = None
+    extra: dict = field(default_factory=dict)
+
+
+class Engine:
+    """Steps a swarm. Build it with :func:`swarmlink.sim.build.build_engine`.
+
+    Args:
+        ids: (N,) robot ids, the ones packets and logs carry.
+        positions_m: (N, 3) initial ENU positions.
+        period_s: loop period T.
+        phase_s: (N,) each robot's tick offset in [0, T).
+        jitter_s: std of per-tick timing jitter (clipped to ±T/4).
+        stack: packet-stack configuration.
+        channel: a channel model from :mod:`swarmlink.radio.channel`.
+        channel_seed: seed of the channel's counter-based draws.
+        latency_model: send-to-arrival delay model.
+        table: neighbour-table policy.
+        position_noise_m: std of the GPS noise on the header position.
+        failure_time_s: (N,) when each robot fails (inf: never).
+        law: a :class:`~swarmlink.runtime.law_program.LawProgram` or None.
+        traffic: a :class:`FieldTraffic` or None.
+        traffic_start_step: (N,) step at which each robot enters the experiment state.
+        trajectory: callable ``times_s -> (T, N, 3)`` for scripted mode, or None.
+        v_max_mps: speed saturation (law mode).
+        rng: generator for everything the engine draws itself (noise, jitter, thresholds).
+    """
+
+    def __init__(
+        self,
+        *,
+        ids: NDArray[np.int64],
+        positions_m: NDArray[np.float64],
+        period_s: float,
+        phase_s: NDArray[np.float64],
+        jitter_s: float,
+        stack: radio_stack.StackConfig,
+        channel,
+        channel_seed: int,
+        latency_model: radio_latency.LatencyModel,
+        table: NeighborTable,
+        position_noise_m: float,
+        failure_time_s: NDArray[np.float64],
+        law=None,
+        traffic: FieldTraffic | None = None,
+        traffic_start_step: NDArray[np.int64] | None = None,
+        trajectory=None,
+        dimension: int = 2,
+        rng: np.random.Generator,
+    ) -> None:
+        self.ids = np.asarray(ids, dtype=np.int64)
+        n = self.ids.size
+        if np.any(np.diff(self.ids) <= 0):
+            raise ValueError("robot ids must be strictly increasing")
+        self.n = n
+        self.period_s = float(period_s)
+        self.phase_s = np.asarray(phase_s, dtype=np.float64)
+        self.jitter_s = float(jitter_s)
+        self.stack_config = stack
+        self.channel = channel
+        self.latency = latency_model
+        self.table_policy = table
+        self.position_noise_m = float(position_noise_m)
+        self.failure_time_s = np.asarray(failure_time_s, dtype=np.float64)
+        self.law = law
+        self.traffic = traffic
+        self.trajectory = trajectory
+        self.dimension = int(dimension)
+        self.rng = rng
+        self.step_index = 0
+        self.positions = np.array(positions_m, dtype=np.float64).reshape(n, 3)
+        self.alive = self.failure_time_s > 0.0
+        self.stack_state = radio_stack.init_stack(n, stack)
+        self.channel_state = channel.init_state(int(channel_seed))
+        self.candidate_range_m = float(channel.candidate_range_m())
+        self.store = PayloadStore()
+        self.inflight: deque[_Transmission] = deque()
+        self.table = table.empty()
+        self.traffic_start_step = (
+            np.zeros(n, dtype=np.int64)
+            if traffic_start_step is None
+            else np.asarray(traffic_start_step, dtype=np.int64)
+        )
+        self.traffic_state = traffic.init(self.ids, self.ids) if traffic else None
+        self.law_state = law.init(self.ids, int(self.ids.max()) + 1, rng) if law else None
+        self.counters = {
+            "channel_attempts": 0,
+            "channel_delivered": 0,
+            "delivered_to_dead": 0,
+        }
+
+    # -- the loop -------------------------------------------------------------------
+
+    def local_index(self, robot_ids: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Local index of global ids (ids are sorted)."""
+        return np.searchsorted(self.ids, robot_ids)
+
+    def _tick_times(self, step: int) -> NDArray[np.float64]:
+        base = self.phase_s + step * self.period_s
+        if self.jitter_s > 0:
+            jitter = self.rng.normal(0.0, self.jitter_s, self.n)
+            base = base + np.clip(jitter, -self.period_s / 4, self.period_s / 4)
+        return base
+
+    def step(self) -> StepRecord:
+        """Advance every robot by one loop; returns what happened."""
+        k = self.step_index
+        t = k * self.period_s
+        tick = self._tick_times(k)
+        self.alive &= self.failure_time_s > t
+        alive = self.alive
+
+        # 1. deliveries due now.
+        (
+            pk_rx,
+            pk_tx,
+            pk_send,
+            pk_arrival,
+            pk_bytes,
+            pk_number,
+            pk_header,
+            msg_rx,
+            msg_batch,
+        ) = self._collect_deliveries(k, alive)
+        self.table = self.table_policy.receive(
+            self.table,
+            k,
+            pk_rx,
+            self.ids[pk_tx],
+            self.positions[pk_rx],
+            pk_header,
+        )
+        entries = self.table_policy.entries(self.table, k)
+        # Dead robots hear nothing and keep no table.
+        if not alive.all():
+            keep = alive[entries.receiver]
+            entries = NeighborEntries(
+                entries.receiver[keep],
+                entries.sender[keep],
+                entries.range_m[keep],
+                entries.azimuth_rad[keep],
+                entries.elevation_rad[keep],
+                entries.offset_m[keep],
+                entries.age[keep],
+            )
+
+        # 2. programs.
+        outgoing: list[MessageBatch] = []
+        lines = None
+        lambda2_est = None
+        velocity = None
+        if self.traffic is not None:
+            started = (k >= self.traffic_start_step) & alive
+            self.traffic_state, out, lines = self.traffic.step(
+                self.traffic_state,
+                msg_rx,
+                msg_batch,
+                entries.receiver,
+                entries.sender,
+                started,
+                k,
+            )
+            outgoing.append(out)
+        if self.law is not None:
+            self.law_state, law_out = self.law.step(
+                self.law_state,
+                k,
+                msg_rx,
+                msg_batch,
+                self.ids[msg_batch.sender],
+                entries,
+                self.rng,
+                alive,
+            )
+            outgoing.append(law_out.messages)
+            lambda2_est = law_out.lambda2_estimate
+            velocity = law_out.velocity_mps
+
+        # 3. enqueue, pack.
+        batch = self.store.add(MessageBatch.concat(outgoing))
+        rejected_before = self.stack_state.counters.rejected_oversize.copy()
+        dropped_before = self.stack_state.counters.dropped_queue_full.copy()
+        self.stack_state, _ = radio_stack.enqueue(
+            self.stack_state, batch.sender, batch.size, batch.ref, step=k
+        )
+        # Pacing runs on the nominal tick: XbeeMav queues frames instead of dropping a
+        # loop's packet when the OS wakes the loop a millisecond early.
+        self.stack_state, packed = radio_stack.pack(
+            self.stack_state, step=k, now_s=self.phase_s + k * self.period_s, can_send=alive
+        )
+        sent_payload = self.store.get(packed.sent_ref)
+        oldest = (
+            int(self.stack_state.ref.min())
+            if self.stack_state.n_queued
+            else batch.ref.max(initial=-1) + 1
+        )
+        self.store.release_below(oldest)
+
+        # 4. channel and latency.
+        header = self.positions.copy()
+        if self.position_noise_m > 0:
+            header = header + self.rng.normal(0.0, self.position_noise_m, header.shape)
+            if self.dimension == 2:
+                header[:, 2] = self.positions[:, 2]
+        attempt_tx, attempt_rx, attempt_d, delivered = self._channel(k, packed, alive)
+        tx_d, rx_d = attempt_tx[delivered], attempt_rx[delivered]
+        delay = self.latency.link_delay_s(packed.frame_bytes[tx_d], packed.n_frames[tx_d])
+        arrival = tick[tx_d] + delay
+        deliver_at = radio_latency.delivery_step(
+            tick[tx_d], delay, self.phase_s[rx_d], self.period_s
+        )
+        deliver_at = np.maximum(deliver_at, k + 1)
+        if tx_d.size or packed.n_sent:
+            self.inflight.append(
+                _Transmission(
+                    packed,
+                    sent_payload,
+                    header,
+                    tick,
+                    tx_d,
+                    rx_d,
+                    deliver_at,
+                    arrival,
+                    self.stack_state.counters.packets_sent.copy(),
+                )
+            )
+        self.counters["channel_attempts"] += int(attempt_tx.size)
+        self.counters["channel_delivered"] += int(tx_d.size)
+
+        # 5. move.
+        record = StepRecord(
+            step=k,
+            time_s=t,
+            tick_time_s=tick,
+            positions_m=self.positions.copy(),
+            alive=alive.copy(),
+            table=entries,
+            inbox_receiver=msg_rx,
+            inbox=msg_batch,
+            packets_receiver=pk_rx,
+            packets_sender=pk_tx,
+            packets_send_time_s=pk_send,
+            packets_arrival_s=pk_arrival,
+            packets_bytes=pk_bytes,
+            packets_number=pk_number,
+            pack=packed,
+            attempts_sender=attempt_tx,
+            attempts_receiver=attempt_rx,
+            attempts_distance_m=attempt_d,
+            attempts_delivered=delivered,
+            enqueue_rejected=self.stack_state.counters.rejected_oversize - rejected_before,
+            enqueue_dropped=self.stack_state.counters.dropped_queue_full - dropped_before,
+            lambda2_estimate=lambda2_est,
+            traffic_lines=lines,
+        )
+        self._move(k, velocity, alive)
+        self.step_index += 1
+        return record
+
+    # -- pieces ---------------------------------------------------------------------
+
+    def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
+        pk_rx, pk_tx, pk_send, pk_arr, pk_bytes, pk_num, pk_head = [], [], [], [], [], [], []
+        msg_rx, msg_parts, msg_order = [], [], []
+        while self.inflight and self.inflight[0].last_step < k:
+            self.inflight.popleft()
+        for tr in self.inflight:
+            due = np.flatnonzero(tr.link_deliver_step == k)
+            if due.size == 0:
+                continue
+            live = alive[tr.link_receiver[due]]
+            self.counters["delivered_to_dead"] += int((~live).sum())
+            due = due[live]
+            tx, rx = tr.link_sender[due], tr.link_receiver[due]
+            pk_rx.append(rx)
+            pk_tx.append(tx)
+            pk_send.append(tr.send_time_s[tx])
+            pk_arr.append(tr.link_arrival_s[due])
+            pk_bytes.append(tr.result.frame_bytes[tx])
+            pk_num.append(tr.packet_number[tx])
+            pk_head.append(tr.header_position_m[tx])
+            rows = radio_stack.deliver_messages(tr.result, tx, rx)
+            msg_rx.append(rows.receiver)
+            msg_parts.append(tr.payload.take(rows.message))
+            # Sort key: receiver, arrival time, sender, position in packet.
+            msg_order.append(np.column_stack([tr.link_arrival_s[due][rows.link], rows.message]))
+        if not pk_rx:
+            z = np.zeros(0, dtype=np.int64)
+            empty = MessageBatch.empty()
+            return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, empty
+        pk_rx_a, pk_tx_a = np.concatenate(pk_rx), np.concatenate(pk_tx)
+        pk_arr_a = np.concatenate(pk_arr)
+        order = np.lexsort((pk_tx_a, pk_arr_a, pk_rx_a))
+        m_rx = np.concatenate(msg_rx)
+        m_batch = MessageBatch.concat(msg_parts)
+        key = np.concatenate(msg_order)
+        m_order = np.lexsort((key[:, 1], m_batch.sender, key[:, 0], m_rx))
+        return (
+            pk_rx_a[order],
+            pk_tx_a[order],
+            np.concatenate(pk_send)[order],
+            pk_arr_a[order],
+            np.concatenate(pk_bytes)[order],
+            np.concatenate(pk_num)[order],
+            np.concatenate(pk_head)[order],
+            m_rx[m_order],
+            m_batch.take(m_order),
+        )
+
+    def _channel(self, k: int, packed: radio_stack.PackResult, alive: NDArray[np.bool_]):
+        senders = np.flatnonzero(packed.transmitted & alive)
+        z = np.zeros(0, dtype=np.int64)
+        if senders.size == 0 or self.n < 2:
+            return z, z, np.zeros(0), np.zeros(0, dtype=bool)
+        max_range = self.candidate_range_m
+        tree = cKDTree(self.positions)
+        pairs = tree.query_pairs(max_range, output_type="ndarray")
+        if pairs.size == 0:
+            return z, z, np.zeros(0), np.zeros(0, dtype=bool)
+        tx = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
+        rx = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
+        keep = packed.transmitted[tx] & alive[tx] & alive[rx]
+        tx, rx = tx[keep], rx[keep]
+        order = np.lexsort((rx, tx))
+        tx, rx = tx[order], rx[order]
+        dist = np.linalg.norm(self.positions[tx] - self.positions[rx], axis=1)
+        self.channel_state, delivered = self.channel.deliver(
+            self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]
+        )
+        return tx, rx, dist, np.asarray(delivered, dtype=bool)
+
+    def _move(self, k: int, velocity, alive: NDArray[np.bool_]) -> None:
+        if self.trajectory is not None:
+            nxt = np.asarray(self.trajectory(np.array([(k + 1) * self.period_s])))[0]
+            self.positions = np.where(alive[:, None], nxt, self.positions)
+            return
+        if velocity is not None:
+            step = np.zeros((self.n, 3))
+            step[:, : velocity.shape[1]] = velocity * self.period_s
+            self.positions = self.positions + np.where(alive[:, None], step, 0.0)
+
+    # -- oracle views (metrics only) ---------------------------------------------------
+
+    def true_graph(self, comm_range_m: float) -> graph.EdgeList:
+        """The true disk graph among alive robots (for metrics, never for robots)."""
+        pos = self.positions[:, : self.dimension]
+        edges = graph.range_edges(pos, comm_range_m)
+        keep = self.alive[edges.receiver] & self.alive[edges.sender]
+        return edges.subset(keep)
+
+
+def true_lambda2(
+    positions_m: NDArray[np.float64],
+    alive: NDArray[np.bool_],
+    comm_range_m: float,
+    width_m: float,
+) -> tuple[float, int]:
+    """Exact weighted λ2 and component count of the alive robots' disk graph (oracle)."""
+    pos = positions_m[alive]
+    if pos.shape[0] < 2:
+        return 0.0, int(pos.shape[0])
+    edges = graph.range_edges(pos, comm_range_m)
+    weights = graph.gaussian_weights(graph.edge_distances(edges, pos), width_m)
+    count, _ = graph.connected_components(edges)
+    if count > 1:
+        return 0.0, count
+    return graph.algebraic_connectivity(edges, weights), count
