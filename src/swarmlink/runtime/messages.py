@@ -56,7 +56,8 @@ class MessageBatch:
         kind: (n,) :class:`MessageKind` codes.
         origin: (n,) global robot id named by the topic (the originator for relays).
         epoch: (n,) originator's counter/epoch the values belong to.
-        values: (n, VALUE_WIDTH) float payload, NaN-padded.
+        values: (n, w) float payload, NaN-padded, w ≤ VALUE_WIDTH (the batch's widest
+            message; batches of different widths are padded when concatenated).
         n_values: (n,) how many of ``values`` are meaningful.
         size: (n,) serialized Buzz size in bytes (topic + value + 1).
         ref: (n,) global message id, unique over a run (assigned by :class:`PayloadStore`).
@@ -74,7 +75,7 @@ class MessageBatch:
     @classmethod
     def empty(cls) -> MessageBatch:
         z = np.zeros(0, dtype=np.int64)
-        return cls(z, z, z, z, np.zeros((0, VALUE_WIDTH)), z, z, z)
+        return cls(z, z, z, z, np.zeros((0, 1)), z, z, z)
 
     @classmethod
     def build(
@@ -93,8 +94,7 @@ class MessageBatch:
         vals = vals.reshape(n, -1) if n else vals.reshape(0, vals.shape[-1] if vals.ndim else 0)
         if vals.shape[1] > VALUE_WIDTH:
             raise ValueError(f"a message carries at most {VALUE_WIDTH} floats")
-        padded = np.full((n, VALUE_WIDTH), np.nan)
-        padded[:, : vals.shape[1]] = vals
+        padded = vals.copy()
         nv = vals.shape[1] if n_values is None else n_values
         return cls(
             sender=np.asarray(sender, dtype=np.int64),
@@ -130,7 +130,18 @@ class MessageBatch:
         batches = [b for b in batches if b.count]
         if not batches:
             return MessageBatch.empty()
-        return MessageBatch(*(np.concatenate([getattr(b, f) for b in batches]) for f in _FIELDS))
+        if len(batches) == 1:
+            return batches[0]
+        width = max(b.values.shape[1] for b in batches)
+        values = np.full((sum(b.count for b in batches), width), np.nan)
+        row = 0
+        for b in batches:
+            values[row : row + b.count, : b.values.shape[1]] = b.values
+            row += b.count
+        cols = {
+            f: np.concatenate([getattr(b, f) for b in batches]) for f in _FIELDS if f != "values"
+        }
+        return MessageBatch(values=values, **cols)
 
     def with_refs(self, first_ref: int) -> MessageBatch:
         return replace(self, ref=np.arange(first_ref, first_ref + self.count, dtype=np.int64))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from swarmlink import graph
@@ -31,7 +33,7 @@ __all__ = ["build_channel", "build_engine", "build_estimator", "n_steps", "true_
 
 def n_steps(scenario: Scenario) -> int:
     """Loop steps in the scenario's duration."""
-    return max(round(scenario.duration_s * scenario.loop_rate_hz), 1)
+    return scenario.n_steps
 
 
 def true_graph_range_m(scenario: Scenario) -> float:
@@ -46,18 +48,23 @@ def true_graph_range_m(scenario: Scenario) -> float:
     model, _ = build_channel(scenario)
     if isinstance(model, radio_channel.LogDistance):
         return float(model.range_for_probability(0.5))
-    base = getattr(model, "base", None) or model
-    return float(getattr(base, "range_m", scenario.law.comm_range_m))
+    return scenario.radio_range_m
 
 
 def build_channel(scenario: Scenario):
-    """(channel model, latency model) of ``scenario.radio``."""
+    """(channel model, latency model) of ``scenario.radio``.
+
+    A channel ``preset`` (e.g. ``xbee868``) has already filled the scenario's channel
+    fields at load time, so ``--set radio.channel.shadowing_sigma_db=8`` still applies.
+    """
     cfg = scenario.radio.channel
-    stack_cfg = scenario.radio.stack
-    comm_range = cfg.comm_range_m if cfg.comm_range_m is not None else scenario.law.comm_range_m
     latency = radio_latency.LatencyModel(
-        rf_data_rate_bps=cfg.bit_rate_bps, processing_delay_s=stack_cfg.processing_delay_s
+        rf_data_rate_bps=cfg.bit_rate_bps,
+        frame_overhead_s=cfg.frame_overhead_s,
+        serial_baud=cfg.serial_baud,
+        processing_delay_s=scenario.radio.stack.processing_delay_s,
     )
+    comm_range = scenario.radio_range_m
     if cfg.kind == "ideal":
         model = radio_channel.IdealDisk(range_m=comm_range)
     elif cfg.kind == "bernoulli":
@@ -70,23 +77,18 @@ def build_channel(scenario: Scenario):
             loss_good=cfg.loss_good,
             loss_bad=cfg.loss_bad,
         )
-    elif cfg.preset == "xbee868":
-        preset = radio_channel.xbee868()
-        model = preset.channel
-        latency = radio_latency.LatencyModel(
-            rf_data_rate_bps=preset.latency.rf_data_rate_bps,
-            frame_overhead_s=preset.latency.frame_overhead_s,
-            serial_baud=preset.latency.serial_baud,
-            processing_delay_s=stack_cfg.processing_delay_s,
-        )
     else:
         model = radio_channel.LogDistance(
             tx_power_dbm=cfg.tx_power_dbm,
+            tx_antenna_gain_dbi=cfg.tx_antenna_gain_dbi,
+            rx_antenna_gain_dbi=cfg.rx_antenna_gain_dbi,
             sensitivity_dbm=cfg.sensitivity_dbm,
             path_loss_exponent=cfg.path_loss_exponent,
             reference_loss_db=cfg.reference_loss_db,
             reference_distance_m=cfg.reference_distance_m,
             shadowing_sigma_db=cfg.shadowing_sigma_db,
+            extra_loss_db=cfg.extra_loss_db,
+            max_range_m=math.inf if cfg.max_range_m is None else cfg.max_range_m,
         )
     return model, latency
 
@@ -135,11 +137,7 @@ def build_engine(scenario: Scenario) -> Engine:
     n = robots.count
     dim = robots.dimension
     period = 1.0 / scenario.loop_rate_hz
-    ids = np.asarray(robots.ids if robots.ids is not None else np.arange(n), dtype=np.int64)
-    if np.any(np.diff(ids) <= 0):
-        order_ok = np.array_equal(np.sort(ids), ids)
-        if not order_ok:
-            raise ValueError("robots.ids must be listed in increasing order")
+    ids = scenario.robot_ids
 
     engine_rng = stream_rng(scenario.seed, "engine")
     phase_rng = stream_rng(scenario.seed, "phase")
@@ -192,7 +190,7 @@ def build_engine(scenario: Scenario) -> Engine:
                 membership_bytes=t.membership_bytes,
             )
         )
-    start_skew = getattr(t, "start_skew_s", 0.0)
+    start_skew = t.start_skew_s
     traffic_start = np.floor(
         stream_rng(scenario.seed, "traffic-start").uniform(0.0, start_skew, n) / period
     ).astype(np.int64)

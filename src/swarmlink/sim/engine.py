@@ -158,7 +158,8 @@ class Engine:
         self.alive = self.failure_time_s > 0.0
         self.stack_state = radio_stack.init_stack(n, stack)
         self.channel_state = channel.init_state(int(channel_seed))
-        self.candidate_range_m = float(channel.candidate_range_m())
+        # Links below this delivery probability are not drawn (log-normal tails are long).
+        self.candidate_range_m = float(channel.candidate_range_m(1e-4))
         self.store = PayloadStore()
         self.inflight: deque[_Transmission] = deque()
         self.table = table.empty()
@@ -346,51 +347,63 @@ class Engine:
     # -- pieces ---------------------------------------------------------------------
 
     def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
-        pk_rx, pk_tx, pk_send, pk_arr, pk_bytes, pk_num, pk_head = [], [], [], [], [], [], []
-        msg_rx, msg_parts, msg_order = [], [], []
+        """This step's deliveries: packets (receiver, arrival, sender order) and messages.
+
+        Messages come out grouped by receiver, in packet arrival order, each packet's
+        messages in FIFO order — the order Buzz processes its incoming queue.
+        """
         while self.inflight and self.inflight[0].last_step < k:
             self.inflight.popleft()
+        parts = []
         for tr in self.inflight:
             due = np.flatnonzero(tr.link_deliver_step == k)
             if due.size == 0:
                 continue
             live = alive[tr.link_receiver[due]]
             self.counters["delivered_to_dead"] += int((~live).sum())
-            due = due[live]
-            tx, rx = tr.link_sender[due], tr.link_receiver[due]
-            pk_rx.append(rx)
-            pk_tx.append(tx)
-            pk_send.append(tr.send_time_s[tx])
-            pk_arr.append(tr.link_arrival_s[due])
-            pk_bytes.append(tr.result.frame_bytes[tx])
-            pk_num.append(tr.packet_number[tx])
-            pk_head.append(tr.header_position_m[tx])
-            rows = radio_stack.deliver_messages(tr.result, tx, rx)
-            msg_rx.append(rows.receiver)
-            msg_parts.append(tr.payload.take(rows.message))
-            # Sort key: receiver, arrival time, sender, position in packet.
-            msg_order.append(np.column_stack([tr.link_arrival_s[due][rows.link], rows.message]))
-        if not pk_rx:
+            if due[live].size:
+                parts.append((tr, due[live]))
+        if not parts:
             z = np.zeros(0, dtype=np.int64)
             empty = MessageBatch.empty()
             return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, empty
-        pk_rx_a, pk_tx_a = np.concatenate(pk_rx), np.concatenate(pk_tx)
-        pk_arr_a = np.concatenate(pk_arr)
-        order = np.lexsort((pk_tx_a, pk_arr_a, pk_rx_a))
-        m_rx = np.concatenate(msg_rx)
-        m_batch = MessageBatch.concat(msg_parts)
-        key = np.concatenate(msg_order)
-        m_order = np.lexsort((key[:, 1], m_batch.sender, key[:, 0], m_rx))
+        rx = np.concatenate([tr.link_receiver[d] for tr, d in parts])
+        tx = np.concatenate([tr.link_sender[d] for tr, d in parts])
+        arrival = np.concatenate([tr.link_arrival_s[d] for tr, d in parts])
+        order = np.lexsort((tx, arrival, rx))
+        rank = np.empty(order.size, dtype=np.int64)
+        rank[order] = np.arange(order.size)
+        msg_rx, msg_parts, msg_rank = [], [], []
+        offset = 0
+        for tr, d in parts:
+            local = order[(order >= offset) & (order < offset + d.size)] - offset
+            rows = radio_stack.deliver_messages(
+                tr.result, tr.link_sender[d[local]], tr.link_receiver[d[local]]
+            )
+            msg_rx.append(rows.receiver)
+            msg_parts.append(tr.payload.take(rows.message))
+            msg_rank.append(rank[offset + local][rows.link])
+            offset += d.size
+        if len(parts) == 1:
+            m_rx, m_batch = msg_rx[0], msg_parts[0]
+        else:
+            m_order = np.argsort(np.concatenate(msg_rank), kind="stable")
+            m_rx = np.concatenate(msg_rx)[m_order]
+            m_batch = MessageBatch.concat(msg_parts).take(m_order)
+        send = np.concatenate([tr.send_time_s[tr.link_sender[d]] for tr, d in parts])
+        size = np.concatenate([tr.result.frame_bytes[tr.link_sender[d]] for tr, d in parts])
+        number = np.concatenate([tr.packet_number[tr.link_sender[d]] for tr, d in parts])
+        header = np.concatenate([tr.header_position_m[tr.link_sender[d]] for tr, d in parts])
         return (
-            pk_rx_a[order],
-            pk_tx_a[order],
-            np.concatenate(pk_send)[order],
-            pk_arr_a[order],
-            np.concatenate(pk_bytes)[order],
-            np.concatenate(pk_num)[order],
-            np.concatenate(pk_head)[order],
-            m_rx[m_order],
-            m_batch.take(m_order),
+            rx[order],
+            tx[order],
+            send[order],
+            arrival[order],
+            size[order],
+            number[order],
+            header[order],
+            m_rx,
+            m_batch,
         )
 
     def _channel(self, k: int, packed: radio_stack.PackResult, alive: NDArray[np.bool_]):
@@ -407,8 +420,6 @@ class Engine:
         rx = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
         keep = packed.transmitted[tx] & alive[tx] & alive[rx]
         tx, rx = tx[keep], rx[keep]
-        order = np.lexsort((rx, tx))
-        tx, rx = tx[order], rx[order]
         dist = np.linalg.norm(self.positions[tx] - self.positions[rx], axis=1)
         self.channel_state, delivered = self.channel.deliver(
             self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]

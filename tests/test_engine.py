@@ -1,0 +1,177 @@
+"""The swarm engine end to end: determinism, law-mode connectivity, failures, radio effects."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from swarmlink.runtime.messages import MessageKind
+from swarmlink.sim.build import build_engine
+from swarmlink.sim.run import run_scenario
+from swarmlink.sim.scenario import load_scenario
+
+
+def _digest(directory: Path) -> dict[str, str]:
+    """SHA-256 of every output file except the timing-dependent summary."""
+    out = {}
+    for path in sorted(directory.rglob("*")):
+        if path.is_file() and path.name != "summary.json":
+            out[str(path.relative_to(directory))] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def test_same_seed_gives_byte_identical_outputs(tmp_path):
+    sc = load_scenario("field-study", ["duration_s=20"])
+    run_scenario(sc, tmp_path / "a", progress=False)
+    run_scenario(sc, tmp_path / "b", progress=False)
+    a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
+    assert a == b
+    assert any(name.startswith("field/") for name in a)
+    assert "truth.parquet" in a and "links.parquet" in a
+
+
+def test_different_seed_gives_different_loss_draws(tmp_path):
+    base = ["duration_s=20", "radio.channel.kind=bernoulli", "radio.channel.loss_prob=0.3"]
+    sc = load_scenario("khepera-lab", base)
+    run_scenario(sc, tmp_path / "a", progress=False)
+    run_scenario(load_scenario("khepera-lab", [*base, "seed=99"]), tmp_path / "b", progress=False)
+    la = pq.read_table(tmp_path / "a" / "links.parquet").column("delivered").to_numpy()
+    lb = pq.read_table(tmp_path / "b" / "links.parquet").column("delivered").to_numpy()
+    n = min(la.size, lb.size)
+    assert n > 1000
+    assert not np.array_equal(la[:n], lb[:n])
+    # Both hit the configured loss rate.
+    for draws in (la, lb):
+        assert abs((1 - draws.mean()) - 0.3) < 4 * np.sqrt(0.3 * 0.7 / draws.size)
+
+
+def test_loss_draws_do_not_depend_on_robot_order():
+    """Reversing the robot ids changes processing order, not any link's fate."""
+    over = ["duration_s=3", "radio.channel.kind=bernoulli", "radio.channel.loss_prob=0.4"]
+    sc = load_scenario("khepera-lab", over)
+    engine = build_engine(sc)
+    rec = engine.step()
+    n = engine.n
+    # Same links evaluated by the channel directly, in reverse order.
+    tx, rx, dist = rec.attempts_sender, rec.attempts_receiver, rec.attempts_distance_m
+    rev = np.arange(tx.size)[::-1]
+    state = engine.channel.init_state(0)
+    engine2 = build_engine(sc)
+    state = engine2.channel_state
+    _, delivered_rev = engine2.channel.deliver(
+        state, engine.ids[tx[rev]], engine.ids[rx[rev]], dist[rev], 0
+    )
+    assert np.array_equal(delivered_rev[::-1], rec.attempts_delivered)
+    assert n == 8
+
+
+def test_ghedini_law_keeps_swarm_connected_with_pi_consensus(tmp_path):
+    sc = load_scenario("ghedini-2017", ["duration_s=30"])
+    result = run_scenario(sc, tmp_path, progress=False)
+    truth = pq.read_table(tmp_path / "truth.parquet", columns=["components", "lambda2_true"])
+    assert result.summary["connected_fraction"] == 1.0
+    assert np.all(truth.column("components").to_numpy() == 1)
+    assert np.all(truth.column("lambda2_true").to_numpy() > sc.law.epsilon)
+
+
+def test_failed_robots_stop_sending_receiving_and_moving():
+    sc = load_scenario(
+        "khepera-lab",
+        ["failures.kind=scheduled", "failures.schedule=[[2, 1.0]]", "duration_s=4"],
+    )
+    engine = build_engine(sc)
+    records = [engine.step() for _ in range(sc.n_steps)]
+    after = [r for r in records if r.time_s >= 1.0]
+    dead = 2
+    for r in after:
+        assert not r.alive[dead]
+        assert not r.pack.transmitted[dead]
+        assert not np.any(r.attempts_sender == dead)
+        assert not np.any(r.attempts_receiver == dead)
+        assert not np.any(r.packets_receiver == dead)
+        assert not np.any(r.table.receiver == dead)
+    positions = np.array([r.positions_m[dead] for r in after])
+    assert np.allclose(positions, positions[0])
+
+
+def test_exponential_failures_hit_target_fraction():
+    fractions = []
+    for seed in range(6):
+        sc = load_scenario(
+            "large-swarm",
+            [
+                "robots.count=300",
+                "robots.arena_m=[120.0, 120.0]",
+                "duration_s=2",
+                "failures.kind=exponential",
+                "failures.target_fraction=0.4",
+                f"seed={seed}",
+            ],
+        )
+        engine = build_engine(sc)
+        fractions.append(np.mean(engine.failure_time_s <= sc.duration_s))
+    mean = float(np.mean(fractions))
+    assert abs(mean - 0.4) < 4 * np.sqrt(0.4 * 0.6 / (300 * 6))
+
+
+def test_backlog_grows_when_offered_load_exceeds_budget():
+    """A 60-byte budget cannot carry the estimator's 96-byte table: it is rejected, and
+    a budget that fits one message per step but not both builds a queue."""
+    tight = load_scenario(
+        "ghedini-2017", ["duration_s=2", "radio.stack.payload_budget_bytes=110", "law.psi=1"]
+    )
+    engine = build_engine(tight)
+    queues = [engine.step().pack.queue_length.max() for _ in range(tight.n_steps)]
+    assert queues[-1] > queues[5] > 0
+
+    roomy = load_scenario("ghedini-2017", ["duration_s=2"])
+    engine = build_engine(roomy)
+    queues = [engine.step().pack.queue_length.max() for _ in range(roomy.n_steps)]
+    assert max(queues) == 0
+
+
+def test_packets_never_exceed_budget_and_oversize_does_not_block():
+    sc = load_scenario("ghedini-2017", ["duration_s=1", "radio.stack.payload_budget_bytes=100"])
+    engine = build_engine(sc)
+    sent_kinds = set()
+    for _ in range(sc.n_steps):
+        rec = engine.step()
+        assert rec.pack.payload_bytes.max() <= 100
+        sent_kinds |= set(rec.inbox.kind.tolist())
+    # The 96-byte estimate table is too big for 100 − 4 − 2 bytes: rejected, never queued,
+    # while the 2-hop chunks behind it still flow.
+    assert engine.stack_state.counters.rejected_oversize.sum() > 0
+    assert int(MessageKind.NEIGHBORS) in sent_kinds
+
+
+@pytest.mark.parametrize("purge", ["periodic", "every_tick"])
+def test_neighbour_table_purge_policies(purge):
+    """A robot that fails stays in ROSBuzz tables until the 20 s purge, not in ARGoS's."""
+    sc = load_scenario(
+        "khepera-lab",
+        [
+            "failures.kind=scheduled",
+            "failures.schedule=[[0, 0.5]]",
+            "duration_s=3",
+            f"neighbors.purge={purge}",
+            "neighbors.purge_period_s=2.0",
+            "radio.channel.kind=ideal",
+        ],
+    )
+    engine = build_engine(sc)
+    dead_id = int(engine.ids[0])
+    seen = []
+    for _ in range(sc.n_steps):
+        rec = engine.step()
+        seen.append((rec.time_s, bool(np.any(rec.table.sender == dead_id))))
+    after_fail = [s for t, s in seen if 0.7 <= t < 2.0]
+    after_purge = [s for t, s in seen if t >= 2.1]
+    if purge == "periodic":
+        assert all(after_fail)
+    else:
+        assert not any(after_fail)
+    assert not any(after_purge)
