@@ -20,6 +20,7 @@ from swarmlink.radio import channel as radio_channel
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import rng as radio_rng
 from swarmlink.radio import stack as radio_stack
+from swarmlink.runtime.buzz import ScriptProgram, load_script
 from swarmlink.runtime.field_traffic import FieldTraffic, FieldTrafficParams
 from swarmlink.runtime.law_program import LawParams, LawProgram
 from swarmlink.runtime.neighbors import NeighborTable
@@ -195,6 +196,10 @@ def build_engine(scenario: Scenario) -> Engine:
         stream_rng(scenario.seed, "traffic-start").uniform(0.0, start_skew, n) / period
     ).astype(np.int64)
 
+    script = None
+    if scenario.mode == "script":
+        script = ScriptProgram(load_script(scenario.script))
+
     law = None
     estimator = build_estimator(scenario)
     if scenario.mode == "law":
@@ -244,6 +249,8 @@ def build_engine(scenario: Scenario) -> Engine:
         traffic=traffic,
         traffic_start_step=traffic_start,
         trajectory=trajectory,
+        script=script,
+        v_max_mps=robots.v_max_mps,
         dimension=dim,
         rng=engine_rng,
     )

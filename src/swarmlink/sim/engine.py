@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from swarmlink import graph
+from swarmlink.law import saturate
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import stack as radio_stack
 from swarmlink.runtime.field_traffic import FieldTraffic, LogLines
@@ -108,7 +109,8 @@ class Engine:
         traffic: a :class:`FieldTraffic` or None.
         traffic_start_step: (N,) step at which each robot enters the experiment state.
         trajectory: callable ``times_s -> (T, N, 3)`` for scripted mode, or None.
-        v_max_mps: speed saturation (law mode).
+        script: a :class:`~swarmlink.runtime.buzz.ScriptProgram` (user scripts) or None.
+        v_max_mps: speed saturation of script velocities (the law saturates its own).
         rng: generator for everything the engine draws itself (noise, jitter, thresholds).
     """
 
@@ -131,6 +133,8 @@ class Engine:
         traffic: FieldTraffic | None = None,
         traffic_start_step: NDArray[np.int64] | None = None,
         trajectory=None,
+        script=None,
+        v_max_mps: float | None = None,
         dimension: int = 2,
         rng: np.random.Generator,
     ) -> None:
@@ -151,6 +155,8 @@ class Engine:
         self.law = law
         self.traffic = traffic
         self.trajectory = trajectory
+        self.script = script
+        self.v_max_mps = v_max_mps
         self.dimension = int(dimension)
         self.rng = rng
         self.step_index = 0
@@ -170,6 +176,7 @@ class Engine:
         )
         self.traffic_state = traffic.init(self.ids, self.ids) if traffic else None
         self.law_state = law.init(self.ids, int(self.ids.max()) + 1, rng) if law else None
+        self.script_state = script.init(self.ids) if script else None
         self.counters = {
             "channel_attempts": 0,
             "channel_delivered": 0,
@@ -262,6 +269,22 @@ class Engine:
             outgoing.append(law_out.messages)
             lambda2_est = law_out.lambda2_estimate
             velocity = law_out.velocity_mps
+
+        if self.script is not None:
+            self.script_state, out, script_v = self.script.step(
+                self.script_state,
+                k,
+                t,
+                msg_rx,
+                msg_batch,
+                self.ids[msg_batch.sender],
+                entries,
+                alive,
+            )
+            outgoing.append(out)
+            velocity = script_v[:, : self.dimension]
+            if self.v_max_mps is not None:
+                velocity = saturate(velocity, self.v_max_mps)
 
         # 3. enqueue, pack.
         batch = self.store.add(MessageBatch.concat(outgoing))

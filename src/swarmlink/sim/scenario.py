@@ -755,8 +755,14 @@ class Scenario(_Section):
     )
     duration_s: float = _field(60.0, "Simulated time", "s", gt=0)
     loop_rate_hz: float = _field(10.0, "Control-loop rate of every robot", "Hz", gt=0)
-    mode: Literal["law", "scripted"] = _field(
-        "law", "law: robots move under the control law; scripted: along the trajectory"
+    mode: Literal["law", "scripted", "script"] = _field(
+        "law",
+        "law: robots move under the control law; scripted: along the trajectory; script: "
+        "every robot runs the user script `script` (Buzz-like broadcast/listen API)",
+    )
+    script: str | None = _field(
+        None,
+        "User script for mode = 'script': 'path/to/file.py:ClassName' or 'module:ClassName'",
     )
     robots: RobotsConfig = Field(default_factory=RobotsConfig, description="Robots")
     law: LawConfig = Field(default_factory=LawConfig, description="Control law")
@@ -815,6 +821,10 @@ class Scenario(_Section):
             raise ValueError(
                 "estimator.kind = 'none': only valid with mode = 'scripted' (law mode needs "
                 "a λ2 estimator; 'oracle' for baselines)"
+            )
+        if (self.mode == "script") != (self.script is not None):
+            raise ValueError(
+                f"script = {_show(self.script)}: a script is given exactly when mode = 'script'"
             )
         traj = self.trajectory
         if traj.kind == "waypoints":
