@@ -8,7 +8,9 @@ Layout of a run directory::
                          lambda2_true, components
     radio.parquet        per step and robot: transmitted, n_messages, payload_bytes,
                          frame_bytes, queue_length, queue_bytes, rejected_oversize,
-                         dropped_queue_full, packets_received, messages_received
+                         dropped_queue_full, packets_received, messages_received,
+                         links_attempted, links_delivered (this robot's packet, per
+                         receiver in range: the channel's loss is the difference)
     links.parquet        per channel attempt: step, sender, receiver, distance_m, delivered
     field/               the four MessagePassing CSV logs per robot (SPEC §9)
     rosbuzz/             logger_<id>_0.log per robot
@@ -106,6 +108,8 @@ RADIO_SCHEMA = pa.schema(
         ("dropped_queue_full", pa.int32()),
         ("packets_received", pa.int32()),
         ("messages_received", pa.int32()),
+        ("links_attempted", pa.int32()),
+        ("links_delivered", pa.int32()),
     ]
 )
 

@@ -107,6 +107,10 @@ class _Recorder:
                     "dropped_queue_full": rec.enqueue_dropped,
                     "packets_received": pk_count,
                     "messages_received": msg_count,
+                    "links_attempted": np.bincount(rec.attempts_sender, minlength=n),
+                    "links_delivered": np.bincount(
+                        rec.attempts_sender[rec.attempts_delivered], minlength=n
+                    ),
                 }
             )
         if self.links is not None and rec.attempts_sender.size:
