@@ -399,7 +399,10 @@ class Engine:
         msg_rx, msg_parts, msg_rank = [], [], []
         offset = 0
         for tr, d in parts:
-            local = order[(order >= offset) & (order < offset + d.size)] - offset
+            if len(parts) == 1:
+                local = order
+            else:
+                local = order[(order >= offset) & (order < offset + d.size)] - offset
             rows = radio_stack.deliver_messages(
                 tr.result, tr.link_sender[d[local]], tr.link_receiver[d[local]]
             )
