@@ -85,14 +85,17 @@ def test_field_study_preset():
     assert stack.queue_limit == 0 and stack.min_frame_interval_s == 0.1
     assert s.neighbors.purge == "periodic" and s.neighbors.purge_period_s == 20.0
     ch = s.radio.channel
-    assert ch.kind == "log_distance" and ch.preset == "xbee868"
+    assert ch.kind == "gilbert_elliott" and ch.preset == "xbee868"
+    assert ch.gilbert_elliott_base == "log_distance"
     preset = radio_channel.xbee868()
-    # The preset's numbers come from swarmlink.radio (one source of truth).
+    # The preset's numbers come from swarmlink.radio (one source of truth); the field
+    # calibration adds lumped loss on top and bursty per-link fading.
     assert ch.tx_power_dbm == preset.channel.tx_power_dbm
     assert ch.sensitivity_dbm == preset.channel.sensitivity_dbm
     assert ch.path_loss_exponent == preset.channel.path_loss_exponent
-    assert ch.extra_loss_db == preset.channel.extra_loss_db
+    assert ch.extra_loss_db == preset.channel.extra_loss_db + 10.0
     assert ch.bit_rate_bps == preset.latency.rf_data_rate_bps
+    assert 0 < ch.p_good_to_bad < ch.p_bad_to_good
     assert s.logging.field_logs and s.logging.rosbuzz_log
 
 

@@ -47,6 +47,7 @@ def true_graph_range_m(scenario: Scenario) -> float:
     if scenario.mode == "law":
         return float(scenario.law.comm_range_m)
     model, _ = build_channel(scenario)
+    model = getattr(model, "base", None) or model
     if isinstance(model, radio_channel.LogDistance):
         return float(model.range_for_probability(0.5))
     return scenario.radio_range_m
@@ -66,31 +67,33 @@ def build_channel(scenario: Scenario):
         processing_delay_s=scenario.radio.stack.processing_delay_s,
     )
     comm_range = scenario.radio_range_m
+    log_distance = radio_channel.LogDistance(
+        tx_power_dbm=cfg.tx_power_dbm,
+        tx_antenna_gain_dbi=cfg.tx_antenna_gain_dbi,
+        rx_antenna_gain_dbi=cfg.rx_antenna_gain_dbi,
+        sensitivity_dbm=cfg.sensitivity_dbm,
+        path_loss_exponent=cfg.path_loss_exponent,
+        reference_loss_db=cfg.reference_loss_db,
+        reference_distance_m=cfg.reference_distance_m,
+        shadowing_sigma_db=cfg.shadowing_sigma_db,
+        extra_loss_db=cfg.extra_loss_db,
+        max_range_m=math.inf if cfg.max_range_m is None else cfg.max_range_m,
+    )
     if cfg.kind == "ideal":
         model = radio_channel.IdealDisk(range_m=comm_range)
     elif cfg.kind == "bernoulli":
         model = radio_channel.BernoulliDisk(range_m=comm_range, loss_probability=cfg.loss_prob)
     elif cfg.kind == "gilbert_elliott":
+        disk = radio_channel.IdealDisk(range_m=comm_range)
         model = radio_channel.GilbertElliott(
-            base=radio_channel.IdealDisk(range_m=comm_range),
+            base=log_distance if cfg.gilbert_elliott_base == "log_distance" else disk,
             p_good_to_bad=cfg.p_good_to_bad,
             p_bad_to_good=cfg.p_bad_to_good,
             loss_good=cfg.loss_good,
             loss_bad=cfg.loss_bad,
         )
     else:
-        model = radio_channel.LogDistance(
-            tx_power_dbm=cfg.tx_power_dbm,
-            tx_antenna_gain_dbi=cfg.tx_antenna_gain_dbi,
-            rx_antenna_gain_dbi=cfg.rx_antenna_gain_dbi,
-            sensitivity_dbm=cfg.sensitivity_dbm,
-            path_loss_exponent=cfg.path_loss_exponent,
-            reference_loss_db=cfg.reference_loss_db,
-            reference_distance_m=cfg.reference_distance_m,
-            shadowing_sigma_db=cfg.shadowing_sigma_db,
-            extra_loss_db=cfg.extra_loss_db,
-            max_range_m=math.inf if cfg.max_range_m is None else cfg.max_range_m,
-        )
+        model = log_distance
     return model, latency
 
 

@@ -475,6 +475,12 @@ class ChannelConfig(_Section):
     loss_bad: float = _field(
         1.0, "Gilbert–Elliott: loss probability in the bad state", "-", ge=0, le=1
     )
+    gilbert_elliott_base: Literal["disk", "log_distance"] = _field(
+        "disk",
+        "Gilbert–Elliott: the channel its burst losses act on — the ideal disk of "
+        "comm_range_m, or the log-distance link of the fields above (distance loss and "
+        "bursty per-link fading combined)",
+    )
 
     @model_validator(mode="before")
     @classmethod
