@@ -91,14 +91,88 @@ def run(
 
 
 @app.command()
-def demo(
-    out: Annotated[Path, typer.Option("--out", help="Run directory to write")] = Path("runs/demo"),
+def analyze(
+    directory: Annotated[
+        Path, typer.Argument(help="A run directory, or a folder of field CSV logs")
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Report directory (default DIR/analysis)")
+    ] = None,
+    no_figures: Annotated[bool, typer.Option("--no-figures", help="Tables only (faster)")] = False,
 ) -> None:
-    """Run the control law on Ghedini's 20-robot layout and print λ2 over time.
+    """Analyse logs: Table I, message counts and recentness, distances, report files."""
+    import warnings
 
-    Decentralized PI-consensus λ2 estimates against the exact (oracle) λ2 of the true
-    graph, every 5 s of a 60 s run, over an ideal radio with the 190-byte field stack.
+    from swarmlink.analysis import analyze as run_analysis
+    from swarmlink.analysis import print_summary
+
+    if not directory.exists():
+        err.print(f"[red]error:[/red] {directory}: no such directory", soft_wrap=True)
+        raise typer.Exit(2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = run_analysis(directory, out, make_figures=not no_figures)
+    for w in caught:
+        err.print(f"[yellow]warning:[/yellow] {w.message}", highlight=False, soft_wrap=True)
+    print_summary(result, console)
+    console.print(f"report: [bold]{result.paths.get('report_html', result.out_dir)}[/bold]")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Where to write the run and report")] = Path(
+        "runs/demo"
+    ),
+    law: Annotated[
+        bool,
+        typer.Option("--law", help="Instead: the control law on Ghedini's layout, λ2 over time"),
+    ] = False,
+) -> None:
+    """Simulate the field study (3 drones, 350 s, XBee stack) and analyse it like the paper.
+
+    Writes the run directory and a report (Table I, figures) and prints Table I next to
+    the paper's. ``--law`` runs the control law on Ghedini's 20-robot layout instead and
+    prints the robots' λ2 estimates against the true λ2.
     """
+    if law:
+        _demo_law(out)
+        return
+    import warnings
+
+    from swarmlink.analysis import analyze as run_analysis
+    from swarmlink.analysis import print_summary
+    from swarmlink.sim.run import run_scenario
+
+    sc = _load("field-study", [], None)
+    console.print(f"simulating [bold]{sc.name}[/bold]: {sc.description}")
+    result = run_scenario(sc, out)
+    with warnings.catch_warnings():
+        # The report lists them (print_summary shows the count and the first).
+        warnings.simplefilter("ignore")
+        report = run_analysis(out, out / "report")
+    print_summary(report, console)
+    paper = Table(title="The paper's Table I (field, 3 drones)", title_justify="left")
+    for name in ("robot", "lacking A", "lacking B", "A–B corr.", "no message"):
+        paper.add_column(name, justify="right")
+    for row in PAPER_TABLE1:
+        paper.add_row(*row)
+    console.print(paper)
+    s = result.summary
+    console.print(
+        f"{s['steps']} steps in {s['wall_s']:.1f} s · delivery ratio {s['delivery_ratio']:.3f}"
+    )
+    console.print(f"run directory: [bold]{out}[/bold]")
+    console.print(f"report: [bold]{report.paths.get('report_html', report.out_dir)}[/bold]")
+
+
+PAPER_TABLE1 = (
+    ("mars", "0.240", "0.266", "−0.115", "0.088"),
+    ("pluto", "0.265", "0.255", "+0.129", "0.051"),
+    ("valmiki", "0.236", "0.308", "+0.131", "0.052"),
+)
+
+
+def _demo_law(out: Path) -> None:
     import numpy as np
     import pyarrow.parquet as pq
 
