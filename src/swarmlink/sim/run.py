@@ -269,6 +269,8 @@ class _Recorder:
             "dropped_queue_full": self.dropped,
             "queue_peak": self.queue_peak,
             "failed_robots": int((~self.engine.alive).sum()),
+            "robot_ids": [int(i) for i in self.engine.ids],
+            "traffic_start_step": [int(k) for k in self.engine.traffic_start_step],
             "peak_traced_memory_mb": None if peak_bytes is None else peak_bytes / 2**20,
         }
 

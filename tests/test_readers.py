@@ -1,0 +1,349 @@
+"""Readers of field logs, ROSBuzz logs and run directories (hand-written logs, sim round trip).
+
+The fixtures and every expected number are described in tests/data/fieldlogs/README.md.
+"""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from swarmlink.logs.readers import (
+    LogWarning,
+    discover_field_logs,
+    load,
+    load_field_logs,
+    parse_field_log_name,
+    read_alg,
+    read_lej,
+    read_rob,
+    read_rosbuzz_log,
+    read_tel,
+)
+
+DATA = Path(__file__).parent / "data" / "fieldlogs"
+TRI = DATA / "tri"
+BAD = DATA / "bad"
+P1, P2, P3 = "0.000000--10.000000", "0.000000--9.999900", "0.000100--10.000000"
+
+
+def _load(path, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = load_field_logs(path, **kw) if "start_steps" in kw else load(path)
+    return out, [w.message for w in caught if issubclass(w.category, LogWarning)]
+
+
+def _where(messages) -> set[tuple[str, int | None]]:
+    return {(m.path.name if m.path else None, m.line) for m in messages}
+
+
+# -- names and discovery ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [
+        ("29.067806--13.662908-alg-24.csv", (29.067806, -13.662908, "alg", 24)),
+        ("-33.500000--70.250000-tel-3.csv", (-33.5, -70.25, "tel", 3)),
+        ("45.000000-7.500000-rob-12.csv", (45.0, 7.5, "rob", 12)),
+        ("0.0-0.0-lej-1.csv", (0.0, 0.0, "lej", 1)),
+        ("29.06---13.66-alg-24.csv", None),
+        ("29.067806--13.662908-foo-24.csv", None),
+        ("29.067806--13.662908-alg-x.csv", None),
+    ],
+)
+def test_parse_field_log_name(name, expected):
+    assert parse_field_log_name(name) == expected
+
+
+def test_discover_finds_every_robot_and_kind():
+    files = discover_field_logs(TRI)
+    assert sorted(files["robot"].unique()) == [1, 2, 3]
+    assert (
+        files.groupby("robot")["kind"].apply(sorted).tolist() == [["alg", "lej", "rob", "tel"]] * 3
+    )
+    starts = files.drop_duplicates("robot").set_index("robot")
+    assert starts.at[2, "start_lon"] == pytest.approx(-9.9999)
+    assert starts.at[3, "start_lat"] == pytest.approx(0.0001)
+
+
+def test_second_start_in_one_folder_is_reported(tmp_path):
+    for p in TRI.glob("*.csv"):
+        shutil.copy(p, tmp_path / p.name)
+    (tmp_path / "1.000000-1.000000-alg-1.csv").write_text("1,3,1.000000\n")
+    with pytest.warns(LogWarning, match="this start is ignored") as rec:
+        files = discover_field_logs(tmp_path)
+    assert any(w.message.path.name == "1.000000-1.000000-alg-1.csv" for w in rec)
+    assert (files[files["robot"] == 1]["prefix"] == P1).all()
+
+
+# -- the four formats ---------------------------------------------------------------------
+
+
+def test_read_tel():
+    tel = read_tel(TRI / f"{P2}-tel-2.csv")
+    assert list(tel.columns) == ["robot", "counter", "lat", "lon", "line"]
+    assert tel["counter"].tolist() == list(range(7))
+    assert tel["lon"].iloc[-1] == pytest.approx(-9.9993)
+    assert tel["line"].tolist() == list(range(1, 8))
+    assert tel["counter"].dtype == np.int64
+
+
+def test_read_alg_and_rob():
+    alg = read_alg(TRI / f"{P1}-alg-1.csv")
+    assert len(alg) == 16
+    assert alg[["origin", "value"]].iloc[10].tolist() == [2, 4.0]
+    rob = read_rob(TRI / f"{P3}-rob-3.csv")
+    assert rob["neighbors"].tolist()[:2] == [(3,), (2, 3)]
+    assert rob["neighbors"].iat[6] == ()  # "3,2,5.000000,," : an empty neighbour table
+    assert rob["n_listed"].tolist() == [1, 2, 2, 2, 2, 2, 0, 2, 2, 2]
+    assert rob["counter"].tolist() == [1, 2, 3, 3, 4, 4, 5, 6, 7, 7]
+
+
+def test_read_lej():
+    entries, lines = read_lej(TRI / f"{P1}-lej-1.csv")
+    assert lines["n_entries"].tolist() == [0, 1, 2, 2, 2, 2, 1, 2]
+    first = entries.iloc[0]
+    assert (first["neighbor"], first["distance_m"], first["line"]) == (3, 11.0, 2)
+    assert entries[entries["line"] == 3]["azimuth_rad"].tolist() == pytest.approx([1.570796, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("kind", "line", "reason"),
+    [
+        ("rob", "1,2,3.000000,,,1,x2", "not a non-negative integer"),
+        ("rob", "1,2,3.000000,,,1,2.5", "not a non-negative integer"),
+        ("rob", "1,2,3.000000,,,1,-2", "not a non-negative integer"),
+        ("rob", "1,2,3.000000,1,2", "rob line must be"),
+        ("rob", "1,2,3.500000,,,1", "whole number"),
+        ("alg", "1,3", "needs 3 fields"),
+        ("alg", "1,1,4.000000", "receiver itself"),
+        ("alg", "1,3,nan", "not a number"),
+        ("alg", "1,3,1e999", "not finite"),
+        ("tel", "2,0.000000,0.000000,-10.000000", "for robot 2"),
+        ("tel", "1,0.000000,91.000000,-10.000000", "not a latitude"),
+        ("lej", "neighof,1,2,11.0", "threes"),
+        ("lej", "neighbour,1", "neighof"),
+        ("lej", "neighof,1,2,-1.000000,0.000000", "negative"),
+    ],
+)
+def test_bad_line_is_reported_not_misparsed(tmp_path, kind, line, reason):
+    good = {
+        "rob": "1,2,2.000000,,,1,3",
+        "alg": "1,3,2.000000",
+        "tel": "1,1.000000,0.000000,-10.000000",
+        "lej": "neighof,1,2,11.000000,0.000000",
+    }[kind]
+    path = tmp_path / f"0.000000--10.000000-{kind}-1.csv"
+    path.write_text(f"{good}\n{line}\n{good}\n")
+    reader = {"rob": read_rob, "alg": read_alg, "tel": read_tel}.get(kind)
+    with pytest.warns(LogWarning, match=reason) as rec:
+        out = reader(path) if reader else read_lej(path)[1]
+    assert [(w.message.path, w.message.line) for w in rec] == [(path, 2)]
+    assert f"{path}:2:" in str(rec[0].message)
+    assert out["line"].tolist() == [1, 3]
+
+
+def test_truncated_last_line(tmp_path):
+    path = tmp_path / "0.000000--10.000000-tel-1.csv"
+    path.write_bytes(b"1,0.000000,0.000000,-10.000000\n1,1.000000,0.000000,-10.00")
+    with pytest.warns(LogWarning, match="truncated") as rec:
+        tel = read_tel(path)
+    assert rec[0].message.line == 2
+    assert len(tel) == 1
+    # Without its newline but with every decimal of %f, the last line is complete.
+    path.write_bytes(b"1,0.000000,0.000000,-10.000000\n1,1.000000,0.000000,-10.000000")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(read_tel(path)) == 2
+    # A rob line ends in an id: "…,2" may be a cut "…,25", so it is always dropped.
+    rob = tmp_path / "0.000000--10.000000-rob-1.csv"
+    rob.write_bytes(b"1,2,0.000000,,,1\n1,2,1.000000,,,1,2")
+    with pytest.warns(LogWarning, match="truncated"):
+        assert len(read_rob(rob)) == 1
+
+
+def test_corrupted_bytes_and_warning_limit(tmp_path):
+    path = tmp_path / "0.000000--10.000000-alg-1.csv"
+    body = b"1,3,1.000000\n" + b"\x00\x00\x00\n" + b"1,3,\xff\n" + b"junk\n" * 12 + b"1,3,2.0\n"
+    path.write_bytes(body)
+    with pytest.warns(LogWarning) as rec:
+        alg = read_alg(path)
+    assert alg["value"].tolist() == [1.0, 2.0]
+    lines = [w.message.line for w in rec]
+    assert lines[:10] == list(range(2, 12))
+    assert lines[10] is None and "4 more bad lines" in str(rec[10].message)
+    assert "NUL" in str(rec[0].message) and "non-ASCII" in str(rec[1].message)
+
+
+def test_tel_counter_start_and_jumps(tmp_path):
+    path = tmp_path / "0.000000--10.000000-tel-1.csv"
+    path.write_text(
+        "1,2.000000,0.000000,-10.000000\n1,3.000000,0.000000,-10.000000\n"
+        "1,7.000000,0.000000,-10.000000\n"
+    )
+    for kind in ("alg", "rob", "lej"):
+        (tmp_path / f"0.000000--10.000000-{kind}-1.csv").write_text("")
+    logs, msgs = _load(tmp_path)
+    where = {(m.line, str(m).split(": ", 1)[1].split(" (")[0]) for m in msgs if m.line}
+    assert (1, "counter starts at 2, not 0") in where
+    assert (3, "counter jumps from 3 to 7") in where
+    assert logs.field.iterations.iloc[0][["first", "last"]].tolist() == [2, 7]
+
+
+# -- the whole directory ------------------------------------------------------------------
+
+# Iteration of each alg line, per robot (README: receiver tables).
+ALG_ITERATIONS = {
+    1: [1, 2, 2, 2, 3, 3, 4, 4, 6, 6, 6, 6, 7, 7, 7, 7],
+    2: [0, 0, 1, 1, 2, 2, 2, 2, 4, 4, 5, 5, 5, 5, 6, 6],
+    3: [1, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 6, 6, 7, 7, 7, 7],
+}
+ALG_DIRECT_LINES = {
+    1: [1, 3, 4, 6, 8, 10, 12, 14, 16],
+    2: [1, 2, 4, 6, 8, 10, 12, 14, 16],
+    3: [1, 2, 4, 6, 8, 10, 12, 14, 16, 18],
+}
+
+
+def test_field_dir_alg_placement_and_clock():
+    data, msgs = _load(TRI)
+    logs = data.field
+    assert data.kind == "field" and logs.robots == (1, 2, 3)
+    for rid in (1, 2, 3):
+        alg = logs.alg[logs.alg["robot"] == rid]
+        assert alg["iteration"].tolist() == ALG_ITERATIONS[rid]
+        assert alg[alg["direct"]]["line"].tolist() == ALG_DIRECT_LINES[rid]
+    assert logs.start_step.to_dict() == {1: 0.0, 2: 1.0, 3: 0.0}
+    assert logs.start_source == "alg"
+    assert logs.iterations[["first", "last"]].values.tolist() == [[0, 7], [0, 6], [0, 7]]
+    assert logs.lej_lines[logs.lej_lines["robot"] == 2]["iteration"].tolist() == list(range(7))
+    # The only warning on a clean directory: robot 2 entered the experiment 1 step late.
+    assert len(msgs) == 1 and _where(msgs) == {(f"{P2}-tel-2.csv", 1)}
+    assert "started 1 step after robot 1" in str(msgs[0])
+    assert data.rosbuzz is not None and len(data.rosbuzz.steps) == 5
+
+
+def test_given_start_steps_are_used():
+    logs, msgs = _load(TRI, start_steps={1: 10, 2: 11, 3: 10}, start_source="truth")
+    assert logs.start_source == "truth"
+    assert logs.step_of(np.array([2]), np.array([3])).tolist() == [14.0]
+    assert "aligned by truth" in str(msgs[0])
+
+
+def test_bad_directory_every_defect_named_and_rest_analysed():
+    data, msgs = _load(BAD)
+    where = _where(msgs)
+    expected = {
+        (f"{P1}-alg-1.csv", 6),  # garbage line
+        (f"{P1}-rob-1.csv", 4),  # non-integer neighbour id
+        (f"{P2}-tel-2.csv", 7),  # truncated last line
+        (f"{P3}-lej-3.csv", None),  # missing file
+        (f"{P3}-alg-3.csv", None),  # empty file
+        ("logger_1_0.log", 4),  # ROSBuzz line with missing fields
+        (f"{P2}-tel-2.csv", 1),  # robot 2's counter started late
+    }
+    assert where == expected
+    text = {(m.path.name, m.line): str(m) for m in msgs}
+    assert "missing" in text[f"{P3}-lej-3.csv", None]
+    assert "empty file" in text[f"{P3}-alg-3.csv", None]
+    logs = data.field
+    assert len(logs.alg[logs.alg["robot"] == 1]) == 16
+    assert len(logs.tel[logs.tel["robot"] == 2]) == 6
+    assert logs.lej[logs.lej["robot"] == 3].empty
+    # Robot 2's iterations still reach counter 6 (its rob log goes on).
+    assert logs.iterations.set_index("robot").at[2, "last"] == 6
+    # The lost rob line of t3: alg re-synchronised on the next direct value.
+    alg1 = logs.alg[logs.alg["robot"] == 1].set_index("line")["iteration"]
+    assert alg1.loc[[5, 7, 8, 9]].tolist() == [4, 4, 4, 4]
+    assert alg1.loc[10:].tolist() == [6, 6, 6, 6, 7, 7, 7, 7]
+    assert logs.start_step.to_dict() == {1: 0.0, 2: 1.0, 3: 0.0}
+    assert data.rosbuzz.steps["step"].tolist() == [0, 1, 2, 4]
+
+
+def test_rosbuzz_reader():
+    log = read_rosbuzz_log(TRI / "rosbuzz" / "logger_1_0.log")
+    s = log.steps
+    assert s["time_ns"].tolist() == [0, 100000000, 202000000, 303000000, 404000000]
+    assert s["neighbor_count"].tolist() == [0, 1, 2, 2, 2]
+    assert s["state"].tolist() == ["alive"] * 5
+    assert len(log.neighbors) == 7 and len(log.packets) == 4
+    pk = log.packets.iloc[1]
+    assert (pk["step"], pk["sender"], pk["size"], pk["sent_ns"]) == (2, 2, 158, 101000000)
+    nb = log.neighbors[log.neighbors["step"] == 4]
+    assert nb["range_m"].tolist() == pytest.approx([44.4779707, 11.1194927])
+
+
+def test_missing_and_unrecognised_directories(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a directory"):
+        load(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="no run directory"):
+        load(tmp_path)
+
+
+# -- round trip through the simulator -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory):
+    from swarmlink.sim.run import run_scenario
+    from swarmlink.sim.scenario import load_scenario
+
+    out = tmp_path_factory.mktemp("fs30")
+    run_scenario(load_scenario("field-study", ["duration_s=30"]), out, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        return load(out)
+
+
+def test_sim_start_steps_truth_radio_and_logs_agree(sim_run):
+    logs = sim_run.field
+    assert logs.start_source == "truth"
+    # A robot sends its first message at the step it starts: radio.parquet says when.
+    radio = sim_run.radio
+    first_send = radio[radio["n_messages"] > 0].groupby("robot")["step"].min()
+    assert logs.start_step.astype(int).to_dict() == first_send.to_dict()
+    # The logs alone (no truth) give the same start differences.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        alone = load_field_logs(sim_run.directory / "field")
+    assert (alone.start_step - alone.start_step.min()).to_dict() == (
+        logs.start_step - logs.start_step.min()
+    ).to_dict()
+    assert logs.placement["alg_placed"].tolist() == logs.placement["alg_lines"].tolist()
+
+
+def test_sim_rob_lines_are_the_received_nonempty_packets(sim_run):
+    """Exact: each rob line (r, j, c) is a packet from a started j at r's step start+c."""
+    logs, rb = sim_run.field, sim_run.rosbuzz
+    start = logs.start_step.astype(int).to_dict()
+    step_of_send = rb.steps.set_index(["robot", "time_ns"])["step"]
+    pk = rb.packets
+    send_step = step_of_send.reindex(pd.MultiIndex.from_arrays([pk["sender"], pk["sent_ns"]]))
+    assert send_step.notna().all()
+    nonempty = send_step.to_numpy() >= pk["sender"].map(start).to_numpy()
+    for rid in logs.robots:
+        sel = (pk["robot"] == rid).to_numpy() & nonempty & (pk["step"] >= start[rid]).to_numpy()
+        expected = sorted(zip(pk["step"][sel] - start[rid], pk["sender"][sel], strict=True))
+        rob = logs.rob[logs.rob["robot"] == rid]
+        assert sorted(zip(rob["counter"], rob["sender"], strict=True)) == expected
+        assert len(expected) > 100
+
+
+def test_sim_lej_is_the_rosbuzz_neighbour_table(sim_run):
+    logs, rb = sim_run.field, sim_run.rosbuzz
+    for rid in logs.robots:
+        start = int(logs.start_step[rid])
+        lej = logs.lej[logs.lej["robot"] == rid]
+        nb = rb.neighbors[(rb.neighbors["robot"] == rid) & (rb.neighbors["step"] >= start)]
+        a = lej.assign(step=lej["iteration"] + start).sort_values(["step", "neighbor"])
+        b = nb.sort_values(["step", "neighbor"])
+        assert a[["step", "neighbor"]].values.tolist() == b[["step", "neighbor"]].values.tolist()
+        # %f of a float32 vs %.7f of the float64: a few 1e-6 m apart.
+        np.testing.assert_allclose(a["distance_m"], b["range_m"], atol=2e-5, rtol=1e-6)
