@@ -590,48 +590,46 @@ XBee-PRO 900HP (also supported by XbeeMav). Chosen, not measured:
 """
 
 
+def _field_xbee(
+    name: str,
+    frequency_hz: float,
+    tx_power_dbm: float,
+    sensitivity_dbm: float,
+    rf_data_rate_bps: float,
+    frame_overhead_s: float,
+    notes: str,
+    overrides: dict[str, float],
+) -> RadioPreset:
+    """An XBee over the open-field environment terms shared by both presets."""
+    channel = LogDistance(
+        tx_power_dbm=tx_power_dbm,
+        tx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
+        rx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
+        sensitivity_dbm=sensitivity_dbm,
+        reference_distance_m=1.0,
+        reference_loss_db=float(free_space_loss_db(1.0, frequency_hz)),
+        path_loss_exponent=_FIELD_EXPONENT,
+        shadowing_sigma_db=_FIELD_SIGMA_DB,
+        extra_loss_db=_FIELD_EXTRA_LOSS_DB,
+    )
+    latency = LatencyModel(
+        rf_data_rate_bps=rf_data_rate_bps,
+        frame_overhead_s=frame_overhead_s,
+        serial_baud=_XBEEMAV_BAUD,
+    )
+    return RadioPreset(name, replace(channel, **overrides), latency, frequency_hz, notes)
+
+
 def xbee868(**overrides: float) -> RadioPreset:
     """XBee SX 868 preset (parameters and their justification in ``preset.notes``).
 
     Keyword overrides replace :class:`LogDistance` fields (e.g. ``shadowing_sigma_db=8``).
     """
-    frequency_hz = 868e6
-    channel = LogDistance(
-        tx_power_dbm=14.0,
-        tx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
-        rx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
-        sensitivity_dbm=-106.0,
-        reference_distance_m=1.0,
-        reference_loss_db=float(free_space_loss_db(1.0, frequency_hz)),
-        path_loss_exponent=_FIELD_EXPONENT,
-        shadowing_sigma_db=_FIELD_SIGMA_DB,
-        extra_loss_db=_FIELD_EXTRA_LOSS_DB,
-    )
-    latency = LatencyModel(
-        rf_data_rate_bps=80_000.0, frame_overhead_s=0.006, serial_baud=_XBEEMAV_BAUD
-    )
-    return RadioPreset(
-        "xbee868", replace(channel, **overrides), latency, frequency_hz, _XBEE868_NOTES
-    )
+    return _field_xbee("xbee868", 868e6, 14.0, -106.0, 80_000.0, 0.006, _XBEE868_NOTES, overrides)
 
 
 def xbeepro900hp(**overrides: float) -> RadioPreset:
     """XBee-PRO 900HP preset (see ``preset.notes``); overrides as in :func:`xbee868`."""
-    frequency_hz = 915e6
-    channel = LogDistance(
-        tx_power_dbm=24.0,
-        tx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
-        rx_antenna_gain_dbi=_DIPOLE_GAIN_DBI,
-        sensitivity_dbm=-101.0,
-        reference_distance_m=1.0,
-        reference_loss_db=float(free_space_loss_db(1.0, frequency_hz)),
-        path_loss_exponent=_FIELD_EXPONENT,
-        shadowing_sigma_db=_FIELD_SIGMA_DB,
-        extra_loss_db=_FIELD_EXTRA_LOSS_DB,
-    )
-    latency = LatencyModel(
-        rf_data_rate_bps=200_000.0, frame_overhead_s=0.001, serial_baud=_XBEEMAV_BAUD
-    )
-    return RadioPreset(
-        "xbeepro900hp", replace(channel, **overrides), latency, frequency_hz, _XBEEPRO900HP_NOTES
+    return _field_xbee(
+        "xbeepro900hp", 915e6, 24.0, -101.0, 200_000.0, 0.001, _XBEEPRO900HP_NOTES, overrides
     )
