@@ -1,5 +1,8 @@
 """Robustness term u_r: 2-hop census vs networkx, hand-built graphs, thresholds, purity."""
 
+import dataclasses
+from unittest import mock
+
 import networkx as nx
 import numpy as np
 import pytest
@@ -7,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmlink import graph
-from swarmlink.law import oracle_two_hop_reports, robustness_control
+from swarmlink.law import RobustnessTerms, oracle_two_hop_reports, robustness, robustness_control
+from swarmlink.law.connectivity import _norm_and_unit
 
 
 def run(edges, pos, ids=None, known=True, **kwargs):
@@ -205,6 +209,11 @@ def test_bad_input_is_rejected():
         )
     with pytest.raises(ValueError, match="reported_offset_m"):
         robustness_control(**{**base, "reported_offset_m": [[2.0, 0.0, 0.0]]})
+    for bad in (np.inf, -np.inf):  # also in a report the kernel would ignore
+        offsets = [[2.0, 0.0], [0.0, bad]]
+        with pytest.raises(ValueError, match="not inf"):
+            robustness_control(**{**base, "report_receiver": [0, 0], "relay_id": [1, 9],
+                                  "reported_id": [2, 2], "reported_offset_m": offsets})  # fmt: skip
     with pytest.raises(ValueError, match="report_receiver"):
         robustness_control(**{**base, "report_receiver": [1]})
     with pytest.raises(ValueError, match="beta"):
@@ -281,3 +290,236 @@ def test_relabel_and_row_order_do_not_matter(seed, dim):
     assert np.all(np.isfinite(base.u_r))
     norms = np.linalg.norm(base.u_r, axis=1)
     assert np.all((np.abs(norms - 1) < 1e-12) | (norms == 0))
+
+
+# --- The pre-optimisation kernel, kept as a bit-for-bit oracle -------------------------
+
+
+def reference_robustness(rec, nbr, off, own, rr, relay, rep, rep_off, n, *, beta, thresholds,
+                         single_neighbor_vulnerable, unknown_position):  # fmt: skip
+    """The kernel as it was before it was optimised (np.unique over dense id ranks)."""
+    rec, nbr, own, rr, relay, rep = (
+        np.asarray(a, np.int64) for a in (rec, nbr, own, rr, relay, rep)
+    )
+
+    def lookup(sorted_keys, keys):
+        if sorted_keys.size == 0:
+            return np.zeros(keys.size, dtype=bool), np.zeros(keys.size, dtype=np.int64)
+        pos = np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)
+        return sorted_keys[pos] == keys, pos
+
+    ids = np.unique(np.concatenate([own, nbr, relay, rep]))
+    n_ids = max(int(ids.size), 1)
+    nkey = rec * n_ids + np.searchsorted(ids, nbr)
+    n_order = np.argsort(nkey, kind="stable")
+    nkey_sorted = nkey[n_order]
+    relay_dense = np.searchsorted(ids, relay)
+    relay_found, relay_pos = lookup(nkey_sorted, rr * n_ids + relay_dense)
+    relay_edge = n_order[relay_pos] if n_order.size else relay_pos
+    valid = relay_found & (rep != own[rr]) & (rep != relay)
+    rep_key = rr * n_ids + np.searchsorted(ids, rep)
+    rep_is_one_hop, _ = lookup(nkey_sorted, rep_key)
+    pi_keys = np.unique(np.concatenate([nkey, rep_key[valid]]))
+    n_pi = np.bincount(pi_keys // n_ids, minlength=n).astype(np.int64)
+    two = valid & ~rep_is_one_hop
+    t_key = rep_key[two]
+    triplets = np.unique(np.stack([t_key, relay_dense[two]], axis=1), axis=0)
+    pair_keys, path_count = np.unique(triplets[:, 0], return_counts=True)
+    n_pairs = pair_keys.size
+    pair_rec = (pair_keys // n_ids).astype(np.int64)
+    in_path = path_count <= beta
+    n_two_hop = np.bincount(pair_rec, minlength=n).astype(np.int64)
+    n_path = np.bincount(pair_rec[in_path], minlength=n).astype(np.int64)
+    pos = rep_off[two]
+    known = np.all(np.isfinite(pos), axis=1)
+    if unknown_position == "relay":
+        pos = np.where(known[:, None], pos, off[relay_edge[two]])
+        known = np.ones_like(known)
+    pair_idx = np.searchsorted(pair_keys, t_key)
+    pos_sum = graph.segment_sum(np.where(known[:, None], pos, 0.0), pair_idx, n_pairs)
+    pos_cnt = np.bincount(pair_idx, weights=known.astype(np.float64), minlength=n_pairs)
+    pair_known = pos_cnt > 0
+    pair_pos = pos_sum / np.where(pair_known, pos_cnt, 1.0)[:, None]
+    members = in_path & pair_known
+    q_sum = graph.segment_sum(pair_pos[members], pair_rec[members], n)
+    q_cnt = np.bincount(pair_rec[members], minlength=n)
+    barycentre = np.where((q_cnt > 0)[:, None], q_sum / np.maximum(q_cnt, 1)[:, None], np.nan)
+    vulnerability = np.where(n_pi > 0, n_path / np.maximum(n_pi, 1), 0.0)
+    n_neighbors = np.bincount(rec, minlength=n).astype(np.int64)
+    single = n_neighbors == 1 if single_neighbor_vulnerable else np.zeros(n, dtype=bool)
+    lone_offset = graph.segment_sum(np.where((n_neighbors[rec] == 1)[:, None], off, 0.0), rec, n)
+    triggered = (vulnerability >= thresholds) | single
+
+    def unit_rows(v):
+        return _norm_and_unit(np.where(np.all(np.isfinite(v), axis=1)[:, None], v, 0.0))[1]
+
+    u_r = np.where(
+        single[:, None],
+        unit_rows(lone_offset),
+        np.where(triggered[:, None], unit_rows(barycentre), 0.0),
+    )
+    return RobustnessTerms(
+        u_r, vulnerability, barycentre, thresholds, triggered, single, n_neighbors, n_pi,
+        n_two_hop, n_path, pair_rec, ids[pair_keys % n_ids].astype(np.int64),
+        path_count.astype(np.int64), in_path,
+    )  # fmt: skip
+
+
+def assert_bit_identical(mine, ref):
+    for field in dataclasses.fields(RobustnessTerms):
+        a, b = getattr(mine, field.name), getattr(ref, field.name)
+        assert a.dtype == b.dtype and a.shape == b.shape, field.name
+        if a.dtype.kind == "f":  # also tells -0.0 from 0.0 and compares NaN payloads
+            assert np.array_equal(a.view(np.uint64), b.view(np.uint64)), field.name
+        else:
+            assert np.array_equal(a, b), field.name
+
+
+#: Internal paths the kernel may take (same answers): membership by a direct-address
+#: table or by binary search; the order by a packed np.sort or by argsort; report rows
+#: grouped by receiver in one block or in many.
+PATHS = {
+    "table": {"_TABLE_MAX_KEYS": robustness._TABLE_MAX_KEYS},
+    "searchsorted": {"_TABLE_MAX_KEYS": 0},
+    "argsort": {"_PACKED_KEY_MAX": 0},
+    "blocks": {"_BLOCK_ROWS": 5},
+    "blocks-searchsorted": {"_BLOCK_ROWS": 5, "_TABLE_MAX_KEYS": 0},
+}
+
+
+def messy_inputs(rng, n_max=40):
+    """Random swarm with imperfect reports: lost, repeated, bogus rows, NaN offsets, any
+    row order, arbitrary (also negative or huge) ids. Returns (args, kwargs)."""
+    n = int(rng.integers(1, n_max))
+    dim = int(rng.choice([2, 3]))
+    pos = rng.uniform(0, rng.uniform(10, 80), (n, dim))
+    edges = graph.range_edges(pos, 16.0)
+    rep = oracle_two_hop_reports(edges, pos if rng.random() < 0.7 else None, dim=dim)
+    ids = [np.arange(n), rng.choice(10**9, n, replace=False),
+           rng.choice(np.arange(-50, 200), n, replace=False),
+           rng.choice(2**62, n, replace=False)][int(rng.integers(4))]  # fmt: skip
+    rr, relay, reported = rep.receiver, ids[rep.relay_id], ids[rep.reported_id]
+    off = rep.reported_offset_m
+    if rr.size:
+        kept = rng.random(rr.size) < rng.uniform(0.5, 1.0)
+        rr, relay, reported, off = rr[kept], relay[kept], reported[kept], off[kept]
+    if rr.size and rng.random() < 0.5:  # the same report twice, maybe with another offset
+        again = rng.integers(0, rr.size, int(rng.integers(1, rr.size + 1)))
+        rr, relay, reported = (np.concatenate([a, a[again]]) for a in (rr, relay, reported))
+        noise = rng.normal(0, 1, (again.size, dim)) * (rng.random((again.size, 1)) < 0.5)
+        off = np.concatenate([off, off[again] + noise])
+    if rng.random() < 0.5:  # relays that are no neighbour, arbitrary reported robots
+        k = int(rng.integers(1, 10))
+        rr = np.concatenate([rr, rng.integers(0, n, k)])
+        relay = np.concatenate([relay, rng.choice(ids, k)])
+        reported = np.concatenate([reported, rng.choice(ids, k)])
+        off = np.concatenate([off, rng.normal(0, 5, (k, dim))])
+    off = off.copy()
+    off[rng.random(rr.size) < rng.uniform(0, 0.5)] = np.nan
+    off[rng.random(rr.size) < 0.05, 0] = -0.0
+    e_rec, e_nbr, e_off = edges.receiver, ids[edges.sender], graph.edge_offsets(edges, pos)
+    if rng.random() < 0.5:
+        pe = rng.permutation(e_rec.size)
+        e_rec, e_nbr, e_off = e_rec[pe], e_nbr[pe], e_off[pe]
+    order = rng.integers(3)  # rows as built, shuffled, or grouped by receiver again
+    if order:
+        pr = rng.permutation(rr.size) if order == 1 else np.argsort(rr, kind="stable")
+        rr, relay, reported, off = rr[pr], relay[pr], reported[pr], off[pr]
+    kwargs = dict(
+        beta=int(rng.integers(0, 4)),
+        threshold=rng.random(n),
+        single_neighbor_vulnerable=bool(rng.random() < 0.5),
+        unknown_position=str(rng.choice(["relay", "skip"])),
+    )
+    return (e_rec, e_nbr, e_off, ids, rr, relay, reported, off, n), kwargs
+
+
+def reference_of(args, kwargs):
+    kw = dict(kwargs, thresholds=kwargs["threshold"])
+    del kw["threshold"]
+    return reference_robustness(*args, **kw)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_bit_identical_to_reference_on_every_path(seed):
+    args, kwargs = messy_inputs(np.random.default_rng(seed))
+    ref = reference_of(args, kwargs)
+    for patches in PATHS.values():
+        with mock.patch.multiple(robustness, **patches):
+            assert_bit_identical(robustness_control(*args, **kwargs), ref)
+    ids = args[3]
+    if ids.min() >= 0 and ids.max() < 2**40:
+        span = int(ids.max()) + 1 + int(np.random.default_rng(seed).integers(0, 100))
+        assert_bit_identical(robustness_control(*args, **kwargs, id_span=span), ref)
+
+
+@pytest.mark.parametrize("path", list(PATHS))
+@pytest.mark.parametrize("known", [True, False])
+def test_bit_identical_to_reference_on_a_dense_swarm(path, known):
+    n = 400  # uniform, ~15 neighbours each, as in benchmarks/kernels.py
+    pos = np.random.default_rng(7).uniform(0, np.sqrt(n * np.pi * 256 / 15), (n, 2))
+    edges = graph.range_edges(pos, 16.0)
+    rep = oracle_two_hop_reports(edges, pos if known else None)
+    args = (edges.receiver, edges.sender, graph.edge_offsets(edges, pos), np.arange(n),
+            rep.receiver, rep.relay_id, rep.reported_id, rep.reported_offset_m, n)  # fmt: skip
+    kwargs = dict(beta=1, threshold=0.5, single_neighbor_vulnerable=True, unknown_position="relay")
+    ref = reference_of(args, {**kwargs, "threshold": np.full(n, 0.5)})
+    assert ref.n_path.sum() > 0 and ref.path_count.max() > 1  # not vacuous
+    with mock.patch.multiple(robustness, **PATHS[path]):
+        assert_bit_identical(robustness_control(*args, **kwargs), ref)
+        assert_bit_identical(robustness_control(*args, **kwargs, id_span=n), ref)
+
+
+def test_hundreds_of_neighbours():
+    # A hub hearing 300 robots (slots beyond a byte), each of which hears 2 more.
+    angle = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    ring = 10.0 * np.column_stack([np.cos(angle), np.sin(angle)])
+    outer = np.concatenate([ring * 1.05, ring * 1.1])
+    pos = np.vstack([[0.0, 0.0], ring, outer])
+    rec = np.concatenate([np.zeros(300, np.int64), 1 + np.arange(300), 1 + np.arange(300)])
+    snd = np.concatenate([1 + np.arange(300), 301 + np.arange(300), 601 + np.arange(300)])
+    edges = graph.EdgeList.from_pairs(np.r_[rec, snd], np.r_[snd, rec], pos.shape[0])
+    args = (edges.receiver, edges.sender, graph.edge_offsets(edges, pos), np.arange(901))
+    rep = oracle_two_hop_reports(edges, pos)
+    args += (rep.receiver, rep.relay_id, rep.reported_id, rep.reported_offset_m, 901)
+    kwargs = dict(beta=1, threshold=0.5, single_neighbor_vulnerable=False, unknown_position="relay")
+    ref = reference_of(args, {**kwargs, "threshold": np.full(901, 0.5)})
+    assert ref.n_two_hop[0] == 600 and ref.n_neighbors[0] == 300
+    for patches in PATHS.values():
+        with mock.patch.multiple(robustness, **patches):
+            assert_bit_identical(robustness_control(*args, **kwargs), ref)
+
+
+def test_id_span_is_checked():
+    base = dict(
+        receiver=[0, 0], neighbor_id=[1, 2], offsets_m=[[1.0, 0.0], [0.0, 1.0]], own_id=[0],
+        report_receiver=[0, 0], relay_id=[1, 2], reported_id=[3, 3],
+        reported_offset_m=[[2.0, 0.0], [1.0, 1.0]], n_receivers=1,
+    )  # fmt: skip
+    plain = robustness_control(**base)
+    assert plain.two_hop_id.tolist() == [3] and plain.path_count.tolist() == [2]
+    assert_bit_identical(robustness_control(**base, id_span=4), plain)
+    assert_bit_identical(robustness_control(**base, id_span=10**12), plain)
+    with pytest.raises(ValueError, match=r"id_span=3\).*\[0, 3\]"):
+        robustness_control(**base, id_span=3)  # reported id 3 is outside [0, 3)
+    with pytest.raises(ValueError, match="id_span"):
+        robustness_control(**{**base, "relay_id": [1, -2]}, id_span=4)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="id_span must be a positive integer"):
+            robustness_control(**base, id_span=bad)
+    # 1 receiver · 2**62 ids · 4 relay slots (degree 2) overflows int64.
+    with pytest.raises(ValueError, match="exceeds int64"):
+        robustness_control(**base, id_span=2**62)
+    assert_bit_identical(robustness_control(**base, id_span=2**60), plain)
+
+
+def test_negative_and_huge_ids_use_dense_ranks():
+    pos, edges = layout(11, 25, 2)
+    base = run(edges, pos, threshold=0.3)
+    extreme = np.concatenate([[-(2**63)], np.arange(23), [2**63 - 1]])  # increasing
+    for ids in (np.arange(25) - 12, 2**62 + 7 * np.arange(25), -(2**62) + np.arange(25), extreme):
+        relabelled = run(edges, pos, ids=ids, threshold=0.3)
+        assert relabelled.two_hop_id.tolist() == ids[base.two_hop_id].tolist()
+        np.testing.assert_array_equal(relabelled.path_count, base.path_count)
+        np.testing.assert_array_equal(relabelled.u_r, base.u_r)

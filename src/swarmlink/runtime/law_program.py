@@ -293,6 +293,7 @@ class LawProgram:
             beta=p.beta,
             threshold=threshold,
             single_neighbor_vulnerable=p.single_neighbor_vulnerable,
+            id_span=state.id_span,
         )
 
     def _outgoing(self, state, est_state, table, alive) -> MessageBatch:
