@@ -76,7 +76,7 @@ class LawState:
     ids: NDArray[np.int64]
     estimator: object
     estimates: NeighborCache  # (receiver, sender) → sender's last estimator values
-    reports: NeighborCache  # (receiver, relay·id_span + reported) → (range, azimuth)
+    reports: NeighborCache  # (receiver, relay·id_span + reported) → relay→reported east, north
     chunk_cursor: NDArray[np.int64]
     id_span: int
     record_width: int
@@ -258,7 +258,11 @@ class LawProgram:
         relay = np.repeat(inbox_sender_id[rows], triples.shape[1])[valid.ravel()]
         flat = triples.reshape(-1, 3)[valid.ravel()]
         reported = flat[:, 0].astype(np.int64)
-        return reports.merge(rec, relay * state.id_span + reported, flat[:, 1:3], step_index)
+        # Stored as the relay's east/north offset to the reported robot (bearing from
+        # north toward east), converted once on receipt rather than every step.
+        rng_m, azimuth = flat[:, 1], flat[:, 2]
+        relay_to_k = np.column_stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)])
+        return reports.merge(rec, relay * state.id_span + reported, relay_to_k, step_index)
 
     def _robustness(self, state, reports, step_index, table, in_range, rng):
         p = self.params
@@ -271,14 +275,12 @@ class LawProgram:
         key_rel = reports.receiver * (1 << 32) + relay
         pos = np.minimum(np.searchsorted(key_tab, key_rel), max(key_tab.size - 1, 0))
         known = key_tab[pos] == key_rel if key_tab.size else np.zeros(relay.size, bool)
-        rng_m, azi = reports.values[:, 0], reports.values[:, 1]
-        relay_to_k = np.column_stack([rng_m * np.sin(azi), rng_m * np.cos(azi)])
-        offset = np.full((relay.size, dim), np.nan)
-        if key_tab.size:
-            offset[:, :2] = table.offset_m[pos][:, :2] + relay_to_k
-            if dim == 3:
-                offset[:, 2] = table.offset_m[pos][:, 2]
-        keep = known
+        keep = np.flatnonzero(known)
+        pos = pos[keep]
+        offset = np.empty((keep.size, dim))
+        offset[:, :2] = table.offset_m[pos, :2] + reports.values[keep]
+        if dim == 3:
+            offset[:, 2] = table.offset_m[pos, 2]
         threshold = rng if p.threshold is None else p.threshold
         return robustness_control(
             table.receiver[in_range],
@@ -288,7 +290,7 @@ class LawProgram:
             reports.receiver[keep],
             relay[keep],
             reported[keep],
-            offset[keep],
+            offset,
             n,
             beta=p.beta,
             threshold=threshold,
