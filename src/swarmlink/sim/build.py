@@ -227,6 +227,7 @@ def build_engine(scenario: Scenario) -> Engine:
                 threshold=None if lw.threshold == "stochastic" else float(lw.threshold),
                 robustness_gain=lw.robustness_gain,
                 single_neighbor_vulnerable=lw.single_neighbor_vulnerable,
+                robustness_every_steps=lw.robustness_every_steps,
                 v_max_mps=robots.v_max_mps,
                 dimension=dim,
                 missing_policy=MissingPolicy(scenario.estimator.missing_policy),

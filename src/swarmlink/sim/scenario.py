@@ -288,6 +288,13 @@ class LawConfig(_Section):
     single_neighbor_vulnerable: bool = _field(
         True, "Treat a robot with exactly one neighbour as vulnerable (Ghedini's code)"
     )
+    robustness_every_steps: int = _field(
+        1,
+        "Evaluate u_r every n-th step and hold it in between (its 2-hop inputs arrive a "
+        "neighbour-list chunk per step, so they change slowly)",
+        "steps",
+        ge=1,
+    )
 
     @field_validator("threshold", mode="before")
     @classmethod
