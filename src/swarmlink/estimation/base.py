@@ -25,7 +25,15 @@ from numpy.typing import NDArray
 
 from swarmlink.graph import EdgeList
 
-__all__ = ["Broadcast", "Estimator", "FloodRecords", "MissingPolicy", "NeighborValues"]
+__all__ = [
+    "Broadcast",
+    "Estimator",
+    "FloodRecords",
+    "MissingPolicy",
+    "NeighborValues",
+    "per_robot_uniform",
+    "usable_edges",
+]
 
 
 class MissingPolicy(StrEnum):
@@ -130,6 +138,32 @@ class FloodRecords:
     def n_records(self) -> int:
         return int(self.receiver.size)
 
+    def deliver(
+        self, link_receiver: NDArray[np.int64], link_sender: NDArray[np.int64]
+    ) -> FloodRecords:
+        """Records as received over links, for records held in a :class:`Broadcast`.
+
+        ``self.receiver`` is read as the *sending* robot's index (as in
+        :attr:`Broadcast.records`). Each delivered link ``link_receiver ← link_sender``
+        (same index space) carries all records of its sender; the result's ``receiver``
+        is the link's receiver. Order: by link, then by record order.
+        """
+        rec = np.asarray(link_receiver, dtype=np.int64).ravel()
+        snd = np.asarray(link_sender, dtype=np.int64).ravel()
+        if rec.shape != snd.shape:
+            raise ValueError("link_receiver and link_sender must have the same length")
+        if self.n_records == 0 or rec.size == 0:
+            return FloodRecords.empty(self.values.shape[1])
+        if np.any(np.diff(self.receiver) < 0):
+            raise ValueError("broadcast records must be grouped by sender (non-decreasing)")
+        start = np.searchsorted(self.receiver, snd, side="left")
+        count = np.searchsorted(self.receiver, snd, side="right") - start
+        total = int(count.sum())
+        link = np.repeat(np.arange(rec.size), count)
+        offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        idx = start[link] + offset
+        return FloodRecords(rec[link], self.origin[idx], self.epoch[idx], self.values[idx])
+
 
 @dataclass(frozen=True)
 class Broadcast:
@@ -166,3 +200,40 @@ class Estimator(Protocol):
     def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
         """(E,) each receiver's view of each neighbour's Fiedler entry, from its values."""
         ...
+
+
+def usable_edges(
+    neighbors: NeighborValues, policy: MissingPolicy, max_age_steps: int | None
+) -> NDArray[np.bool_]:
+    """(E,) which neighbour values a robot may use this step under ``policy``.
+
+    ``DROP``: only values that arrived this step (age 0). ``HOLD``: values up to
+    ``max_age_steps`` old (any age when None).
+    """
+    if MissingPolicy(policy) is MissingPolicy.DROP:
+        return neighbors.age == 0
+    if max_age_steps is None:
+        return np.ones(neighbors.age.shape, dtype=bool)
+    return neighbors.age <= max_age_steps
+
+
+def per_robot_uniform(
+    robot_ids: NDArray[np.int64], rng: np.random.Generator, low: float = -1.0, high: float = 1.0
+) -> NDArray[np.float64]:
+    """(n,) one uniform draw in ``[low, high)`` per robot that depends only on its id.
+
+    Draws a single 64-bit base seed from ``rng`` and hashes ``(base, id)`` with
+    splitmix64, so a robot initialised alone (its own process, same seeded ``rng``)
+    gets exactly the value it gets as one row of the whole swarm.
+    """
+    ids = np.asarray(robot_ids, dtype=np.int64).ravel()
+    if ids.size and ids.min() < 0:
+        raise ValueError("robot ids must be >= 0")
+    base = np.uint64(int(rng.integers(0, 2**63, dtype=np.int64)))
+    z = ids.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15) + base
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    unit = (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
+    return low + (high - low) * unit

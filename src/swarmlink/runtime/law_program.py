@@ -176,7 +176,9 @@ class LawProgram:
             table.sender[in_range],
             weights,
             n_receivers=n,
-            policy=p.missing_policy,
+            # Every held value goes in; the estimator applies its own missing-value
+            # policy (it needs the whole believed neighbourhood for its degree).
+            policy=MissingPolicy.HOLD,
             max_age_steps=p.max_age_steps,
         )
         est_state = self.estimator.step(state.estimator, neighbors, records)
