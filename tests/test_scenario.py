@@ -234,8 +234,8 @@ def test_apply_overrides_to_a_scenario():
             "estimator.power_iteration.gamma = -1: must be 'auto' or a number > 0",
         ),
         (
-            ["estimator.power_iteration.flood_wait_steps=50"],
-            "estimator.power_iteration.flood_wait_steps = 50: must be ≤ mean_correction_period",
+            ["estimator.power_iteration.flood_wait_steps=80"],
+            "estimator.power_iteration.flood_wait_steps = 80: must be ≤ mean_correction_period",
         ),
         (["radio.stack.payload_budget_bytes=6"], "radio.stack.payload_budget_bytes = 6: must"),
         (["radio.channel.loss_prob=1.5"], "radio.channel.loss_prob = 1.5: must be ≤ 1"),

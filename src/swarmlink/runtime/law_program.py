@@ -81,6 +81,7 @@ class LawState:
     id_span: int
     record_width: int
     chunk_size: int
+    records_per_step: int
     last_u_r: NDArray[np.float64]
 
 
@@ -118,7 +119,10 @@ class LawProgram:
             chunk_cursor=np.zeros(ids.size, dtype=np.int64),
             id_span=int(id_span),
             record_width=int(first_out.records.values.shape[1]),
-            chunk_size=self._chunk_size(width),
+            chunk_size=(chunk := self._chunk_size(width)),
+            records_per_step=self._records_per_step(
+                width, int(first_out.records.values.shape[1]), chunk
+            ),
             last_u_r=np.zeros((ids.size, self.params.dimension)),
         )
 
@@ -234,6 +238,21 @@ class LawProgram:
 
     # -- pieces ---------------------------------------------------------------------
 
+    def _records_per_step(self, estimate_width: int, record_width: int, chunk: int) -> int:
+        """Flood records per packet (≥ 1: the robot's own) that fit beside the rest."""
+        topic_est = len(SUFFIX[MessageKind.ESTIMATE])
+        topic_nb = len(SUFFIX[MessageKind.NEIGHBORS])
+        used = codec.BUFFER_HEADER_BYTES + codec.MESSAGE_LENGTH_BYTES
+        used += int(codec.float_table_message_size(topic_est, estimate_width))
+        if self.params.psi > 0:
+            used += codec.MESSAGE_LENGTH_BYTES
+            used += int(codec.float_table_message_size(topic_nb, 3 * chunk))
+        # Worst case: a five-digit origin id in the record's topic.
+        record = codec.MESSAGE_LENGTH_BYTES + int(
+            codec.float_table_message_size(5 + len(SUFFIX[MessageKind.FLOOD]), record_width + 1)
+        )
+        return max(1, (self.params.payload_budget_bytes - used) // record)
+
     def _chunk_size(self, estimate_width: int) -> int:
         """Neighbour entries per chunk: the most that fit one packet beside the estimate."""
         if self.params.neighbors_per_chunk is not None:
@@ -316,7 +335,20 @@ class LawProgram:
         ]
         rec = out.records
         if rec.n_records:
-            from_alive = alive[rec.receiver]
+            # Own record first, then relays/re-sends, at most what one packet carries
+            # beside the estimate and the 2-hop chunk: the rest would only pile up in the
+            # FIFO (lost relays are repaired by the estimator's round-robin re-sends).
+            own = rec.origin == state.ids[rec.receiver]
+            order = np.lexsort((~own, rec.receiver))
+            counts = np.bincount(rec.receiver, minlength=state.ids.size)
+            first = np.cumsum(counts) - counts
+            rank = np.empty(rec.n_records, dtype=np.int64)
+            rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
+            from_alive = alive[rec.receiver] & (rank < state.records_per_step)
+            from_alive = from_alive[order]
+            rec = FloodRecords(
+                rec.receiver[order], rec.origin[order], rec.epoch[order], rec.values[order]
+            )
             r_w = rec.values.shape[1]
             batches.append(
                 MessageBatch.build(

@@ -31,6 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from swarmlink.estimation import PIConsensusParams, PowerIterationParams
+
 __all__ = [
     "CHANNEL_PRESET_NAMES",
     "FIELD_STUDY_MAX_ROBOTS",
@@ -73,6 +75,10 @@ FIELD_STUDY_MAX_ROBOTS = 8
 CHANNEL_PRESET_NAMES = ("xbee868", "xbeepro900hp")
 
 _PRESET_DIR = "presets"
+
+
+_PI_DEFAULTS = PowerIterationParams()
+_PC_DEFAULTS = PIConsensusParams()
 
 
 class ScenarioError(ValueError):
@@ -316,31 +322,39 @@ class LawConfig(_Section):
 
 
 class PowerIterationConfig(_Section):
-    """Power iteration with periodic, flooded mean correction (SPEC §4.1)."""
+    """Power iteration with periodic, flooded mean correction (SPEC §4.1).
 
-    mean_correction_period: int = _field(20, "Steps between mean corrections T_mc", "steps", ge=1)
+    Defaults are :class:`swarmlink.estimation.PowerIterationParams`' (one source of
+    truth; measured in ``benchmarks/ESTIMATORS.md``).
+    """
+
+    mean_correction_period: int = _field(
+        _PI_DEFAULTS.correction_period_steps, "Steps between mean corrections T_mc", "steps", ge=1
+    )
     flood_wait_steps: int = _field(
-        10,
+        _PI_DEFAULTS.flood_wait_steps,
         "Steps a robot collects flooded values after an epoch starts before it subtracts "
-        "the mean (≤ mean_correction_period)",
+        "the mean (≥ the graph diameter in hops, a few times it under loss; ≤ "
+        "mean_correction_period)",
         "steps",
         ge=0,
     )
     resend_per_step: int = _field(
-        0,
-        "Most flood records a robot (re)broadcasts per step, own first; 0 = no cap",
+        _PI_DEFAULTS.resend_per_step,
+        "Flood-table records each robot re-sends per step, round-robin, on top of its own "
+        "record and one relay of each new one (0 = the pure field flood)",
         "records",
         ge=0,
     )
     gamma: float | Literal["auto"] = _field(
         "auto",
-        "Step scale γ ≥ λN of x ← (I − L/γ)x; 'auto' = the estimator derives it (e.g. "
-        "2 × the largest degree it has seen)",
+        "Step scale γ ≥ λN of x ← (I − L/γ)x; 'auto' = 2 × the largest weighted degree "
+        "learned through the flood",
         "-",
         allowed="'auto' or a number > 0",
     )
     readout: Literal["local", "rayleigh"] = _field(
-        "rayleigh",
+        str(_PI_DEFAULTS.readout.value),
         "λ̂2 read-out: (Lx)_i/x_i from 1-hop values, or the Rayleigh quotient over the "
         "flooded table",
     )
@@ -365,15 +379,19 @@ class PowerIterationConfig(_Section):
 
 
 class PIConsensusConfig(_Section):
-    """PI-consensus estimator of Yang et al. 2010 (SPEC §4.2); converges with these."""
+    """PI-consensus estimator of Yang et al. 2010 (SPEC §4.2), on the Laplacian divided by
+    a learned degree bound. Defaults are :class:`swarmlink.estimation.PIConsensusParams`'
+    (stable on any graph; slow: see ``benchmarks/ESTIMATORS.md``)."""
 
-    k1: float = _field(6.0, "Gain k1 on the mean estimate y1 (need k1 > k2·λ2)", "1/s", gt=0)
-    k2: float = _field(1.0, "Gain k2 on the Laplacian term", "1/s", gt=0)
-    k3: float = _field(3.0, "Gain k3 on the norm estimate y2 (need k3 > k2·λ2)", "1/s", gt=0)
-    gamma: float = _field(25.0, "Consensus input gain γ", "1/s", gt=0)
-    kp: float = _field(50.0, "Proportional consensus gain K_P", "1/s", gt=0)
-    ki: float = _field(50.0, "Integral consensus gain K_I", "1/s", gt=0)
-    step_h: float = _field(0.01, "Euler integration step h", "s", gt=0)
+    k1: float = _field(_PC_DEFAULTS.k1, "Gain k1 on the mean estimate y1 (k1 > k3)", "1/s", gt=0)
+    k2: float = _field(_PC_DEFAULTS.k2, "Gain k2 on the Laplacian term", "1/s", gt=0)
+    k3: float = _field(
+        _PC_DEFAULTS.k3, "Gain k3 on the norm estimate y2 (k3 > k2·λ2 of L/D)", "1/s", gt=0
+    )
+    gamma: float = _field(_PC_DEFAULTS.gamma, "Consensus input gain γ", "1/s", gt=0)
+    kp: float = _field(_PC_DEFAULTS.kp, "Proportional consensus gain K_P", "1/s", gt=0)
+    ki: float = _field(_PC_DEFAULTS.ki, "Integral consensus gain K_I", "1/s", gt=0)
+    step_h: float = _field(_PC_DEFAULTS.h, "Euler integration step h", "s", gt=0)
 
 
 class OracleConfig(_Section):
