@@ -177,6 +177,7 @@ class Engine:
         self.traffic_state = traffic.init(self.ids, self.ids) if traffic else None
         self.law_state = law.init(self.ids, int(self.ids.max()) + 1, rng) if law else None
         self.script_state = script.init(self.ids) if script else None
+        self.last_law_output = None
         self.counters = {
             "channel_attempts": 0,
             "channel_delivered": 0,
@@ -267,6 +268,7 @@ class Engine:
                 alive,
             )
             outgoing.append(law_out.messages)
+            self.last_law_output = law_out
             lambda2_est = law_out.lambda2_estimate
             velocity = law_out.velocity_mps
 
