@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmlink.graph import EdgeList
+from swarmlink.radio.rng import mix64
 
 __all__ = [
     "Broadcast",
@@ -230,10 +231,7 @@ def per_robot_uniform(
     if ids.size and ids.min() < 0:
         raise ValueError("robot ids must be >= 0")
     base = np.uint64(int(rng.integers(0, 2**63, dtype=np.int64)))
-    z = ids.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15) + base
-    z = z + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    z = z ^ (z >> np.uint64(31))
+    golden = np.uint64(0x9E3779B97F4A7C15)
+    z = mix64(ids.astype(np.uint64) * golden + base + golden)
     unit = (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
     return low + (high - low) * unit
