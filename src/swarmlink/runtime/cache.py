@@ -122,16 +122,36 @@ class NeighborCache:
         if self.arrived.size and step < int(self.arrived.max()):
             raise ValueError(f"step {step} precedes stored arrivals (latest {self.arrived.max()})")
         new_key = _encode(rec, snd)
-        all_key = np.concatenate([self.key, new_key])
-        # Old entries first, then deliveries in input order: the last of each key wins.
-        order = np.argsort(all_key, kind="stable")
-        sorted_key = all_key[order]
-        last = np.ones(sorted_key.size, dtype=bool)
-        last[:-1] = sorted_key[1:] != sorted_key[:-1]
-        pick = order[last]
-        all_vals = np.concatenate([self.values, vals])
-        all_arr = np.concatenate([self.arrived, np.full(rec.size, step, dtype=np.int64)])
-        return NeighborCache(all_key[pick], all_vals[pick], all_arr[pick])
+        # Sort only the deliveries (stable: the last of each key in input order wins),
+        # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
+        order = np.argsort(new_key, kind="stable")
+        new_key = new_key[order]
+        last = np.ones(new_key.size, dtype=bool)
+        last[:-1] = new_key[1:] != new_key[:-1]
+        new_key, new_vals = new_key[last], vals[order[last]]
+        pos = np.searchsorted(self.key, new_key)
+        hit = np.zeros(new_key.size, dtype=bool)
+        inside = pos < self.key.size
+        hit[inside] = self.key[pos[inside]] == new_key[inside]
+        miss = ~hit
+        # Slots of the merged table: inserted keys land at pos + (how many inserted
+        # before them); old entries fill the rest in order.
+        n_new = int(miss.sum())
+        size = self.key.size + n_new
+        dest_new = pos[miss] + np.arange(n_new)
+        old_slot = np.ones(size, dtype=bool)
+        old_slot[dest_new] = False
+        key = np.empty(size, dtype=np.int64)
+        values = np.empty((size, self.width))
+        arrived = np.empty(size, dtype=np.int64)
+        key[old_slot], key[dest_new] = self.key, new_key[miss]
+        values[old_slot], values[dest_new] = self.values, new_vals[miss]
+        arrived[old_slot], arrived[dest_new] = self.arrived, step
+        # Replaced entries: old index pos[hit] moved by the insertions before it.
+        moved = pos[hit] + np.searchsorted(pos[miss], pos[hit], side="right")
+        values[moved] = new_vals[hit]
+        arrived[moved] = step
+        return NeighborCache(key, values, arrived)
 
     def view(
         self,
