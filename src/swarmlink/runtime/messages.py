@@ -207,5 +207,10 @@ class PayloadStore:
             del self._first[:keep], self._batches[:keep]
 
     @property
+    def next_ref(self) -> int:
+        """The ref the next stored message will get (every ref below it is assigned)."""
+        return self._next_ref
+
+    @property
     def stored(self) -> int:
         return sum(b.count for b in self._batches)

@@ -186,10 +186,6 @@ class Engine:
 
     # -- the loop -------------------------------------------------------------------
 
-    def local_index(self, robot_ids: NDArray[np.int64]) -> NDArray[np.int64]:
-        """Local index of global ids (ids are sorted)."""
-        return np.searchsorted(self.ids, robot_ids)
-
     def _tick_times(self, step: int) -> NDArray[np.float64]:
         base = self.phase_s + step * self.period_s
         if self.jitter_s > 0:
@@ -301,12 +297,10 @@ class Engine:
             self.stack_state, step=k, now_s=self.phase_s + k * self.period_s, can_send=alive
         )
         sent_payload = self.store.get(packed.sent_ref)
-        oldest = (
-            int(self.stack_state.ref.min())
-            if self.stack_state.n_queued
-            else batch.ref.max(initial=-1) + 1
+        queued = self.stack_state.n_queued
+        self.store.release_below(
+            int(self.stack_state.ref.min()) if queued else self.store.next_ref
         )
-        self.store.release_below(oldest)
 
         # 4. channel and latency.
         header = self.positions.copy()

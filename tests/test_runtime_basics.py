@@ -1,0 +1,75 @@
+"""Message batches, the payload store and the neighbour table's geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmlink.runtime.messages import MessageBatch, MessageKind, PayloadStore
+from swarmlink.runtime.neighbors import NeighborTable, relative_geometry
+
+
+def _batch(n: int, width: int, kind=MessageKind.ESTIMATE) -> MessageBatch:
+    return MessageBatch.build(
+        sender=np.arange(n),
+        kind=kind,
+        origin=np.arange(n) + 10,
+        values=np.arange(n * width, dtype=float).reshape(n, width),
+        size=np.full(n, 20),
+    )
+
+
+def test_concat_pads_narrower_batches_with_nan():
+    merged = MessageBatch.concat([_batch(2, 1), _batch(3, 4), MessageBatch.empty()])
+    assert merged.count == 5 and merged.values.shape == (5, 4)
+    assert np.isnan(merged.values[:2, 1:]).all()
+    np.testing.assert_array_equal(merged.values[2:], np.arange(12.0).reshape(3, 4))
+    np.testing.assert_array_equal(merged.n_values, [1, 1, 4, 4, 4])
+
+
+def test_payload_store_returns_payloads_in_requested_order_and_releases():
+    store = PayloadStore()
+    a = store.add(_batch(3, 2))
+    b = store.add(_batch(2, 2, MessageKind.FLOOD))
+    assert a.ref.tolist() == [0, 1, 2] and b.ref.tolist() == [3, 4]
+    got = store.get(np.array([4, 0, 2]))
+    assert got.ref.tolist() == [4, 0, 2]
+    assert got.kind.tolist() == [MessageKind.FLOOD, MessageKind.ESTIMATE, MessageKind.ESTIMATE]
+    store.release_below(3)
+    assert store.stored == 2 and store.next_ref == 5
+    with pytest.raises(KeyError):
+        store.get(np.array([1]))
+    with pytest.raises(KeyError):
+        store.get(np.array([7]))
+
+
+def test_azimuth_is_from_north_toward_east():
+    geo = relative_geometry(np.array([[0.0, 10, 0], [10, 0, 0], [0, -10, 0], [-3, 0, 4]]), True)
+    np.testing.assert_allclose(geo[:, 0], [10, 10, 10, 3])
+    np.testing.assert_allclose(geo[:, 1], [0, np.pi / 2, np.pi, -np.pi / 2])
+    np.testing.assert_array_equal(geo[:, 2], 0.0)
+    spatial = relative_geometry(np.array([[3.0, 0, 4]]), False)
+    np.testing.assert_allclose(spatial[0, :3], [5, np.pi / 2, np.arctan2(4, 3)])
+
+
+def test_periodic_table_keeps_silent_neighbour_until_purge():
+    table = NeighborTable(purge="periodic", purge_period_steps=5)
+    cache = table.empty()
+    here = np.zeros((1, 3))
+    cache = table.receive(cache, 0, np.array([0]), np.array([7]), here, np.array([[3.0, 4, 0]]))
+    for step in range(1, 5):
+        cache = table.receive(
+            cache,
+            step,
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+        )
+        entries = table.entries(cache, step)
+        assert entries.sender.tolist() == [7] and entries.age.tolist() == [step]
+        assert entries.range_m[0] == pytest.approx(5.0)
+    cache = table.receive(
+        cache, 5, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    )
+    assert table.entries(cache, 5).count == 0
