@@ -73,7 +73,9 @@ def run(
         list[str] | None,
         typer.Option("--set", help="Override a field: --set robots.count=100 (repeatable)"),
     ] = None,
-    out: Annotated[Path | None, typer.Option("--out", help="Run directory to write")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run directory (default runs/<scenario name>)")
+    ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Override the scenario seed")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar or table")] = False,
 ) -> None:
