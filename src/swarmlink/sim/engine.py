@@ -298,9 +298,7 @@ class Engine:
         )
         sent_payload = self.store.get(packed.sent_ref)
         queued = self.stack_state.n_queued
-        self.store.release_below(
-            int(self.stack_state.ref.min()) if queued else self.store.next_ref
-        )
+        self.store.release_below(int(self.stack_state.ref.min()) if queued else self.store.next_ref)
 
         # 4. channel and latency.
         header = self.positions.copy()
