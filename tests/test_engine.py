@@ -5,10 +5,12 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import networkx as nx
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from swarmlink import graph
 from swarmlink.runtime.messages import MessageKind
 from swarmlink.sim.build import build_engine
 from swarmlink.sim.run import run_scenario
@@ -175,3 +177,31 @@ def test_neighbour_table_purge_policies(purge):
     else:
         assert not any(after_fail)
     assert not any(after_purge)
+
+
+def test_targeted_failure_hits_the_most_central_robot_at_its_time():
+    line = "[" + ", ".join(f"[{x:.1f}, 1.5]" for x in np.arange(8) * 0.4 + 0.1) + "]"
+    sc = load_scenario(
+        "khepera-lab",
+        [
+            "robots.init=explicit",
+            f"robots.positions={line}",
+            "failures.kind=targeted",
+            "failures.targeted_count=1",
+            "failures.targeted_time_s=1.0",
+            "law.comm_range_m=0.5",
+            "duration_s=2",
+        ],
+    )
+    engine = build_engine(sc)
+    records = [engine.step() for _ in range(sc.n_steps)]
+    before = [r for r in records if r.time_s < 1.0]
+    after = [r for r in records if r.time_s >= 1.0]
+    assert all(r.alive.all() for r in before)
+    # Oracle: networkx betweenness of the true graph at that moment (robots have moved).
+    edges = graph.range_edges(after[0].positions_m[:, :2], 0.5)
+    central = nx.betweenness_centrality(edges.to_networkx())
+    victim = max(sorted(central), key=lambda i: central[i])
+    assert central[victim] > 0
+    expected = [i != victim for i in range(8)]
+    assert all(r.alive.tolist() == expected for r in after)

@@ -159,9 +159,16 @@ def build_engine(scenario: Scenario) -> Engine:
     if start.shape[1] == 2:
         positions[:, 2] = robots.altitude_m
 
+    targeted = None
     if scenario.failures.kind == "targeted":
-        edges = graph.range_edges(positions[:, :dim], scenario.law.comm_range_m)
-        failures = failure_times_from_scenario(scenario, graph=edges)
+        # Who is most central is known only when the run gets there: the engine picks
+        # them on the true graph of that moment.
+        failures = np.full(n, np.inf)
+        targeted = (
+            scenario.failures.targeted_count,
+            scenario.failures.targeted_time_s,
+            true_graph_range_m(scenario),
+        )
     else:
         failures = failure_times_from_scenario(scenario)
 
@@ -249,6 +256,7 @@ def build_engine(scenario: Scenario) -> Engine:
         table=table,
         position_noise_m=scenario.neighbors.position_noise_m,
         failure_time_s=failures,
+        targeted_failures=targeted,
         law=law,
         traffic=traffic,
         traffic_start_step=traffic_start,

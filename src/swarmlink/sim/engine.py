@@ -36,6 +36,7 @@ from swarmlink.radio import stack as radio_stack
 from swarmlink.runtime.field_traffic import FieldTraffic, LogLines
 from swarmlink.runtime.messages import MessageBatch, PayloadStore
 from swarmlink.runtime.neighbors import NeighborEntries, NeighborTable
+from swarmlink.sim.failures import most_central_robots
 
 __all__ = ["Engine", "StepRecord"]
 
@@ -105,6 +106,8 @@ class Engine:
         table: neighbour-table policy.
         position_noise_m: std of the GPS noise on the header position.
         failure_time_s: (N,) when each robot fails (inf: never).
+        targeted_failures: ``(count, time_s, comm_range_m)``: at ``time_s`` the ``count``
+            alive robots of highest betweenness in the true disk graph fail.
         law: a :class:`~swarmlink.runtime.law_program.LawProgram` or None.
         traffic: a :class:`FieldTraffic` or None.
         traffic_start_step: (N,) step at which each robot enters the experiment state.
@@ -129,6 +132,7 @@ class Engine:
         table: NeighborTable,
         position_noise_m: float,
         failure_time_s: NDArray[np.float64],
+        targeted_failures: tuple[int, float, float] | None = None,
         law=None,
         traffic: FieldTraffic | None = None,
         traffic_start_step: NDArray[np.int64] | None = None,
@@ -151,7 +155,8 @@ class Engine:
         self.latency = latency_model
         self.table_policy = table
         self.position_noise_m = float(position_noise_m)
-        self.failure_time_s = np.asarray(failure_time_s, dtype=np.float64)
+        self.failure_time_s = np.array(failure_time_s, dtype=np.float64)
+        self.targeted_failures = targeted_failures
         self.law = law
         self.traffic = traffic
         self.trajectory = trajectory
@@ -198,6 +203,12 @@ class Engine:
         k = self.step_index
         t = k * self.period_s
         tick = self._tick_times(k)
+        if self.targeted_failures is not None and t >= self.targeted_failures[1]:
+            count, _, comm_range = self.targeted_failures
+            edges = self.true_graph(comm_range)
+            victims = most_central_robots(edges, min(count, int(self.alive.sum())))
+            self.failure_time_s[victims] = t
+            self.targeted_failures = None
         self.alive &= self.failure_time_s > t
         alive = self.alive
 
