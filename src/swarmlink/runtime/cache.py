@@ -62,6 +62,15 @@ class NeighborCache:
             raise ValueError("keys must be strictly increasing (build caches with merge)")
 
     @classmethod
+    def _sorted(cls, key, values, arrived) -> NeighborCache:
+        """A cache from arrays merge/purge built sorted (skips the O(M) order check)."""
+        cache = object.__new__(cls)
+        object.__setattr__(cache, "key", key)
+        object.__setattr__(cache, "values", values)
+        object.__setattr__(cache, "arrived", arrived)
+        return cache
+
+    @classmethod
     def empty(cls, width: int) -> NeighborCache:
         """A cache holding nothing, for values of ``width`` floats."""
         if width < 0:
@@ -151,7 +160,7 @@ class NeighborCache:
         moved = pos[hit] + np.searchsorted(pos[miss], pos[hit], side="right")
         values[moved] = new_vals[hit]
         arrived[moved] = step
-        return NeighborCache(key, values, arrived)
+        return NeighborCache._sorted(key, values, arrived)
 
     def view(
         self,
@@ -248,4 +257,4 @@ class NeighborCache:
         keep = self.arrived >= older_than_step
         if keep.all():
             return self
-        return NeighborCache(self.key[keep], self.values[keep], self.arrived[keep])
+        return NeighborCache._sorted(self.key[keep], self.values[keep], self.arrived[keep])

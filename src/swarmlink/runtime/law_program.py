@@ -39,6 +39,10 @@ from swarmlink.runtime.neighbors import NeighborEntries
 
 __all__ = ["LawParams", "LawProgram", "LawState", "LawStepOutput"]
 
+#: How often old entries are dropped from the received-value caches (they are ignored
+#: by age in between).
+_PURGE_EVERY_STEPS = 10
+
 
 @dataclass(frozen=True)
 class LawParams:
@@ -229,7 +233,11 @@ class LawProgram:
         new_state = replace(
             state,
             estimator=est_state,
-            estimates=estimates.purge(step_index - 4 * max(p.max_age_steps, 1)),
+            estimates=(
+                estimates.purge(step_index - 4 * max(p.max_age_steps, 1))
+                if step_index % _PURGE_EVERY_STEPS == 0
+                else estimates
+            ),
             reports=reports,
             chunk_cursor=cursor,
             last_u_r=u_r,
@@ -270,7 +278,11 @@ class LawProgram:
 
     def _store_reports(self, state, step_index, inbox_receiver, inbox, inbox_sender_id):
         rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
-        reports = state.reports.purge(step_index - self.params.report_max_age_steps)
+        reports = state.reports
+        if step_index % _PURGE_EVERY_STEPS == 0:
+            # Expired reports are skipped when read; dropping them costs a full copy, so
+            # it is done now and then.
+            reports = reports.purge(step_index - self.params.report_max_age_steps)
         if rows.size == 0:
             return reports
         triples = inbox.values[rows, : 3 * state.chunk_size].reshape(rows.size, -1, 3)
@@ -296,6 +308,7 @@ class LawProgram:
         key_rel = reports.receiver * (1 << 32) + relay
         pos = np.minimum(np.searchsorted(key_tab, key_rel), max(key_tab.size - 1, 0))
         known = key_tab[pos] == key_rel if key_tab.size else np.zeros(relay.size, bool)
+        known &= reports.arrived >= step_index - p.report_max_age_steps
         keep = np.flatnonzero(known)
         pos = pos[keep]
         offset = np.empty((keep.size, dim))
