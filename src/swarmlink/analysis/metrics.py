@@ -785,6 +785,19 @@ def _true_neighbors(data: RunData, grid: pd.DataFrame, range_m: float | None) ->
     return rows[present][["robot", "iteration", "neighbor"]]
 
 
+def _table_vs_truth(data: RunData, logs, range_m: float | None):
+    """(grid, both): the lej iterations with their steps, and per (robot, iteration,
+    neighbour) whether it is a true neighbour (``true``) and a table entry (``entry``)."""
+    grid = logs.lej_lines[["robot", "iteration"]].copy()
+    grid["step"] = logs.step_of(grid["robot"], grid["iteration"])
+    true = _true_neighbors(data, grid, range_m).assign(true=True)
+    entries = logs.lej[["robot", "iteration", "neighbor"]].assign(entry=True)
+    both = true.merge(entries, on=["robot", "iteration", "neighbor"], how="outer")
+    both["true"] = both["true"].astype("boolean").fillna(False).astype(bool)
+    both["entry"] = both["entry"].astype("boolean").fillna(False).astype(bool)
+    return grid, both
+
+
 def table_entries(data: RunData, range_m: float | None = None) -> pd.DataFrame:
     """Neighbour-table size per iteration against the true neighbourhood.
 
@@ -801,13 +814,7 @@ def table_entries(data: RunData, range_m: float | None = None) -> pd.DataFrame:
     cols = ["robot", "iteration", "step", "n_entries", "n_true_neighbors", "n_missing", "n_stale"]
     if logs is None or logs.lej_lines.empty:
         return pd.DataFrame(columns=cols)
-    grid = logs.lej_lines[["robot", "iteration"]].copy()
-    grid["step"] = logs.step_of(grid["robot"], grid["iteration"])
-    true = _true_neighbors(data, grid, range_m).assign(true=True)
-    entries = logs.lej[["robot", "iteration", "neighbor"]].assign(entry=True)
-    both = true.merge(entries, on=["robot", "iteration", "neighbor"], how="outer")
-    both["true"] = both["true"].astype("boolean").fillna(False).astype(bool)
-    both["entry"] = both["entry"].astype("boolean").fillna(False).astype(bool)
+    grid, both = _table_vs_truth(data, logs, range_m)
     agg = (
         both.assign(missing=both["true"] & ~both["entry"], stale=~both["true"] & both["entry"])
         .groupby(["robot", "iteration"])
@@ -848,13 +855,7 @@ def table_coverage(data: RunData, range_m: float | None = None) -> pd.DataFrame:
     ]
     if logs is None or logs.lej_lines.empty:
         return pd.DataFrame(columns=cols)
-    grid = logs.lej_lines[["robot", "iteration"]].copy()
-    grid["step"] = logs.step_of(grid["robot"], grid["iteration"])
-    true = _true_neighbors(data, grid, range_m).assign(true=True)
-    entries = logs.lej[["robot", "iteration", "neighbor"]].assign(entry=True)
-    both = true.merge(entries, on=["robot", "iteration", "neighbor"], how="outer")
-    both["true"] = both["true"].astype("boolean").fillna(False).astype(bool)
-    both["entry"] = both["entry"].astype("boolean").fillna(False).astype(bool)
+    _, both = _table_vs_truth(data, logs, range_m)
     rows = []
     for (rid, nb), g in both.groupby(["robot", "neighbor"], sort=True):
         t, e = g["true"].to_numpy(), g["entry"].to_numpy()
