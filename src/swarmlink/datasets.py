@@ -9,7 +9,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["ghedini_layout", "lanzarote_waypoints", "load_a10s", "parse_octave_cell"]
+__all__ = [
+    "ghedini_layout",
+    "ghedini_obstacles",
+    "lanzarote_waypoints",
+    "load_a10s",
+    "parse_octave_cell",
+]
 
 _HEADER = re.compile(r"#\s*(name|type|rows|columns):\s*(.*)")
 
@@ -67,6 +73,20 @@ def ghedini_layout(network: int = 1) -> NDArray[np.float64]:
     if network not in (1, 2, 3, 4):
         raise ValueError(f"network must be 1, 2, 3 or 4, got {network}")
     path = _data_file(f"ghedini-networks/init-{network}.csv")
+    table = np.loadtxt(path, delimiter=",", skiprows=1)
+    return table[np.argsort(table[:, 0]), 1:3]
+
+
+def ghedini_obstacles(network: int = 1) -> NDArray[np.float64]:
+    """(100, 2) static obstacle points (m) stored with Ghedini's network ``1..4``.
+
+    Drawn uniformly in x ∈ [55, 500], y ∈ [1, 50] m — a corridor ahead of the 50 × 50 m
+    start area along +x, not inside it. Used only by collision avoidance (radius 2 m),
+    see :func:`swarmlink.law.collision_avoidance`. Rows sorted by obstacle id 0–99.
+    """
+    if network not in (1, 2, 3, 4):
+        raise ValueError(f"network must be 1, 2, 3 or 4, got {network}")
+    path = _data_file(f"ghedini-networks/obstacles-{network}.csv")
     table = np.loadtxt(path, delimiter=",", skiprows=1)
     return table[np.argsort(table[:, 0]), 1:3]
 

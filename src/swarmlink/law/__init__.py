@@ -5,6 +5,11 @@ index, per-edge payloads as the receiver perceives/received them). The swarm eng
 it on all edges at once; one robot calls it on its own star with ``n_receivers=1``.
 """
 
+from swarmlink.law.collision import (
+    DEFAULT_COLLISION_RADIUS_M,
+    collision_avoidance,
+    obstacle_offsets,
+)
 from swarmlink.law.combined import (
     GHEDINI_PRESETS,
     LawGains,
@@ -33,11 +38,13 @@ from swarmlink.law.robustness import (
 
 __all__ = [
     "DEFAULT_BELOW_EPSILON_GAIN",
+    "DEFAULT_COLLISION_RADIUS_M",
     "GHEDINI_PRESETS",
     "LawGains",
     "RobustnessTerms",
     "SwarmControl",
     "TwoHopReports",
+    "collision_avoidance",
     "combined_control",
     "connectivity_control",
     "coverage_control",
@@ -45,6 +52,7 @@ __all__ = [
     "lambda2_gradient",
     "lennard_jones_magnitude",
     "lennard_jones_potential",
+    "obstacle_offsets",
     "oracle_two_hop_reports",
     "robustness_control",
     "saturate",

@@ -105,6 +105,9 @@ def energy_derivative(
     lambda2_est: ArrayLike,
     epsilon: float,
     below_epsilon_gain: float = DEFAULT_BELOW_EPSILON_GAIN,
+    *,
+    dead_zone: float = 0.0,
+    cap_above_epsilon: bool = True,
 ) -> NDArray[np.float64]:
     """Connectivity gain ``−V'(λ2) = csch²(λ2 − ε)``, capped at ``below_epsilon_gain``.
 
@@ -116,10 +119,24 @@ def energy_derivative(
     ≈ ε + 0.0998 for G = 100), always finite and positive, and decreasing toward 0 as
     λ2 grows. ``λ2 = +inf`` gives 0.
 
+    Two options reproduce Ghedini's reference code more literally (defaults keep the
+    behaviour above bit for bit):
+
+    * ``dead_zone`` δ: the gain is 0 wherever ``|λ2 − ε| < δ`` (strict), overriding both
+      branches. Ghedini's ``combinedControlLaw.m`` switches u_c off when
+      ``|λ2 − ε| < 10E-3``, i.e. δ = 0.01.
+    * ``cap_above_epsilon=False``: the uncapped ``csch²(λ2 − ε)`` for λ2 > ε (as in
+      ``connectivity_controller.m``); still the constant G at/below ε, so the gain jumps
+      from G to ≈ 1/(λ2 − ε)² just above ε. It is clipped at 1e200 (reached for
+      λ2 − ε ≲ 1e-100) so it stays finite, and so does its product with any gradient
+      below 1e108 in norm (real λ2 gradients are O(1) per metre).
+
     Args:
         lambda2_est: λ2 estimate(s), any shape; NaN is rejected.
         epsilon: the threshold ε (SPEC default 0.2).
         below_epsilon_gain: G > 0, the gain at/below ε and the cap above it.
+        dead_zone: δ ≥ 0 (finite); 0 disables it.
+        cap_above_epsilon: cap csch² at G above ε (True) or not (False).
 
     Returns:
         Array of the same shape as ``lambda2_est`` (0-d for a scalar).
@@ -131,6 +148,8 @@ def energy_derivative(
         raise ValueError(f"epsilon must be finite, got {epsilon}")
     if not (np.isfinite(below_epsilon_gain) and below_epsilon_gain > 0):
         raise ValueError(f"below_epsilon_gain must be finite and > 0, got {below_epsilon_gain}")
+    if not (np.isfinite(dead_zone) and dead_zone >= 0):
+        raise ValueError(f"dead_zone must be finite and >= 0, got {dead_zone}")
     excess = lam - float(epsilon)
     gain = np.full(lam.shape, float(below_epsilon_gain))
     above = excess > 0
@@ -138,7 +157,11 @@ def energy_derivative(
     # csch²(x) = 4 e^{-2x} / (1 − e^{-2x})²: no overflow for large x, accurate for small x.
     with np.errstate(divide="ignore", over="ignore"):
         csch2 = 4.0 * np.exp(-2.0 * x) / np.square(np.expm1(-2.0 * x))
-    gain[above] = np.minimum(csch2, float(below_epsilon_gain))
+    # Uncapped: clip the huge values (→ inf as x → 0⁺) so gain · gradient stays finite.
+    cap = float(below_epsilon_gain) if cap_above_epsilon else 1e200
+    gain[above] = np.minimum(csch2, cap)
+    if dead_zone > 0:
+        gain[np.abs(excess) < float(dead_zone)] = 0.0
     return gain
 
 
@@ -193,6 +216,9 @@ def connectivity_control(
     n_receivers: int,
     comm_range_m: float | None = None,
     below_epsilon_gain: float = DEFAULT_BELOW_EPSILON_GAIN,
+    *,
+    dead_zone: float = 0.0,
+    cap_above_epsilon: bool = True,
 ) -> NDArray[np.float64]:
     """Connectivity term ``u_c,i = csch²(λ̂2,i − ε) · ∂λ2/∂p_i`` (SPEC §3).
 
@@ -203,6 +229,9 @@ def connectivity_control(
         epsilon: ε of ``V = coth(λ2 − ε)``.
         below_epsilon_gain: gain at/below ε and cap just above it
             (see :func:`energy_derivative`).
+        dead_zone, cap_above_epsilon: Ghedini's gain switch-off band around ε and the
+            uncapped csch² option, passed to :func:`energy_derivative` (defaults: off,
+            capped).
 
     Returns:
         (n_receivers, m) velocity contribution (gradient units 1/m times the
@@ -216,5 +245,11 @@ def connectivity_control(
         lam = np.full(grad.shape[0], float(lam))
     if lam.shape != (grad.shape[0],):
         raise ValueError(f"own_lambda2 must be a scalar or ({grad.shape[0]},), got {lam.shape}")
-    gain = energy_derivative(lam, epsilon, below_epsilon_gain)
+    gain = energy_derivative(
+        lam,
+        epsilon,
+        below_epsilon_gain,
+        dead_zone=dead_zone,
+        cap_above_epsilon=cap_above_epsilon,
+    )
     return gain[:, None] * grad
