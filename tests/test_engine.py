@@ -121,22 +121,63 @@ def test_exponential_failures_hit_target_fraction():
 
 
 def test_backlog_grows_when_offered_load_exceeds_budget():
-    """A 60-byte budget cannot carry the estimator's 96-byte table: it is rejected, and
-    a budget that fits one message per step but not both builds a queue."""
-    tight = load_scenario(
-        "ghedini-2017", ["duration_s=2", "radio.stack.payload_budget_bytes=110", "law.psi=1"]
+    """Eight drones' field traffic (a relay per other drone per step) does not fit the
+    190-byte packet: the FIFO grows. Three drones' traffic fits: no backlog."""
+    eight = load_scenario(
+        "field-study",
+        [
+            "duration_s=8",
+            "robots.count=8",
+            "robots.ids=[21, 22, 23, 24, 25, 26, 27, 28]",
+            "logging.field_logs=false",
+        ],
     )
-    engine = build_engine(tight)
-    queues = [engine.step().pack.queue_length.max() for _ in range(tight.n_steps)]
-    assert queues[-1] > queues[5] > 0
+    engine = build_engine(eight)
+    queues = [engine.step().pack.queue_length.max() for _ in range(eight.n_steps)]
+    assert queues[-1] > queues[len(queues) // 2] > 0
 
-    roomy = load_scenario("ghedini-2017", ["duration_s=2"])
-    engine = build_engine(roomy)
-    queues = [engine.step().pack.queue_length.max() for _ in range(roomy.n_steps)]
+    three = load_scenario("field-study", ["duration_s=8", "logging.field_logs=false"])
+    engine = build_engine(three)
+    queues = [engine.step().pack.queue_length.max() for _ in range(three.n_steps)]
     assert max(queues) == 0
 
 
-def test_packets_never_exceed_budget_and_oversize_does_not_block():
+@pytest.mark.parametrize("estimator", ["flooded_state", "power_iteration", "pi_consensus"])
+@pytest.mark.parametrize("budget", [110, 190])
+def test_law_traffic_always_fits_the_budget(estimator, budget):
+    """The law program plans its packet (estimate, records, 2-hop chunk) within the
+    budget: the FIFO never holds a message, whatever the estimator."""
+    sc = load_scenario(
+        "ghedini-2017",
+        [
+            "duration_s=3",
+            f"radio.stack.payload_budget_bytes={budget}",
+            "law.psi=1",
+            f"estimator.kind={estimator}",
+            "radio.channel.kind=bernoulli",
+            "radio.channel.loss_prob=0.1",
+        ],
+    )
+    engine = build_engine(sc)
+    assert engine.law.plan.total_bytes <= budget
+    for _ in range(sc.n_steps):
+        rec = engine.step()
+        assert rec.pack.queue_length.max() == 0
+        assert rec.pack.payload_bytes.max() <= budget
+
+
+def test_law_budget_too_small_is_a_clear_error():
+    sc = load_scenario(
+        "ghedini-2017",
+        ["radio.stack.payload_budget_bytes=30", "estimator.kind=flooded_state", "law.psi=1"],
+    )
+    with pytest.raises(ValueError, match="payload budget 30 B"):
+        build_engine(sc)
+
+
+def test_packets_never_exceed_budget_and_every_message_kind_flows():
+    """At 100 bytes the plan shrinks the 2-hop chunk; estimate and chunks both flow and
+    nothing is rejected (oversize rejection itself: tests/test_radio_stack.py)."""
     sc = load_scenario("ghedini-2017", ["duration_s=1", "radio.stack.payload_budget_bytes=100"])
     engine = build_engine(sc)
     sent_kinds = set()
@@ -144,10 +185,18 @@ def test_packets_never_exceed_budget_and_oversize_does_not_block():
         rec = engine.step()
         assert rec.pack.payload_bytes.max() <= 100
         sent_kinds |= set(rec.inbox.kind.tolist())
-    # The 96-byte estimate table is too big for 100 − 4 − 2 bytes: rejected, never queued,
-    # while the 2-hop chunks behind it still flow.
-    assert engine.stack_state.counters.rejected_oversize.sum() > 0
-    assert int(MessageKind.NEIGHBORS) in sent_kinds
+    assert engine.stack_state.counters.rejected_oversize.sum() == 0
+    assert {int(MessageKind.NEIGHBORS), int(MessageKind.ESTIMATE)} <= sent_kinds
+
+
+def test_buzz_encoding_that_cannot_fit_is_refused():
+    """PI consensus as a Buzz float table (96 B) cannot fit 100 − 4 B: a clear error."""
+    sc = load_scenario(
+        "ghedini-2017",
+        ["radio.stack.payload_budget_bytes=100", "estimator.encoding=buzz"],
+    )
+    with pytest.raises(ValueError, match="cannot carry PIConsensus"):
+        build_engine(sc)
 
 
 @pytest.mark.parametrize("purge", ["periodic", "every_tick"])

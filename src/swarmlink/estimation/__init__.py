@@ -15,6 +15,11 @@ from swarmlink.estimation.base import (
     per_robot_uniform,
     usable_edges,
 )
+from swarmlink.estimation.flooded_state import (
+    FloodedState,
+    FloodedStateParams,
+    FloodedStateState,
+)
 from swarmlink.estimation.oracle import Oracle, OracleParams, OracleState
 from swarmlink.estimation.pi_consensus import PIConsensus, PIConsensusParams, PIConsensusState
 from swarmlink.estimation.power_iteration import (
@@ -30,6 +35,9 @@ __all__ = [
     "Estimator",
     "FloodRecords",
     "FloodTable",
+    "FloodedState",
+    "FloodedStateParams",
+    "FloodedStateState",
     "MissingPolicy",
     "NeighborValues",
     "Oracle",

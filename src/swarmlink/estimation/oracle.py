@@ -34,10 +34,14 @@ class OracleParams:
     """Attributes:
     edges: the true graph over all robots (global ids), or None for the believed graph.
     weights: (E,) weights of ``edges`` (binary if None).
+    true_graph: the caller (the swarm engine) sets the true graph every step.
     """
 
     edges: EdgeList | None = None
     weights: NDArray[np.float64] | None = None
+    #: The swarm engine replaces the graph with the true one every step
+    #: (:meth:`Oracle.set_graph`); ``step`` then leaves it alone.
+    true_graph: bool = False
 
     def __post_init__(self) -> None:
         if self.weights is not None:
@@ -107,7 +111,7 @@ class Oracle:
         records: FloodRecords | None = None,
     ) -> OracleState:
         """With a fixed true graph: unchanged. Otherwise decompose the believed graph."""
-        if self.params.edges is not None:
+        if self.params.edges is not None or self.params.true_graph:
             return state
         if neighbors.n_receivers != state.n_local or not np.array_equal(
             state.robot_id, np.arange(state.n_local)

@@ -24,20 +24,23 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmlink.estimation.base import Broadcast, FloodRecords, MissingPolicy
+from swarmlink.estimation.base import Broadcast, FloodRecords, MissingPolicy, NeighborValues
 from swarmlink.graph import gaussian_weights
 from swarmlink.law import (
     combined_control,
     connectivity_control,
     coverage_control,
     robustness_control,
+    saturate,
 )
+from swarmlink.law.guard import link_guard
 from swarmlink.radio import codec
+from swarmlink.radio.compact import RecordLayout, float32_layout
 from swarmlink.runtime.cache import NeighborCache
 from swarmlink.runtime.messages import SUFFIX, VALUE_WIDTH, MessageBatch, MessageKind
 from swarmlink.runtime.neighbors import NeighborEntries
 
-__all__ = ["LawParams", "LawProgram", "LawState", "LawStepOutput"]
+__all__ = ["BudgetPlan", "LawParams", "LawProgram", "LawState", "LawStepOutput", "goal_control"]
 
 #: How often old entries are dropped from the received-value caches (they are ignored
 #: by age in between).
@@ -71,6 +74,35 @@ class LawParams:
     payload_budget_bytes: int = 190
     report_max_age_steps: int = 30
     robustness_every_steps: int = 1
+    compact_payloads: bool = True  # estimator values, records, 2-hop chunks as binary rows
+    flood_budget_fraction: float = 0.6  # with ψ > 0: share of the free bytes for records
+    link_guard: str = "invalid"  # guard robots with an invalid estimate; "always"; "off"
+    guard_fraction: float = 0.8  # guard radius as a fraction of comm_range_m
+    dead_zone: float = 0.0  # |λ̂2 − ε| below this switches u_c off (Ghedini: 0.01)
+    cap_above_epsilon: bool = True  # cap csch² at below_epsilon_gain just above ε
+    goal_speed_mps: float = 0.0  # speed toward the robot's own goal (0: no goal term)
+    goal_slowdown_m: float = 2.0  # the goal term shrinks linearly inside this distance
+
+
+@dataclass(frozen=True)
+class BudgetPlan:
+    """How one packet's bytes are shared, fixed at construction (bytes include prefixes).
+
+    Attributes:
+        estimate_bytes: the per-step estimator message (0: the estimator sends none).
+        records_per_step: flood records per packet, the robot's own included (0: none).
+        record_bytes: bytes the records take at that count.
+        chunk_size: 2-hop neighbour entries per chunk (0 when ψ = 0).
+        chunk_bytes: bytes of a full chunk.
+        total_bytes: the largest packet the program makes (≤ the budget).
+    """
+
+    estimate_bytes: int
+    records_per_step: int
+    record_bytes: int
+    chunk_size: int
+    chunk_bytes: int
+    total_bytes: int
 
 
 @dataclass(frozen=True)
@@ -98,23 +130,144 @@ class LawStepOutput:
     lambda2_estimate: NDArray[np.float64]  # (n,)
     fiedler_estimate: NDArray[np.float64]  # (n,)
     vulnerability: NDArray[np.float64]  # (n,)
+    estimate_valid: NDArray[np.bool_] | None = None  # (n,) the robot acted on its estimate
+
+
+#: 2-hop chunk row on the wire in compact mode: neighbour id, range (m), azimuth (rad).
+CHUNK_LAYOUT = RecordLayout(("u2", "f4", "f4"))
+#: Most neighbour entries per chunk: Buzz float tables (the field encoding), compact rows.
+_MAX_CHUNK_BUZZ = 6
+_MAX_CHUNK_COMPACT = 12
+#: Worst-case decimal digits of an origin id in a Buzz record topic ("<origin>lflood").
+_ID_DIGITS = 5
 
 
 class LawProgram:
-    """Batched step of the control-law program (see the module docstring)."""
+    """Batched step of the control-law program (see the module docstring).
 
-    def __init__(self, estimator, params: LawParams | None = None) -> None:
-        self.estimator = estimator
+    Args:
+        estimator: a λ2 estimator (:mod:`swarmlink.estimation`). If it has
+            ``with_record_budget``, it is specialised to the records that fit a packet.
+        params: law parameters and messaging policy.
+        goals_m: (n, dimension) each local robot's own goal position, or None.
+
+    Raises:
+        ValueError: when the estimator's per-step traffic cannot fit the packet budget.
+    """
+
+    def __init__(self, estimator, params: LawParams | None = None, goals_m=None) -> None:
         self.params = params or LawParams()
+        self.plan = self._plan(estimator)
+        if self.plan.records_per_step and hasattr(estimator, "with_record_budget"):
+            estimator = estimator.with_record_budget(self.plan.records_per_step)
+        self.estimator = estimator
+        self.goals_m = None if goals_m is None else np.asarray(goals_m, dtype=np.float64)
+
+    # -- the packet budget ------------------------------------------------------------
+
+    def _estimate_size(self, width: int) -> int:
+        """Bytes (length prefix included) of the per-step estimator message."""
+        if width == 0:
+            return 0
+        topic = len(SUFFIX[MessageKind.ESTIMATE])
+        if self.params.compact_payloads:
+            size = float32_layout(width).message_size(topic, 1)
+        else:
+            size = codec.float_table_message_size(topic, width)
+        return int(size) + codec.MESSAGE_LENGTH_BYTES
+
+    def _chunk_bytes(self, entries: int) -> int:
+        topic = len(SUFFIX[MessageKind.NEIGHBORS])
+        if self.params.compact_payloads:
+            size = CHUNK_LAYOUT.message_size(topic, entries)
+        else:
+            size = codec.float_table_message_size(topic, 3 * entries)
+        return int(size) + codec.MESSAGE_LENGTH_BYTES
+
+    def record_layout(self, estimator=None) -> RecordLayout:
+        """Wire rows of flood records in compact mode: origin, epoch, the record's floats."""
+        est = estimator or self.estimator
+        layout = getattr(est, "record_layout", None)
+        if layout is not None:
+            return layout
+        width = int(getattr(est, "record_width", 0))
+        return RecordLayout(("u2", "u2") + ("f4",) * width)
+
+    def _records_bytes(self, estimator, count: int) -> int:
+        if count == 0:
+            return 0
+        topic = len(SUFFIX[MessageKind.FLOOD])
+        if self.params.compact_payloads:
+            size = self.record_layout(estimator).message_size(topic, count)
+            return int(size) + codec.MESSAGE_LENGTH_BYTES
+        width = int(getattr(estimator, "record_width", 0))
+        one = codec.float_table_message_size(_ID_DIGITS + topic, width + 1)
+        return count * (int(one) + codec.MESSAGE_LENGTH_BYTES)
+
+    def _plan(self, estimator) -> BudgetPlan:
+        """Share the packet: estimate first, then records and the 2-hop chunk."""
+        p = self.params
+        budget = int(p.payload_budget_bytes)
+        width = int(getattr(estimator, "message_width", 0))
+        rec_width = int(getattr(estimator, "record_width", 0))
+        est_bytes = self._estimate_size(width)
+        free = budget - codec.BUFFER_HEADER_BYTES - est_bytes
+        name = type(estimator).__name__
+        if free < 0:
+            raise ValueError(
+                f"payload budget {budget} B cannot carry {name}'s per-step message "
+                f"({est_bytes} B + {codec.BUFFER_HEADER_BYTES} B header)"
+            )
+        max_chunk = _MAX_CHUNK_COMPACT if p.compact_payloads else _MAX_CHUNK_BUZZ
+        if p.neighbors_per_chunk is not None:
+            max_chunk = int(p.neighbors_per_chunk)
+        records_room = free
+        if rec_width and p.psi > 0:
+            records_room = int(free * p.flood_budget_fraction)
+        records = 0
+        # A packed message carries at most VALUE_WIDTH values.
+        most = VALUE_WIDTH // self.record_layout(estimator).width if p.compact_payloads else 255
+        if rec_width:
+            while records < most and self._records_bytes(estimator, records + 1) <= records_room:
+                records += 1
+            if records == 0:
+                raise ValueError(
+                    f"payload budget {budget} B leaves {records_room} B for {name}'s flood "
+                    f"records, less than one record ({self._records_bytes(estimator, 1)} B)"
+                )
+        rec_bytes = self._records_bytes(estimator, records)
+        chunk = 0
+        if p.psi > 0:
+            room = free - rec_bytes
+            while chunk < max_chunk and self._chunk_bytes(chunk + 1) <= room:
+                chunk += 1
+            if chunk == 0:
+                raise ValueError(
+                    f"payload budget {budget} B leaves {room} B for the 2-hop chunk, less "
+                    f"than one neighbour entry ({self._chunk_bytes(1)} B)"
+                )
+        chunk_bytes = self._chunk_bytes(chunk) if chunk else 0
+        total = codec.BUFFER_HEADER_BYTES + est_bytes + rec_bytes + chunk_bytes
+        return BudgetPlan(est_bytes, records, rec_bytes, chunk, chunk_bytes, total)
+
+    # -- the program ------------------------------------------------------------------
 
     def init(self, ids: NDArray[np.int64], id_span: int, rng: np.random.Generator) -> LawState:
         """``id_span``: one more than the largest robot id of the experiment."""
         ids = np.asarray(ids, dtype=np.int64)
-        est_state = self.estimator.init(ids, rng)
-        first_out = self.estimator.outgoing(est_state)
-        width = first_out.values.shape[1]
+        if getattr(self.estimator, "wants_positions", False):
+            est_state = self.estimator.init(ids, rng, id_span=id_span)
+        else:
+            est_state = self.estimator.init(ids, rng)
+        width = int(getattr(self.estimator, "message_width", 0))
         if id_span * id_span > 2**31:
             raise ValueError("2-hop report keys need robot ids below 46341")
+        if self.params.compact_payloads and id_span > 65536:
+            raise ValueError("compact payloads carry robot ids below 65536")
+        if self.goals_m is not None and self.goals_m.shape != (ids.size, self.params.dimension):
+            raise ValueError(
+                f"goals_m must be ({ids.size}, {self.params.dimension}), got {self.goals_m.shape}"
+            )
         return LawState(
             ids=ids,
             estimator=est_state,
@@ -122,11 +275,9 @@ class LawProgram:
             reports=NeighborCache.empty(2),
             chunk_cursor=np.zeros(ids.size, dtype=np.int64),
             id_span=int(id_span),
-            record_width=int(first_out.records.values.shape[1]),
-            chunk_size=(chunk := self._chunk_size(width)),
-            records_per_step=self._records_per_step(
-                width, int(first_out.records.values.shape[1]), chunk
-            ),
+            record_width=int(getattr(self.estimator, "record_width", 0)),
+            chunk_size=self.plan.chunk_size,
+            records_per_step=self.plan.records_per_step,
             last_u_r=np.zeros((ids.size, self.params.dimension)),
         )
 
@@ -140,6 +291,7 @@ class LawProgram:
         table: NeighborEntries,
         rng: np.random.Generator,
         alive: NDArray[np.bool_] | None = None,
+        own_position_m: NDArray[np.float64] | None = None,
     ) -> tuple[LawState, LawStepOutput]:
         """One control step of every local robot.
 
@@ -150,48 +302,68 @@ class LawProgram:
             table: the neighbour table after this step's receptions.
             rng: for the stochastic robustness threshold.
             alive: (n,) robots that run this step (others send nothing, do not move).
+            own_position_m: (n, ≥ dimension) each robot's own GPS position (ENU, m);
+                needed by position-flooding estimators and the goal term.
         """
         p = self.params
         n = state.ids.size
         dim = p.dimension
         alive = np.ones(n, dtype=bool) if alive is None else alive
+        est = self.estimator
+        own_pos = None
+        if own_position_m is not None:
+            own_pos = np.asarray(own_position_m, dtype=np.float64)[:, :dim]
+        elif getattr(est, "wants_positions", False) or self.goals_m is not None:
+            raise ValueError(f"{type(est).__name__} and goals need own_position_m")
 
         # 1. store receptions.
-        est_rows = np.flatnonzero(inbox.kind == MessageKind.ESTIMATE)
         width = state.estimates.width
-        estimates = state.estimates.merge(
-            inbox_receiver[est_rows],
-            inbox_sender_id[est_rows],
-            inbox.values[est_rows, :width],
-            step_index,
-        )
-        flood_rows = np.flatnonzero(inbox.kind == MessageKind.FLOOD)
-        rec_width = state.record_width
-        records = FloodRecords(
-            receiver=inbox_receiver[flood_rows],
-            origin=inbox.origin[flood_rows],
-            epoch=inbox.epoch[flood_rows],
-            values=inbox.values[flood_rows, :rec_width],
-        )
+        if width:
+            est_rows = np.flatnonzero(inbox.kind == MessageKind.ESTIMATE)
+            estimates = state.estimates.merge(
+                inbox_receiver[est_rows],
+                inbox_sender_id[est_rows],
+                inbox.values[est_rows, :width],
+                step_index,
+            )
+        else:
+            estimates = state.estimates
+        records = self._received_records(state, inbox_receiver, inbox)
+        in_range = table.range_m <= p.comm_range_m
+        if own_pos is not None and getattr(est, "wants_positions", False):
+            records = _with_position_records(records, state.ids, step_index, own_pos, table)
         reports = self._store_reports(state, step_index, inbox_receiver, inbox, inbox_sender_id)
 
         # 2. estimator over the neighbour table (believed links, own range measurements).
-        in_range = table.range_m <= p.comm_range_m
         weights = gaussian_weights(table.range_m[in_range], p.width_m)
-        neighbors = estimates.view(
-            step_index,
-            table.receiver[in_range],
-            table.sender[in_range],
-            weights,
-            n_receivers=n,
-            # Every held value goes in; the estimator applies its own missing-value
-            # policy (it needs the whole believed neighbourhood for its degree).
-            policy=MissingPolicy.HOLD,
-            max_age_steps=p.max_age_steps,
-        )
-        est_state = self.estimator.step(state.estimator, neighbors, records)
-        lambda2 = np.asarray(self.estimator.lambda2(est_state), dtype=np.float64)
-        fiedler = np.asarray(self.estimator.fiedler_entry(est_state), dtype=np.float64)
+        if width:
+            neighbors = estimates.view(
+                step_index,
+                table.receiver[in_range],
+                table.sender[in_range],
+                weights,
+                n_receivers=n,
+                # Every held value goes in; the estimator applies its own missing-value
+                # policy (it needs the whole believed neighbourhood for its degree).
+                policy=MissingPolicy.HOLD,
+                max_age_steps=p.max_age_steps,
+            )
+        else:
+            keep = in_range & (table.age <= p.max_age_steps)
+            neighbors = NeighborValues(
+                table.receiver[keep],
+                table.sender[keep],
+                gaussian_weights(table.range_m[keep], p.width_m),
+                np.zeros((int(keep.sum()), 0)),
+                table.age[keep],
+                n,
+            )
+        est_state = est.step(state.estimator, neighbors, records)
+        lambda2 = np.asarray(est.lambda2(est_state), dtype=np.float64)
+        fiedler = np.asarray(est.fiedler_entry(est_state), dtype=np.float64)
+        valid = np.isfinite(lambda2) & np.isfinite(fiedler)
+        if hasattr(est, "valid"):
+            valid &= np.asarray(est.valid(est_state), dtype=bool)
 
         # 3. control terms.
         tab_rec, tab_off = table.receiver[in_range], table.offset_m[in_range][:, :dim]
@@ -203,28 +375,43 @@ class LawProgram:
         key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
         pos = np.searchsorted(key_tab, key_nb)  # neighbour-table rows are sorted by key
         nb_off = tab_off[pos]
-        lam_safe = np.where(np.isfinite(lambda2), lambda2, 0.0)
-        fied_safe = np.where(np.isfinite(fiedler), fiedler, 0.0)
-        nb_fied = np.asarray(self.estimator.neighbor_fiedler(neighbors), dtype=np.float64)
-        nb_fied = np.where(np.isfinite(nb_fied), nb_fied, 0.0)
+        # u_c needs only v_i − v_j per link, as the robot believes it.
+        if hasattr(est, "edge_fiedler_diff"):
+            diff = np.asarray(est.edge_fiedler_diff(est_state, neighbors), dtype=np.float64)
+        else:
+            nb_fied = np.asarray(est.neighbor_fiedler(neighbors), dtype=np.float64)
+            diff = fiedler[neighbors.receiver] - nb_fied
+        # Only valid estimates act (issue 7): others get no u_c and the link guard.
+        diff = np.where(np.isfinite(diff) & valid[neighbors.receiver], diff, 0.0)
+        lam_safe = np.where(valid, lambda2, np.inf)
         u_c = connectivity_control(
             neighbors.receiver,
             nb_off,
             lam_safe,
-            fied_safe,
-            nb_fied,
+            np.zeros(n),
+            -diff,
             p.width_m,
             p.epsilon,
             n,
             comm_range_m=p.comm_range_m,
             below_epsilon_gain=p.below_epsilon_gain,
+            dead_zone=p.dead_zone,
+            cap_above_epsilon=p.cap_above_epsilon,
         )
         if p.psi > 0 and step_index % p.robustness_every_steps == 0:
             terms = self._robustness(state, reports, step_index, table, in_range, rng)
             u_r, vulnerability = p.robustness_gain * terms.u_r, terms.vulnerability
         else:
             u_r, vulnerability = state.last_u_r, np.full(n, np.nan)
-        u = combined_control(u_c, u_r, u_lj, p.sigma, p.psi, p.zeta, p.v_max_mps)
+        u = combined_control(u_c, u_r, u_lj, p.sigma, p.psi, p.zeta, None)
+        if self.goals_m is not None and p.goal_speed_mps > 0:
+            u = u + goal_control(own_pos, self.goals_m, p.goal_speed_mps, p.goal_slowdown_m)
+        u = saturate(u, p.v_max_mps)
+        if p.link_guard != "off":
+            active = np.ones(n, dtype=bool) if p.link_guard == "always" else ~valid
+            u = link_guard(
+                tab_rec, tab_off, u, n, p.guard_fraction * p.comm_range_m, active=active
+            )
         u = np.where(alive[:, None], u, 0.0)
 
         # 4. outgoing messages.
@@ -235,46 +422,42 @@ class LawProgram:
             estimator=est_state,
             estimates=(
                 estimates.purge(step_index - 4 * max(p.max_age_steps, 1))
-                if step_index % _PURGE_EVERY_STEPS == 0
+                if width and step_index % _PURGE_EVERY_STEPS == 0
                 else estimates
             ),
             reports=reports,
             chunk_cursor=cursor,
             last_u_r=u_r,
         )
-        return new_state, LawStepOutput(messages, u, lambda2, fiedler, vulnerability)
+        return new_state, LawStepOutput(messages, u, lambda2, fiedler, vulnerability, valid)
 
     # -- pieces ---------------------------------------------------------------------
 
-    def _records_per_step(self, estimate_width: int, record_width: int, chunk: int) -> int:
-        """Flood records per packet (≥ 1: the robot's own) that fit beside the rest."""
-        topic_est = len(SUFFIX[MessageKind.ESTIMATE])
-        topic_nb = len(SUFFIX[MessageKind.NEIGHBORS])
-        used = codec.BUFFER_HEADER_BYTES + codec.MESSAGE_LENGTH_BYTES
-        used += int(codec.float_table_message_size(topic_est, estimate_width))
-        if self.params.psi > 0:
-            used += codec.MESSAGE_LENGTH_BYTES
-            used += int(codec.float_table_message_size(topic_nb, 3 * chunk))
-        # Worst case: a five-digit origin id in the record's topic.
-        record = codec.MESSAGE_LENGTH_BYTES + int(
-            codec.float_table_message_size(5 + len(SUFFIX[MessageKind.FLOOD]), record_width + 1)
+    def _received_records(self, state, inbox_receiver, inbox) -> FloodRecords:
+        """Flood records delivered this step (one per message, or packed rows)."""
+        rows = np.flatnonzero(inbox.kind == MessageKind.FLOOD)
+        rec_width = state.record_width
+        if rows.size == 0 or rec_width == 0:
+            return FloodRecords.empty(max(rec_width, 1))
+        if not self.params.compact_payloads:
+            return FloodRecords(
+                receiver=inbox_receiver[rows],
+                origin=inbox.origin[rows],
+                epoch=inbox.epoch[rows],
+                values=inbox.values[rows, :rec_width],
+            )
+        row_w = rec_width + 2
+        per_msg = inbox.n_values[rows] // row_w
+        most = int(per_msg.max())
+        flat = inbox.values[rows, : most * row_w].reshape(rows.size, most, row_w)
+        ok = np.arange(most)[None, :] < per_msg[:, None]
+        packed = flat[ok]
+        return FloodRecords(
+            receiver=np.repeat(inbox_receiver[rows], per_msg),
+            origin=packed[:, 0].astype(np.int64),
+            epoch=packed[:, 1].astype(np.int64),
+            values=packed[:, 2:],
         )
-        return max(1, (self.params.payload_budget_bytes - used) // record)
-
-    def _chunk_size(self, estimate_width: int) -> int:
-        """Neighbour entries per chunk: the most that fit one packet beside the estimate."""
-        if self.params.neighbors_per_chunk is not None:
-            return int(self.params.neighbors_per_chunk)
-        topic_est = len(SUFFIX[MessageKind.ESTIMATE])
-        topic_nb = len(SUFFIX[MessageKind.NEIGHBORS])
-        fixed = codec.BUFFER_HEADER_BYTES + codec.MESSAGE_LENGTH_BYTES
-        fixed += int(codec.float_table_message_size(topic_est, estimate_width))
-        best = 1
-        for m in range(1, VALUE_WIDTH // 3 + 1):
-            chunk = int(codec.float_table_message_size(topic_nb, 3 * m))
-            if fixed + codec.MESSAGE_LENGTH_BYTES + chunk <= self.params.payload_budget_bytes:
-                best = m
-        return best
 
     def _store_reports(self, state, step_index, inbox_receiver, inbox, inbox_sender_id):
         rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
@@ -337,49 +520,79 @@ class LawProgram:
         out: Broadcast = self.estimator.outgoing(est_state)
         senders = np.flatnonzero(alive)
         k = out.values.shape[1]
-        batches = [
-            MessageBatch.build(
-                sender=senders,
-                kind=MessageKind.ESTIMATE,
-                origin=state.ids[senders],
-                values=out.values[senders],
-                size=codec.float_table_message_size(len(SUFFIX[MessageKind.ESTIMATE]), k),
-            )
-        ]
-        rec = out.records
-        if rec.n_records:
-            # Own record first, then relays/re-sends, at most what one packet carries
-            # beside the estimate and the 2-hop chunk: the rest would only pile up in the
-            # FIFO (lost relays are repaired by the estimator's round-robin re-sends).
-            own = rec.origin == state.ids[rec.receiver]
-            order = np.lexsort((~own, rec.receiver))
-            counts = np.bincount(rec.receiver, minlength=state.ids.size)
-            first = np.cumsum(counts) - counts
-            rank = np.empty(rec.n_records, dtype=np.int64)
-            rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
-            from_alive = alive[rec.receiver] & (rank < state.records_per_step)
-            from_alive = from_alive[order]
-            rec = FloodRecords(
-                rec.receiver[order], rec.origin[order], rec.epoch[order], rec.values[order]
-            )
-            r_w = rec.values.shape[1]
+        batches = []
+        if k:
+            values = out.values[senders]
+            topic = len(SUFFIX[MessageKind.ESTIMATE])
+            if p.compact_payloads:
+                layout = float32_layout(k)
+                values, size = layout.quantize(values), layout.message_size(topic, 1)
+            else:
+                size = codec.float_table_message_size(topic, k)
             batches.append(
                 MessageBatch.build(
-                    sender=rec.receiver[from_alive],
-                    kind=MessageKind.FLOOD,
-                    origin=rec.origin[from_alive],
-                    values=rec.values[from_alive],
-                    epoch=rec.epoch[from_alive],
-                    # Topic "<origin>lflood", value a table of epoch + the record's floats.
-                    size=codec.float_table_message_size(
-                        codec.id_topic_nbytes(rec.origin[from_alive], SUFFIX[MessageKind.FLOOD]),
-                        r_w + 1,
-                    ),
+                    sender=senders,
+                    kind=MessageKind.ESTIMATE,
+                    origin=state.ids[senders],
+                    values=values,
+                    size=size,
                 )
             )
+        rec = out.records
+        if rec.n_records and state.records_per_step:
+            batches.append(self._record_messages(state, rec, alive))
         if p.psi > 0:
             batches.append(self._neighbor_chunks(state, table, senders))
         return MessageBatch.concat(batches)
+
+    def _record_messages(self, state, rec: FloodRecords, alive) -> MessageBatch:
+        """This step's flood records, at most ``records_per_step`` per robot (own first).
+
+        The budget plan guarantees they fit the packet beside the estimate and the 2-hop
+        chunk, so nothing piles up in the FIFO; estimators that know the cap
+        (``with_record_budget``) choose their own records, others are cut here.
+        """
+        n = state.ids.size
+        own = rec.origin == state.ids[rec.receiver]
+        order = np.lexsort((~own, rec.receiver))
+        counts = np.bincount(rec.receiver, minlength=n)
+        first = np.cumsum(counts) - counts
+        rank = np.empty(rec.n_records, dtype=np.int64)
+        rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
+        send = (alive[rec.receiver] & (rank < state.records_per_step))[order]
+        sender = rec.receiver[order][send]
+        origin, epoch = rec.origin[order][send], rec.epoch[order][send]
+        values = rec.values[order][send]
+        topic = SUFFIX[MessageKind.FLOOD]
+        if not self.params.compact_payloads:
+            # Topic "<origin>lflood", value a table of epoch + the record's floats.
+            return MessageBatch.build(
+                sender=sender,
+                kind=MessageKind.FLOOD,
+                origin=origin,
+                values=values,
+                epoch=epoch,
+                size=codec.float_table_message_size(
+                    codec.id_topic_nbytes(origin, topic), values.shape[1] + 1
+                ),
+            )
+        # One message per robot: its records as binary rows (origin, epoch, floats).
+        layout = self.record_layout()
+        rows = layout.quantize(np.column_stack([origin, epoch, values]))
+        per = np.bincount(sender, minlength=n)
+        who = np.flatnonzero(per)
+        most = int(per.max(initial=0))
+        packed = np.full((who.size, most, layout.width), np.nan)
+        slot = np.arange(sender.size) - (np.cumsum(per) - per)[sender]
+        packed[np.searchsorted(who, sender), slot] = rows
+        return MessageBatch.build(
+            sender=who,
+            kind=MessageKind.FLOOD,
+            origin=state.ids[who],
+            values=packed.reshape(who.size, most * layout.width),
+            n_values=per[who] * layout.width,
+            size=layout.message_size(len(topic), per[who]),
+        )
 
     def _neighbor_chunks(self, state, table, senders) -> MessageBatch:
         """Each sender's next ``neighbors_per_chunk`` table entries, round-robin."""
@@ -401,11 +614,63 @@ class LawProgram:
         values[:, :, 0] = np.where(valid, table.sender[rows], np.nan)
         values[:, :, 1] = np.where(valid, table.range_m[rows], np.nan)
         values[:, :, 2] = np.where(valid, table.azimuth_rad[rows], np.nan)
+        topic = SUFFIX[MessageKind.NEIGHBORS]
+        if self.params.compact_payloads:
+            flat = values.reshape(-1, 3)
+            ok = valid.ravel()
+            flat[ok] = CHUNK_LAYOUT.quantize(flat[ok])
+            values = flat.reshape(has.size, m, 3)
+            size = CHUNK_LAYOUT.message_size(len(topic), take)
+        else:
+            size = codec.float_table_message_size(len(topic), 3 * take)
         return MessageBatch.build(
             sender=has,
             kind=MessageKind.NEIGHBORS,
             origin=state.ids[has],
             values=values.reshape(has.size, 3 * m),
             n_values=3 * take,
-            size=codec.float_table_message_size(len(SUFFIX[MessageKind.NEIGHBORS]), 3 * take),
+            size=size,
         )
+
+
+def goal_control(
+    position_m: NDArray[np.float64],
+    goals_m: NDArray[np.float64],
+    speed_mps: float,
+    slowdown_m: float,
+) -> NDArray[np.float64]:
+    """(n, m) velocity toward each robot's goal: ``speed`` far away, linear inside
+    ``slowdown_m`` (0 at the goal)."""
+    to_goal = goals_m - position_m
+    dist = np.linalg.norm(to_goal, axis=1)
+    scale = speed_mps * np.minimum(dist / max(slowdown_m, 1e-9), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(dist[:, None] > 0, to_goal / np.maximum(dist, 1e-300)[:, None], 0.0)
+    return unit * scale[:, None]
+
+
+def _with_position_records(
+    records: FloodRecords,
+    ids: NDArray[np.int64],
+    step_index: int,
+    own_pos: NDArray[np.float64],
+    table: NeighborEntries,
+) -> FloodRecords:
+    """Add what the robot's own sensors give a position flood: its own GPS fix (stamp =
+    now) and each neighbour's header position (own fix + measured offset, stamped with
+    that packet's step)."""
+    n, dim = own_pos.shape
+    local = np.arange(n)
+    own_vals = own_pos
+    nb_vals = own_pos[table.receiver] + table.offset_m[:, :dim]
+    width = records.values.shape[1] if records.n_records else dim
+    if width != dim:
+        raise ValueError(f"position records have {dim} values, received records have {width}")
+    return FloodRecords(
+        receiver=np.concatenate([records.receiver, local, table.receiver]),
+        origin=np.concatenate([records.origin, ids, table.sender]),
+        epoch=np.concatenate(
+            [records.epoch, np.full(n, step_index, dtype=np.int64), step_index - table.age]
+        ),
+        values=np.concatenate([records.values.reshape(-1, dim), own_vals, nb_vals]),
+    )

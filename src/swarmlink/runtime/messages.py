@@ -18,8 +18,9 @@ from numpy.typing import NDArray
 
 __all__ = ["SUFFIX", "VALUE_WIDTH", "MessageBatch", "MessageKind", "PayloadStore"]
 
-#: Float values a message can carry (the widest kind: a law neighbour-list chunk).
-VALUE_WIDTH = 19
+#: Float values a message can carry (the widest kind: packed flood records, e.g. up to
+#: 24 position records of 4 values, or 12 compact 2-hop entries of 3).
+VALUE_WIDTH = 96
 
 
 class MessageKind(IntEnum):

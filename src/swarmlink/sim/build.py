@@ -8,8 +8,11 @@ import numpy as np
 
 from swarmlink import graph
 from swarmlink.estimation import (
+    FloodedState,
+    FloodedStateParams,
     MissingPolicy,
     Oracle,
+    OracleParams,
     PIConsensus,
     PIConsensusParams,
     PowerIteration,
@@ -29,7 +32,14 @@ from swarmlink.sim.failures import failure_times_from_scenario
 from swarmlink.sim.scenario import Scenario, initial_positions, stream_rng
 from swarmlink.sim.trajectories import trajectory_from_scenario
 
-__all__ = ["build_channel", "build_engine", "build_estimator", "n_steps", "true_graph_range_m"]
+__all__ = [
+    "build_channel",
+    "build_engine",
+    "build_estimator",
+    "goal_positions",
+    "n_steps",
+    "true_graph_range_m",
+]
 
 
 def n_steps(scenario: Scenario) -> int:
@@ -119,6 +129,19 @@ def build_estimator(scenario: Scenario):
                 max_age_steps=est.max_age_steps,
             )
         )
+    if est.kind == "flooded_state":
+        c = est.flooded_state
+        lw = scenario.law
+        return FloodedState(
+            FloodedStateParams(
+                comm_range_m=lw.comm_range_m,
+                width_m=graph.weight_width(lw.comm_range_m, lw.edge_weight),
+                dimension=scenario.robots.dimension,
+                record_max_age_steps=c.record_max_age_steps,
+                settle_steps=c.settle_steps,
+                cluster_rel_tol=c.cluster_rel_tol,
+            )
+        )
     if est.kind == "power_iteration":
         c = est.power_iteration
         return PowerIteration(
@@ -132,7 +155,30 @@ def build_estimator(scenario: Scenario):
                 max_age_steps=est.max_age_steps,
             )
         )
-    return Oracle()
+    return Oracle(OracleParams(true_graph=est.oracle.graph == "true"))
+
+
+def goal_positions(scenario: Scenario, start_m: np.ndarray) -> np.ndarray | None:
+    """(N, dimension) each robot's goal, or None (``goals.kind = "none"``).
+
+    Dispersal: ``spread_m`` from the initial centroid along the direction of the robot's
+    start position (robots at the centroid get evenly spread directions).
+    """
+    goals = scenario.goals
+    if goals.kind == "none":
+        return None
+    if goals.kind == "explicit":
+        return np.asarray(goals.positions, dtype=np.float64)
+    start = np.asarray(start_m, dtype=np.float64)
+    centre = start.mean(axis=0)
+    away = start - centre
+    norm = np.linalg.norm(away, axis=1)
+    n = start.shape[0]
+    angle = 2.0 * np.pi * np.arange(n) / max(n, 1)
+    fallback = np.zeros_like(away)
+    fallback[:, 0], fallback[:, 1] = np.cos(angle), np.sin(angle)
+    unit = np.where(norm[:, None] > 1e-9, away / np.maximum(norm, 1e-300)[:, None], fallback)
+    return centre + goals.spread_m * unit
 
 
 def build_engine(scenario: Scenario) -> Engine:
@@ -240,7 +286,16 @@ def build_engine(scenario: Scenario) -> Engine:
                 missing_policy=MissingPolicy(scenario.estimator.missing_policy),
                 max_age_steps=scenario.estimator.max_age_steps,
                 payload_budget_bytes=stack.effective_budget_bytes,
+                compact_payloads=scenario.estimator.encoding == "compact",
+                flood_budget_fraction=lw.flood_budget_fraction,
+                link_guard=lw.link_guard,
+                guard_fraction=lw.guard_fraction,
+                dead_zone=lw.dead_zone,
+                cap_above_epsilon=lw.cap_above_epsilon,
+                goal_speed_mps=scenario.goals.speed_mps,
+                goal_slowdown_m=scenario.goals.slowdown_m,
             ),
+            goals_m=goal_positions(scenario, start),
         )
 
     return Engine(

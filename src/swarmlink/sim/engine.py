@@ -23,7 +23,7 @@ estimators are the library's kernels.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -264,6 +264,20 @@ class Engine:
             )
             outgoing.append(out)
         if self.law is not None:
+            oracle_params = getattr(self.law.estimator, "params", None)
+            if getattr(oracle_params, "true_graph", False):
+                # The oracle baseline reads the truth (never a decentralized estimator).
+                edges = self.true_graph(self.law.params.comm_range_m)
+                pos = self.positions[:, : self.dimension]
+                weights = graph.gaussian_weights(
+                    graph.edge_distances(edges, pos), self.law.params.width_m
+                )
+                self.law_state = replace(
+                    self.law_state,
+                    estimator=self.law.estimator.set_graph(
+                        self.law_state.estimator, edges, weights
+                    ),
+                )
             self.law_state, law_out = self.law.step(
                 self.law_state,
                 k,
@@ -273,6 +287,7 @@ class Engine:
                 entries,
                 self.rng,
                 alive,
+                own_position_m=self.positions,
             )
             outgoing.append(law_out.messages)
             self.last_law_output = law_out

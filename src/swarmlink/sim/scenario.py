@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from swarmlink.estimation import PIConsensusParams, PowerIterationParams
+from swarmlink.estimation import FloodedStateParams, PIConsensusParams, PowerIterationParams
 
 __all__ = [
     "CHANNEL_PRESET_NAMES",
@@ -78,6 +78,7 @@ _PRESET_DIR = "presets"
 
 
 _PI_DEFAULTS = PowerIterationParams()
+_FS_DEFAULTS = FloodedStateParams()
 _PC_DEFAULTS = PIConsensusParams()
 
 
@@ -301,6 +302,33 @@ class LawConfig(_Section):
         "steps",
         ge=1,
     )
+    dead_zone: float = _field(
+        0.0,
+        "u_c is off while |λ̂2 − ε| is below this (Ghedini's published law: 0.01)",
+        "-",
+        ge=0,
+    )
+    cap_above_epsilon: bool = _field(
+        True,
+        "Cap csch²(λ̂2 − ε) at below_epsilon_gain just above ε (false: Ghedini's uncapped "
+        "csch² above ε)",
+    )
+    link_guard: Literal["invalid", "always", "off"] = _field(
+        "invalid",
+        "Robots whose λ2 estimate is not valid may not move away from a neighbour farther "
+        "than guard_fraction·comm_range_m ('always': every robot; 'off': never)",
+    )
+    guard_fraction: float = _field(
+        0.8, "Link-guard radius as a fraction of comm_range_m", "-", gt=0, le=1
+    )
+    flood_budget_fraction: float = _field(
+        0.6,
+        "With ψ > 0: share of a packet's free bytes (after the estimate) given to flood "
+        "records; the 2-hop chunk gets the rest",
+        "-",
+        gt=0,
+        lt=1,
+    )
 
     @field_validator("threshold", mode="before")
     @classmethod
@@ -398,16 +426,59 @@ class OracleConfig(_Section):
     """Central eigendecomposition, for baselines and tests (SPEC §4.3)."""
 
     graph: Literal["true", "believed"] = _field(
-        "true", "Graph the oracle decomposes: ground truth, or what the robots believe"
+        "true",
+        "Graph the oracle decomposes: ground truth (the disk graph of the true positions at "
+        "law.comm_range_m), or what the robots believe (their neighbour tables)",
+    )
+
+    @field_validator("graph", mode="before")
+    @classmethod
+    def _graph_from_bool(cls, value: Any) -> Any:
+        # `--set estimator.oracle.graph=true` parses as a TOML boolean.
+        if value is True:
+            return "true"
+        if value is False:
+            return "believed"
+        return value
+
+
+class FloodedStateConfig(_Section):
+    """Flooded positions decomposed on board (SPEC §4.3). Defaults are
+    :class:`swarmlink.estimation.FloodedStateParams`'."""
+
+    record_max_age_steps: int = _field(
+        _FS_DEFAULTS.record_max_age_steps,
+        "A position record older than this is forgotten (its robot leaves the believed graph)",
+        "steps",
+        ge=1,
+        le=30000,
+    )
+    settle_steps: int = _field(
+        _FS_DEFAULTS.settle_steps,
+        "Steps the set of robots a robot holds must stay unchanged before its estimate is valid",
+        "steps",
+        ge=0,
+    )
+    cluster_rel_tol: float = _field(
+        _FS_DEFAULTS.cluster_rel_tol,
+        "Eigenvalues within this fraction of λ2 are one cluster (u_c follows their mean)",
+        "-",
+        ge=0,
+        lt=1,
     )
 
 
 class EstimatorConfig(_Section):
     """Which λ2 estimator runs on the robots and how it treats missing values."""
 
-    kind: Literal["power_iteration", "pi_consensus", "oracle", "none"] = _field(
+    kind: Literal["flooded_state", "power_iteration", "pi_consensus", "oracle", "none"] = _field(
         "pi_consensus",
         "λ2 estimator; 'none' = no estimator (scripted mode only: traffic emulation)",
+    )
+    encoding: Literal["compact", "buzz"] = _field(
+        "compact",
+        "Wire format of estimator values, flood records and 2-hop chunks: binary rows in "
+        "one Buzz string (float32, 16-bit ids), or Buzz float tables (9 bytes a float)",
     )
     missing_policy: Literal["hold", "drop"] = _field(
         "hold",
@@ -424,6 +495,9 @@ class EstimatorConfig(_Section):
         default_factory=PIConsensusConfig, description="PI-consensus parameters"
     )
     oracle: OracleConfig = Field(default_factory=OracleConfig, description="Oracle parameters")
+    flooded_state: FloodedStateConfig = Field(
+        default_factory=FloodedStateConfig, description="Flooded-state parameters"
+    )
 
 
 # ---------------------------------------------------------------------------- radio
@@ -696,6 +770,41 @@ class FailuresConfig(_Section):
 # ----------------------------------------------------------------------- trajectory
 
 
+class GoalsConfig(_Section):
+    """Per-robot goals, a task that pulls the swarm apart (issue 7: the law must hold it).
+
+    ``dispersal``: robot i's goal lies ``spread_m`` from the initial centroid, in the
+    direction of its initial position (a ring when robots start around the centre):
+    goals spread beyond the communication range, so without u_c the swarm splits.
+    """
+
+    kind: Literal["none", "dispersal", "explicit"] = _field(
+        "none", "Goals: none, radial dispersal from the start centroid, or the explicit list"
+    )
+    speed_mps: float = _field(
+        0.5, "Speed of the goal term far from the goal (added before saturation)", "m/s", ge=0
+    )
+    spread_m: float = _field(
+        60.0, "Dispersal: distance of every goal from the initial centroid", "m", gt=0, le=1e6
+    )
+    slowdown_m: float = _field(
+        2.0, "The goal term shrinks linearly to 0 inside this distance of the goal", "m", gt=0
+    )
+    positions: tuple[tuple[float, ...], ...] | None = _field(
+        None, "Explicit goals: one [x, y(, z)] per robot", "m"
+    )
+
+    @model_validator(mode="after")
+    def _explicit(self) -> GoalsConfig:
+        if (self.kind == "explicit") != (self.positions is not None):
+            raise ValueError("positions: given exactly when kind = 'explicit'")
+        if self.positions is not None:
+            for k, row in enumerate(self.positions):
+                if not all(math.isfinite(c) for c in row):
+                    raise ValueError(f"positions[{k}] = {_show(list(row))}: must be finite")
+        return self
+
+
 class TrajectoryConfig(_Section):
     """Scripted motion (mode = 'scripted'); ignored in law mode."""
 
@@ -802,6 +911,7 @@ class Scenario(_Section):
     neighbors: NeighborsConfig = Field(default_factory=NeighborsConfig, description="Neighbours")
     traffic: TrafficConfig = Field(default_factory=TrafficConfig, description="Traffic emulation")
     failures: FailuresConfig = Field(default_factory=FailuresConfig, description="Failures")
+    goals: GoalsConfig = Field(default_factory=GoalsConfig, description="Per-robot goals")
     trajectory: TrajectoryConfig = Field(
         default_factory=TrajectoryConfig, description="Scripted trajectory"
     )
@@ -857,6 +967,19 @@ class Scenario(_Section):
             raise ValueError(
                 f"script = {_show(self.script)}: a script is given exactly when mode = 'script'"
             )
+        goals = self.goals
+        if goals.positions is not None:
+            if len(goals.positions) != n:
+                raise ValueError(
+                    f"goals.positions: has {len(goals.positions)} entries but robots.count = {n}"
+                )
+            for k, row in enumerate(goals.positions):
+                if len(row) != self.robots.dimension:
+                    raise ValueError(
+                        f"goals.positions[{k}]: must have {self.robots.dimension} coordinates"
+                    )
+        if goals.kind != "none" and self.mode != "law":
+            raise ValueError(f"goals.kind = {goals.kind!r}: goals need mode = 'law'")
         traj = self.trajectory
         if traj.kind == "waypoints":
             dim = self.robots.dimension

@@ -1,0 +1,412 @@
+"""Flooded state: every robot floods its position, builds the graph it believes, and
+decomposes it locally (SPEC §4.3) — the baseline a practitioner tries first.
+
+Per robot the state is a table of the freshest ``(origin, stamp, position)`` record it
+holds per robot id. Each step a robot
+
+1. merges the records it received: flooded ones, plus what its own sensors and packet
+   headers give (its own GPS position with stamp = now; each neighbour's header position
+   with the stamp of its last packet) — the law program adds those as records;
+2. forgets records older than ``record_max_age_steps`` (failed or departed robots leave
+   its graph after that long);
+3. builds the disk graph of the remembered positions (range R, Gaussian weights of SPEC
+   §2, the same link model as the control law) and computes its exact eigenvalues and
+   eigenvectors (batched LAPACK ``eigh``);
+4. sends (:meth:`FloodedState.outgoing`) its own record and up to
+   ``records_per_step − 1`` others: records that changed since it last relayed that
+   origin, the origin relayed longest ago first (round-robin over the news, so far
+   robots are not starved by near ones whose records change every step).
+
+Its only error is staleness: a record ``h`` hops away is about ``h·(N − 1)/(K − 1)``
+steps old with K records per packet, so λ̂2 is the λ2 of where the robots were a few
+steps ago. Traffic is O(N) per robot per step; the decomposition is O(N³) per robot.
+
+Sign convention (shared by all robots and the oracle, :func:`swarmlink.graph.fiedler`):
+each eigenvector's first non-negligible entry in robot-id order is positive. u_c does not
+need it: a robot reads both its own and its neighbours' entries from its own
+decomposition, and u_c uses only ``(v_i − v_j)²``. When λ2 is (nearly) repeated
+(``λ_k − λ2 ≤ cluster_rel_tol·λ2``, Ghedini layout 1 has λ2 ≈ λ3) the Fiedler vector is
+not defined and flips between steps; :meth:`FloodedState.edge_fiedler_diff` then gives
+the root-mean-square of ``v_i − v_j`` over the cluster's eigenvectors, whose square is
+the gradient of the cluster's mean eigenvalue — smooth, sign-free and equal to the
+simple-eigenvalue formula when there is no cluster.
+
+Validity (:meth:`FloodedState.valid`): the robot reports its estimate usable when its
+believed graph has ≥ 2 robots and is connected, and the set of origins it holds has not
+changed for ``settle_steps`` steps (a rising origin count means the flood is still
+arriving; a falling one, that robots left). At the start every robot is invalid until the
+flood has covered the swarm.
+
+Stamps are the origins' step counters; robots start counting together (GPS time in the
+field, the common engine step here), so a receiver knows a record's age.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmlink.estimation.base import Broadcast, FloodRecords, NeighborValues
+from swarmlink.radio.compact import RecordLayout, unwrap_u16
+
+__all__ = ["FloodedState", "FloodedStateParams", "FloodedStateState"]
+
+#: Diagonal given to padding slots of the batched Laplacians: far above any real
+#: eigenvalue, so the padding's eigenvalues sort last and never mix with the graph's.
+_PAD_DIAGONAL = 1e9
+#: Largest batch of (robots × slots²) Laplacian entries decomposed at once.
+_BATCH_ENTRIES = 4_000_000
+
+
+@dataclass(frozen=True)
+class FloodedStateParams:
+    """Parameters of :class:`FloodedState`.
+
+    Attributes:
+        comm_range_m: link range R of the believed graph (the control law's).
+        width_m: Gaussian weight width s (SPEC §2).
+        dimension: 2 or 3 (coordinates per record).
+        records_per_step: K, records per packet including the robot's own (None: all it
+            holds; the law program sets it to what fits its packet budget).
+        record_max_age_steps: a record older than this is forgotten (its robot leaves the
+            believed graph). Must exceed the flood's staleness, ~diameter·N/K steps.
+        settle_steps: steps the set of held origins must stay unchanged before the
+            estimate is reported valid.
+        cluster_rel_tol: eigenvalues within ``tol·λ2`` of λ2 count as one cluster.
+        max_cluster: most eigenvectors in a cluster.
+    """
+
+    comm_range_m: float = 16.0
+    width_m: float = 8.918
+    dimension: int = 2
+    records_per_step: int | None = None
+    record_max_age_steps: int = 30
+    settle_steps: int = 10
+    cluster_rel_tol: float = 0.05
+    max_cluster: int = 3
+
+    def __post_init__(self) -> None:
+        if not (self.comm_range_m > 0 and np.isfinite(self.comm_range_m)):
+            raise ValueError(f"comm_range_m must be finite and > 0, got {self.comm_range_m}")
+        if not (self.width_m > 0 and np.isfinite(self.width_m)):
+            raise ValueError(f"width_m must be finite and > 0, got {self.width_m}")
+        if self.dimension not in (2, 3):
+            raise ValueError(f"dimension must be 2 or 3, got {self.dimension}")
+        if self.records_per_step is not None and self.records_per_step < 1:
+            raise ValueError(f"records_per_step must be ≥ 1, got {self.records_per_step}")
+        if self.record_max_age_steps < 1 or self.settle_steps < 0:
+            raise ValueError("record_max_age_steps must be ≥ 1 and settle_steps ≥ 0")
+        if not 0 <= self.cluster_rel_tol < 1 or self.max_cluster < 1:
+            raise ValueError("cluster_rel_tol must lie in [0, 1) and max_cluster ≥ 1")
+
+
+@dataclass(frozen=True)
+class FloodedStateState:
+    """Per local robot (n rows) over robot-id slots (S = id span).
+
+    Attributes:
+        robot_id: (n,) global ids.
+        step: (n,) steps done.
+        stamp: (n, S) origin stamp of the held record (−1: none).
+        position: (n, S, m) the record's position (ENU, m).
+        last_relay: (n, S) step at which the robot last sent that origin's record.
+        sent_stamp: (n, S) stamp of the record it sent then (−1: never).
+        n_origins: (n,) origins in the last decomposed graph.
+        settled_since: (n,) step since which that set has not changed.
+        origin_hash: (n,) fingerprint of that set (detects swaps at equal counts).
+        lambda2: (n,) λ2 of the believed graph (NaN before the first).
+        connected: (n,) the believed graph is connected.
+        vectors: (n, S, c) the cluster's unit eigenvectors over id slots (0 off-graph).
+        cluster: (n,) eigenvectors in the cluster (1 = simple λ2).
+        mean_age: (n,) mean age of the records used (steps; a staleness diagnostic).
+    """
+
+    robot_id: NDArray[np.int64]
+    step: NDArray[np.int64]
+    stamp: NDArray[np.int64]
+    position: NDArray[np.float64]
+    last_relay: NDArray[np.int64]
+    sent_stamp: NDArray[np.int64]
+    n_origins: NDArray[np.int64]
+    settled_since: NDArray[np.int64]
+    origin_hash: NDArray[np.uint64]
+    lambda2: NDArray[np.float64]
+    connected: NDArray[np.bool_]
+    vectors: NDArray[np.float64]
+    cluster: NDArray[np.int64]
+    mean_age: NDArray[np.float64]
+
+    @property
+    def n_local(self) -> int:
+        return int(self.robot_id.size)
+
+    @property
+    def id_span(self) -> int:
+        return int(self.stamp.shape[1])
+
+
+class FloodedState:
+    """Flooded positions + local exact decomposition (see the module docstring)."""
+
+    topic = "fstate"
+    record_topic = "fstate"
+    message_width = 0
+    wants_positions = True
+
+    def __init__(self, params: FloodedStateParams | None = None) -> None:
+        self.params = params or FloodedStateParams()
+        dim = self.params.dimension
+        #: Wire layout of a record: origin id, stamp (mod 2^16), position (float32).
+        self.record_layout = RecordLayout(
+            ("u2", "u2") + ("f4",) * dim, wrap=(False, True) + (False,) * dim
+        )
+        self.record_width = dim
+
+    def with_record_budget(self, records_per_step: int) -> FloodedState:
+        """The same estimator sending at most ``records_per_step`` records per step."""
+        return FloodedState(replace(self.params, records_per_step=int(records_per_step)))
+
+    # -- protocol -------------------------------------------------------------------
+
+    def init(
+        self, robot_ids: NDArray[np.int64], rng: np.random.Generator, id_span: int | None = None
+    ) -> FloodedStateState:
+        """Empty tables over ids ``0..id_span−1`` (default: the largest id + 1)."""
+        ids = np.asarray(robot_ids, dtype=np.int64).ravel()
+        if np.unique(ids).size != ids.size:
+            raise ValueError("robot_ids must be unique")
+        span = int(ids.max(initial=-1)) + 1 if id_span is None else int(id_span)
+        if ids.size and ids.max() >= span:
+            raise ValueError(f"id_span = {span} must exceed the largest robot id {ids.max()}")
+        n, dim, c = ids.size, self.params.dimension, self.params.max_cluster
+        minus = np.full((n, span), -1, dtype=np.int64)
+        return FloodedStateState(
+            robot_id=ids,
+            step=np.zeros(n, dtype=np.int64),
+            stamp=minus.copy(),
+            position=np.zeros((n, span, dim)),
+            last_relay=minus.copy(),
+            sent_stamp=minus.copy(),
+            n_origins=np.zeros(n, dtype=np.int64),
+            settled_since=np.zeros(n, dtype=np.int64),
+            origin_hash=np.zeros(n, dtype=np.uint64),
+            lambda2=np.full(n, np.nan),
+            connected=np.zeros(n, dtype=bool),
+            vectors=np.zeros((n, span, c)),
+            cluster=np.ones(n, dtype=np.int64),
+            mean_age=np.full(n, np.nan),
+        )
+
+    def _selection(self, state: FloodedStateState) -> tuple[NDArray, NDArray]:
+        """(robot, origin) pairs sent this step, grouped by robot, own record first."""
+        n, span = state.n_local, state.id_span
+        held = state.stamp >= 0
+        own = np.zeros_like(held)
+        own[np.arange(n), state.robot_id] = True
+        news = held & (state.stamp > state.sent_stamp) & ~own
+        # Own first, then news relayed longest ago, then the freshest; a flat sort key.
+        big = np.int64(1) << np.int64(40)
+        key = np.where(own, -big, np.where(news, state.last_relay, big + (big - state.stamp)))
+        key = np.where(held, key, np.iinfo(np.int64).max)
+        k = self.params.records_per_step or span
+        k = min(k, span)
+        if k < span:
+            part = np.argpartition(key, k - 1, axis=1)[:, :k]
+        else:
+            part = np.broadcast_to(np.arange(span), (n, span)).copy()
+        part_key = np.take_along_axis(key, part, axis=1)
+        order = np.argsort(part_key, axis=1, kind="stable")
+        origin = np.take_along_axis(part, order, axis=1)
+        ok = np.take_along_axis(held, origin, axis=1)
+        # Old records are still news to nobody: only news and the own record go out
+        # (plus the freshest records as re-sends when there is room).
+        robot = np.broadcast_to(np.arange(n)[:, None], origin.shape)
+        return robot[ok], origin[ok]
+
+    def outgoing(self, state: FloodedStateState) -> Broadcast:
+        """Records ``(origin, stamp mod 2^16, position)`` to send, own first (≤ K each)."""
+        robot, origin = self._selection(state)
+        values = state.position[robot, origin]
+        stamp = state.stamp[robot, origin]
+        records = FloodRecords(robot, origin, stamp, values)
+        n = state.n_local
+        return Broadcast(np.zeros((n, 0)), self.topic, records, self.record_topic)
+
+    def step(
+        self,
+        state: FloodedStateState,
+        neighbors: NeighborValues,
+        records: FloodRecords,
+    ) -> FloodedStateState:
+        """Merge records (received, header, own), age out, decompose the believed graph.
+
+        ``records.epoch`` may be full stamps or stamps mod 2^16 (unwrapped against the
+        receiver's step). ``neighbors`` is not used (the graph comes from positions).
+        """
+        p = self.params
+        n, span = state.n_local, state.id_span
+        step = state.step
+        # What was sent last step (the selection is a pure function of the state).
+        robot_s, origin_s = self._selection(state)
+        last_relay = state.last_relay.copy()
+        sent_stamp = state.sent_stamp.copy()
+        last_relay[robot_s, origin_s] = step[robot_s]
+        sent_stamp[robot_s, origin_s] = state.stamp[robot_s, origin_s]
+
+        stamp = state.stamp.copy()
+        position = state.position.copy()
+        if records.n_records:
+            rec = np.asarray(records.receiver, dtype=np.int64)
+            org = np.asarray(records.origin, dtype=np.int64)
+            if rec.min() < 0 or rec.max() >= n:
+                raise ValueError(f"record receivers must lie in [0, {n})")
+            if org.min() < 0 or org.max() >= span:
+                raise ValueError(f"record origins must lie in [0, {span})")
+            st = unwrap_u16(records.epoch, step[rec])
+            vals = np.asarray(records.values, dtype=np.float64)[:, : p.dimension]
+            flat = rec * span + org
+            order = np.lexsort((st, flat))
+            flat_o = flat[order]
+            last = np.ones(order.size, dtype=bool)
+            last[:-1] = flat_o[1:] != flat_o[:-1]
+            pick = order[last]
+            f = flat[pick]
+            newer = st[pick] > stamp.ravel()[f]
+            f, pick = f[newer], pick[newer]
+            stamp.ravel()[f] = st[pick]
+            position.reshape(n * span, p.dimension)[f] = vals[pick]
+        stale = (stamp >= 0) & (stamp < (step - p.record_max_age_steps)[:, None])
+        stamp[stale] = -1
+
+        lam, connected, vectors, cluster, mean_age = self._decompose(state, stamp, position)
+        held = stamp >= 0
+        n_origins = held.sum(axis=1)
+        weights = _slot_weights(span)
+        origin_hash = (held * weights[None, :]).sum(axis=1, dtype=np.uint64)
+        changed = (n_origins != state.n_origins) | (origin_hash != state.origin_hash)
+        settled_since = np.where(changed, step, state.settled_since)
+        return FloodedStateState(
+            robot_id=state.robot_id,
+            step=step + 1,
+            stamp=stamp,
+            position=position,
+            last_relay=last_relay,
+            sent_stamp=sent_stamp,
+            n_origins=n_origins,
+            settled_since=settled_since,
+            origin_hash=origin_hash,
+            lambda2=lam,
+            connected=connected,
+            vectors=vectors,
+            cluster=cluster,
+            mean_age=mean_age,
+        )
+
+    def _decompose(self, state: FloodedStateState, stamp, position):
+        """Batched exact eigendecomposition of every robot's believed graph."""
+        p = self.params
+        n, span, c = state.n_local, state.id_span, p.max_cluster
+        held = stamp >= 0
+        count = held.sum(axis=1)
+        kmax = max(int(count.max(initial=0)), 1)
+        lam = np.full(n, np.nan)
+        connected = np.zeros(n, dtype=bool)
+        vectors = np.zeros((n, span, c))
+        cluster = np.ones(n, dtype=np.int64)
+        mean_age = np.full(n, np.nan)
+        # Slots of each robot's held origins, in id order, padded with -1.
+        rank = np.cumsum(held, axis=1) - 1
+        slot = np.full((n, kmax), -1, dtype=np.int64)
+        rows, cols = np.nonzero(held)
+        slot[rows, rank[rows, cols]] = cols
+        valid = slot >= 0
+        ages = np.where(held, (state.step + 1)[:, None] - 1 - stamp, 0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean_age = np.where(count > 0, ages.sum(axis=1) / np.maximum(count, 1), np.nan)
+        batch = max(1, _BATCH_ENTRIES // (kmax * kmax))
+        s2 = 2.0 * p.width_m * p.width_m
+        for lo in range(0, n, batch):
+            hi = min(n, lo + batch)
+            sl = slot[lo:hi]
+            ok = valid[lo:hi]
+            r = np.arange(hi - lo)[:, None]
+            pos = position[lo:hi][r, np.where(ok, sl, 0)]  # (b, kmax, m)
+            diff = pos[:, :, None, :] - pos[:, None, :, :]
+            d2 = np.einsum("bijm,bijm->bij", diff, diff)
+            pair = ok[:, :, None] & ok[:, None, :]
+            adj = np.where(pair & (d2 <= p.comm_range_m**2), np.exp(-d2 / s2), 0.0)
+            idx = np.arange(kmax)
+            adj[:, idx, idx] = 0.0
+            lap = -adj
+            lap[:, idx, idx] = adj.sum(axis=2) + np.where(ok, 0.0, _PAD_DIAGONAL)
+            w, v = np.linalg.eigh(lap)
+            cnt = count[lo:hi]
+            has2 = cnt >= 2
+            lam2 = np.where(has2, w[:, 1] if kmax > 1 else 0.0, np.nan)
+            scale = np.maximum(np.abs(w[:, -1:]).min(axis=1), 1.0)
+            conn = has2 & (lam2 > 1e-9 * np.minimum(scale, 1e6))
+            lam[lo:hi] = np.where(has2, np.maximum(lam2, 0.0), np.nan)
+            connected[lo:hi] = conn
+            for m in range(c):
+                col = 1 + m
+                if col >= kmax:
+                    break
+                if m > 0:
+                    in_cluster = (
+                        has2
+                        & (cnt > col)
+                        & (w[:, col] - w[:, 1] <= p.cluster_rel_tol * np.maximum(w[:, 1], 0.0))
+                    )
+                    cluster[lo:hi] += in_cluster & (cluster[lo:hi] == m)
+                vec = v[:, :, col] * ok
+                # Sign: first non-negligible entry (id order) positive, as graph.fiedler.
+                lead = np.argmax(np.abs(vec) > 1e-9, axis=1)
+                sign = np.where(vec[np.arange(hi - lo), lead] < 0, -1.0, 1.0)
+                vec = vec * sign[:, None]
+                tgt = vectors[lo:hi, :, m]
+                rr, kk = np.nonzero(ok)
+                tgt[rr, sl[rr, kk]] = vec[rr, kk]
+        return lam, connected, vectors, cluster, mean_age
+
+    def lambda2(self, state: FloodedStateState) -> NDArray[np.float64]:
+        """(n,) λ2 of each robot's believed graph."""
+        return state.lambda2.copy()
+
+    def valid(self, state: FloodedStateState) -> NDArray[np.bool_]:
+        """(n,) the robot's own view is complete and settled (see module docs)."""
+        settled = (state.step - state.settled_since) >= self.params.settle_steps
+        return state.connected & settled & np.isfinite(state.lambda2)
+
+    def fiedler_entry(self, state: FloodedStateState) -> NDArray[np.float64]:
+        """(n,) the robot's own entry of its believed Fiedler vector."""
+        out = state.vectors[np.arange(state.n_local), state.robot_id, 0]
+        return np.where(np.isfinite(state.lambda2), out, np.nan)
+
+    def neighbor_fiedler(self, neighbors: NeighborValues, state=None) -> NDArray[np.float64]:
+        """(E,) the receiver's own decomposition's entry for each neighbour."""
+        if state is None:
+            raise ValueError("FloodedState.neighbor_fiedler needs the estimator state")
+        return state.vectors[neighbors.receiver, neighbors.sender, 0]
+
+    def edge_fiedler_diff(
+        self, state: FloodedStateState, neighbors: NeighborValues
+    ) -> NDArray[np.float64]:
+        """(E,) RMS over the λ2 cluster of ``v_i − v_j`` in the receiver's decomposition."""
+        rec, snd = neighbors.receiver, neighbors.sender
+        own = state.robot_id[rec]
+        d = state.vectors[rec, own, :] - state.vectors[rec, snd, :]
+        m = np.arange(self.params.max_cluster)[None, :] < state.cluster[rec][:, None]
+        return np.sqrt((d * d * m).sum(axis=1) / state.cluster[rec])
+
+    def n_robots_estimate(self, state: FloodedStateState) -> NDArray[np.int64]:
+        """(n,) robots in each robot's believed graph (itself included)."""
+        return (state.stamp >= 0).sum(axis=1)
+
+
+def _slot_weights(span: int) -> NDArray[np.uint64]:
+    """A fixed pseudo-random 64-bit weight per id slot (set fingerprints)."""
+    from swarmlink.radio.rng import mix64
+
+    return mix64(np.arange(span, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))

@@ -1,0 +1,143 @@
+"""Compact binary payloads for estimator traffic, carried inside one Buzz string.
+
+A Buzz float costs 9 bytes and a float table 2 + 14 per entry (:mod:`.codec`), so a
+flood record of an id, an epoch and four floats costs 64 bytes as a table: three of them
+fill a 190-byte packet. Estimators therefore send their per-step values, flood records
+and 2-hop chunks as fixed-width binary rows (big-endian, like Buzz) packed into the value
+of one broadcast string message. The Buzz charge of such a message is exact:
+``1 + (3 + len(topic)) + (3 + rows × itemsize)`` (:func:`codec.string_message_size`)
+plus the stack's 2-byte length prefix.
+
+Why this layout: ids and epochs fit 16 bits (robot ids < 65 536; epochs and stamps are
+sent modulo 2^16 and unwrapped by the receiver against its own counter, exact while they
+are less than 32 768 steps old — 55 min at 10 Hz); values are float32, the precision Buzz
+floats have anyway (a Buzz float is float32 too). A 2-D position record is 12 bytes
+instead of 2 × 9 + topic; a power-iteration record 20 instead of ~64.
+
+What the simulator does with it: a message's values are passed through
+:meth:`RecordLayout.quantize` — exactly what :meth:`RecordLayout.decode` of
+:meth:`RecordLayout.encode` returns — so receivers compute with the bits a real radio
+would deliver, and the stack charges :meth:`RecordLayout.message_size` bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from swarmlink.radio.codec import CorruptPacketError, string_message_size
+
+__all__ = ["RecordLayout", "float32_layout", "unwrap_u16"]
+
+_KINDS = {"u2": 2, "i2": 2, "f4": 4}
+
+
+@dataclass(frozen=True)
+class RecordLayout:
+    """Fixed-width binary rows: one numpy type code per column (``u2``, ``i2``, ``f4``).
+
+    ``u2`` columns carry non-negative integers modulo 2^16 (ids must be < 2^16; counters
+    wrap and are unwrapped by the receiver with :func:`unwrap_u16`), ``i2`` signed 16-bit
+    integers (must fit), ``f4`` float32.
+    """
+
+    columns: tuple[str, ...]
+    wrap: tuple[bool, ...] | None = None  # per u2 column: counter that wraps (else: id)
+
+    def __post_init__(self) -> None:
+        bad = [c for c in self.columns if c not in _KINDS]
+        if bad or not self.columns:
+            raise ValueError(f"columns must be a non-empty tuple of {sorted(_KINDS)}, got {bad}")
+        if self.wrap is not None and len(self.wrap) != len(self.columns):
+            raise ValueError("wrap must have one flag per column")
+
+    @property
+    def width(self) -> int:
+        """Columns per row."""
+        return len(self.columns)
+
+    @property
+    def itemsize(self) -> int:
+        """Bytes per row."""
+        return sum(_KINDS[c] for c in self.columns)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype([(f"c{i}", ">" + c) for i, c in enumerate(self.columns)])
+
+    def _wraps(self, col: int) -> bool:
+        return bool(self.wrap[col]) if self.wrap is not None else False
+
+    def quantize(self, values: ArrayLike) -> NDArray[np.float64]:
+        """(R, width) the values a receiver decodes: float32-rounded, counters mod 2^16.
+
+        Raises ValueError for an id outside [0, 65 535], a non-integer in an integer
+        column, or a non-finite value in an integer column (NaN/inf floats pass as such).
+        """
+        vals = np.asarray(values, dtype=np.float64)
+        if vals.ndim == 1:
+            vals = vals.reshape(1, -1) if vals.size else vals.reshape(0, self.width)
+        if vals.ndim != 2 or vals.shape[1] != self.width:
+            raise ValueError(f"values must be (R, {self.width}), got shape {vals.shape}")
+        out = np.empty_like(vals)
+        for i, kind in enumerate(self.columns):
+            col = vals[:, i]
+            if kind == "f4":
+                with np.errstate(over="ignore"):
+                    out[:, i] = col.astype(np.float32).astype(np.float64)
+                continue
+            if not np.all(np.isfinite(col)) or np.any(col != np.rint(col)):
+                raise ValueError(f"column {i} ({kind}) must hold finite integers")
+            if kind == "u2" and self._wraps(i):
+                out[:, i] = np.mod(col, 65536.0)
+                continue
+            low, high = (0, 65535) if kind == "u2" else (-32768, 32767)
+            if col.size and (col.min() < low or col.max() > high):
+                raise ValueError(f"column {i} ({kind}) must lie in [{low}, {high}]")
+            out[:, i] = col
+        return out
+
+    def encode(self, values: ArrayLike) -> bytes:
+        """Rows as big-endian bytes (``rows × itemsize``)."""
+        vals = self.quantize(values)
+        rec = np.empty(vals.shape[0], dtype=self.dtype)
+        for i, kind in enumerate(self.columns):
+            rec[f"c{i}"] = vals[:, i] if kind == "f4" else vals[:, i].astype(np.int64)
+        return rec.tobytes()
+
+    def decode(self, data: bytes) -> NDArray[np.float64]:
+        """(R, width) float64 rows; CorruptPacketError when the length is not whole rows."""
+        if len(data) % self.itemsize:
+            raise CorruptPacketError(
+                f"compact payload of {len(data)} bytes is not a whole number of "
+                f"{self.itemsize}-byte rows"
+            )
+        rec = np.frombuffer(data, dtype=self.dtype)
+        return np.column_stack([rec[f"c{i}"].astype(np.float64) for i in range(self.width)])
+
+    def message_size(self, topic: str | ArrayLike, n_rows: ArrayLike) -> NDArray[np.int64]:
+        """Buzz bytes of a broadcast whose value is a string of ``n_rows`` rows."""
+        rows = np.asarray(n_rows, dtype=np.int64)
+        return string_message_size(topic, rows * self.itemsize)
+
+    def rows_that_fit(self, topic_nbytes: int, free_bytes: int) -> int:
+        """Most rows one message can carry in ``free_bytes`` (its 2-byte prefix included)."""
+        fixed = int(self.message_size(topic_nbytes, 0)) + 2
+        return max(0, (int(free_bytes) - fixed) // self.itemsize)
+
+
+def float32_layout(width: int) -> RecordLayout:
+    """``width`` float32 columns (an estimator's per-step values)."""
+    return RecordLayout(("f4",) * int(width))
+
+
+def unwrap_u16(received: ArrayLike, reference: ArrayLike) -> NDArray[np.int64]:
+    """Full counters from their values mod 2^16, assuming each is ≤ ``reference`` and
+    less than 32 768 behind it (a receiver's own step counter is the reference)."""
+    rec = np.asarray(received, dtype=np.int64)
+    ref = np.asarray(reference, dtype=np.int64)
+    behind = np.mod(ref - rec, 65536)
+    behind = np.where(behind >= 32768, behind - 65536, behind)
+    return ref - behind
