@@ -141,6 +141,18 @@ class Oracle:
             return np.full(state.n_local, np.nan)
         return state.vector[state.robot_id]
 
+    def edge_fiedler_diff(self, state: OracleState, neighbors: NeighborValues) -> NDArray:
+        """(E,) ``v_i − v_j`` of the one decomposed vector, both entries current.
+
+        (Reading ``v_j`` from the neighbour's one-step-old message instead mixes two
+        decompositions: when the sign convention flips between steps, ``(v_i − v_j)²``
+        becomes ``(v_i + v_j)²``, a spurious pull.)
+        """
+        vec = state.vector
+        if vec.size == 0 or np.all(np.isnan(vec)):
+            return np.zeros(neighbors.receiver.size)
+        return vec[state.robot_id[neighbors.receiver]] - vec[neighbors.sender]
+
     def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
         """(E,) neighbours' oracle entries, from their messages."""
         return neighbors.values[:, 0].copy()

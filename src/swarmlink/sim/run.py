@@ -58,6 +58,10 @@ class _Recorder:
         self.dropped = 0
         self.queue_peak = 0
         self.last_lambda2 = float("nan")
+        self.valid_steps = 0
+        self.valid_robot_steps = 0
+        self.alive_robot_steps = 0
+        self.start_m = engine.positions.copy()
         chunk = scenario.logging.stream_chunk_steps * max(engine.n, 1)
         self.truth = self.radio = self.links = None
         self.field = self.rosbuzz = None
@@ -76,6 +80,10 @@ class _Recorder:
             self.rosbuzz = field_logs.RosbuzzLogWriter(out_dir / "rosbuzz", engine.ids)
 
     def record(self, rec: StepRecord) -> None:
+        law_out = self.engine.last_law_output
+        if law_out is not None and law_out.estimate_valid is not None:
+            self.valid_robot_steps += int((law_out.estimate_valid & rec.alive).sum())
+            self.alive_robot_steps += int(rec.alive.sum())
         n = self.engine.n
         ids = self.engine.ids
         pack = rec.pack
@@ -135,7 +143,9 @@ class _Recorder:
             self.last_lambda2 = lam
             if rec.lambda2_estimate is not None and lam > 0:
                 est = rec.lambda2_estimate[rec.alive]
-                self.rel_errors.append(float(np.median(np.abs(est - lam) / lam)))
+                est = est[np.isfinite(est)]
+                if est.size:
+                    self.rel_errors.append(float(np.median(np.abs(est - lam) / lam)))
         else:
             lam, comps = float("nan"), -1
         if self.truth is not None:
@@ -272,7 +282,23 @@ class _Recorder:
             "robot_ids": [int(i) for i in self.engine.ids],
             "traffic_start_step": [int(k) for k in self.engine.traffic_start_step],
             "peak_traced_memory_mb": None if peak_bytes is None else peak_bytes / 2**20,
+            "estimate_valid_fraction": (
+                self.valid_robot_steps / self.alive_robot_steps if self.alive_robot_steps else None
+            ),
+            "goal_progress": self.goal_progress(),
         }
+
+    def goal_progress(self) -> float | None:
+        """Mean over robots of the fraction of their start-to-goal distance covered."""
+        law = self.engine.law
+        goals = None if law is None else law.goals_m
+        if goals is None:
+            return None
+        dim = goals.shape[1]
+        start = np.linalg.norm(goals - self.start_m[:, :dim], axis=1)
+        end = np.linalg.norm(goals - self.engine.positions[:, :dim], axis=1)
+        ok = start > 0
+        return float(np.mean(1.0 - end[ok] / start[ok])) if ok.any() else None
 
 
 def run_scenario(
