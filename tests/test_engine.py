@@ -176,7 +176,7 @@ def test_law_budget_too_small_is_a_clear_error():
 
 
 def test_packets_never_exceed_budget_and_every_message_kind_flows():
-    """At 100 bytes the plan shrinks the 2-hop chunk; estimate and chunks both flow and
+    """At 100 bytes the plan shrinks records and chunk; flood records and chunks both flow;
     nothing is rejected (oversize rejection itself: tests/test_radio_stack.py)."""
     sc = load_scenario("ghedini-2017", ["duration_s=1", "radio.stack.payload_budget_bytes=100"])
     engine = build_engine(sc)
@@ -186,14 +186,18 @@ def test_packets_never_exceed_budget_and_every_message_kind_flows():
         assert rec.pack.payload_bytes.max() <= 100
         sent_kinds |= set(rec.inbox.kind.tolist())
     assert engine.stack_state.counters.rejected_oversize.sum() == 0
-    assert {int(MessageKind.NEIGHBORS), int(MessageKind.ESTIMATE)} <= sent_kinds
+    assert {int(MessageKind.NEIGHBORS), int(MessageKind.FLOOD)} <= sent_kinds
 
 
 def test_buzz_encoding_that_cannot_fit_is_refused():
     """PI consensus as a Buzz float table (96 B) cannot fit 100 − 4 B: a clear error."""
     sc = load_scenario(
         "ghedini-2017",
-        ["radio.stack.payload_budget_bytes=100", "estimator.encoding=buzz"],
+        [
+            "radio.stack.payload_budget_bytes=100",
+            "estimator.encoding=buzz",
+            "estimator.kind=pi_consensus",
+        ],
     )
     with pytest.raises(ValueError, match="cannot carry PIConsensus"):
         build_engine(sc)

@@ -30,7 +30,7 @@ from swarmlink.sim.scenario import (
     stream_rng,
 )
 
-PRESETS = ["field-study", "ghedini-2017", "khepera-lab", "large-swarm"]
+PRESETS = ["dispersal", "field-study", "ghedini-2017", "khepera-lab", "large-swarm"]
 
 
 def _leaf_fields():
@@ -115,7 +115,7 @@ def test_ghedini_preset():
     assert (s.law.sigma, s.law.psi, s.law.zeta) == (2.0, 1.0, 1.0)
     assert (s.law.comm_range_m, s.law.edge_weight, s.law.epsilon) == (16.0, 0.2, 0.2)
     assert s.robots.arena_m == (50.0, 50.0)
-    assert s.radio.channel.kind == "ideal" and s.estimator.kind == "pi_consensus"
+    assert s.radio.channel.kind == "ideal" and s.estimator.kind == "flooded_state"
     assert 30 <= s.duration_s <= 120
     np.testing.assert_array_equal(initial_positions(s), ghedini_layout(1))
     s3 = load_scenario("ghedini-2017", ["robots.ghedini_network=3"])

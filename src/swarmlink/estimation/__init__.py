@@ -23,6 +23,7 @@ from swarmlink.estimation.flooded_state import (
 from swarmlink.estimation.oracle import Oracle, OracleParams, OracleState
 from swarmlink.estimation.pi_consensus import PIConsensus, PIConsensusParams, PIConsensusState
 from swarmlink.estimation.power_iteration import (
+    MOVING_SWARM_PARAMS,
     FloodTable,
     PowerIteration,
     PowerIterationParams,
@@ -31,6 +32,7 @@ from swarmlink.estimation.power_iteration import (
 )
 
 __all__ = [
+    "MOVING_SWARM_PARAMS",
     "Broadcast",
     "Estimator",
     "FloodRecords",

@@ -69,6 +69,7 @@ from swarmlink.estimation.base import (
 from swarmlink.graph import segment_sum
 
 __all__ = [
+    "MOVING_SWARM_PARAMS",
     "FloodTable",
     "PowerIteration",
     "PowerIterationParams",
@@ -133,6 +134,15 @@ class PowerIterationParams:
             how old a neighbour's snapshot value may be. 2 is too short (1.3 % at p=0.2).
         table_keep_epochs: records older than this many epochs are purged (a robot that
             left the swarm stops counting toward N after that).
+        records_per_step: K, records a robot sends per step (own, then pending relays,
+            then re-sends); None = no cap. Relays that do not fit stay pending for the
+            next steps. The law program sets it to what fits its packet budget.
+        fiedler_readout: ``snapshot`` (default): ``c·(x_i(s_e) − m)`` of the last
+            correction, exactly mean-free but up to T + W steps old; ``current``: the
+            running ``x_i`` rescaled by ``(1 − λ̂2/γ)^{-(t − s_e)}``, the entry *now* —
+            but the rescaling also amplifies the mean that loss adds between
+            corrections (by ~10³ over 75 steps at λ2/γ = 0.1), so under loss it is
+            only usable with short periods (see benchmarks/closed_loop.py).
     """
 
     correction_period_steps: int = 50
@@ -144,6 +154,8 @@ class PowerIterationParams:
     policy: MissingPolicy = MissingPolicy.HOLD
     max_age_steps: int = 20
     table_keep_epochs: int = 3
+    records_per_step: int | None = None
+    fiedler_readout: str = "snapshot"
 
     def __post_init__(self) -> None:
         if self.correction_period_steps < 2:
@@ -163,10 +175,24 @@ class PowerIterationParams:
             raise ValueError(f"gamma_degree_factor must be > 0, got {self.gamma_degree_factor}")
         if self.max_age_steps < 0:
             raise ValueError(f"max_age_steps must be >= 0, got {self.max_age_steps}")
+        if self.records_per_step is not None and self.records_per_step < 1:
+            raise ValueError(f"records_per_step must be >= 1, got {self.records_per_step}")
+        if self.fiedler_readout not in ("current", "snapshot"):
+            raise ValueError(
+                f"fiedler_readout must be 'current' or 'snapshot', got {self.fiedler_readout!r}"
+            )
         if self.table_keep_epochs < 1:
             raise ValueError(f"table_keep_epochs must be >= 1, got {self.table_keep_epochs}")
         object.__setattr__(self, "readout", PowerReadout(self.readout))
         object.__setattr__(self, "policy", MissingPolicy(self.policy))
+
+
+#: Defaults for robots that move (the scenario's defaults): the snapshot Fiedler entries
+#: u_c reads lag up to T + W steps, so T = 16, W = 10 (2.6 s at 10 Hz) instead of the
+#: static-graph 50 / 25 (7.5 s, which lets Ghedini layout 3 split at 2 m/s). Measured in
+#: the closed loop (benchmarks/closed_loop.py): T = 10…16 keep layouts 1, 3, 4 connected
+#: at 10 % and 50 % loss over the 190-byte stack; 50 / 25 splits layout 3 at 10 %.
+MOVING_SWARM_PARAMS = PowerIterationParams(correction_period_steps=16, flood_wait_steps=10)
 
 
 @dataclass(frozen=True)
@@ -290,6 +316,9 @@ class PowerIterationState:
             (a diagnostic of flood misses).
         snapshot_missing: (n,) neighbour snapshot values that had not arrived when the
             robot formed ``(L x(s_e))_i`` (a diagnostic; that term is left out).
+        rayleigh_step: (n,) step of the last complete Rayleigh read-out (−1: none).
+        origins_at_correction: (n,) origins in the table at the last two corrections
+            (columns: previous, last): a rising count means the flood is still arriving.
     """
 
     robot_id: NDArray[np.int64]
@@ -310,6 +339,8 @@ class PowerIterationState:
     cursor: NDArray[np.int64]
     incomplete: NDArray[np.int64]
     snapshot_missing: NDArray[np.int64]
+    rayleigh_step: NDArray[np.int64]
+    origins_at_correction: NDArray[np.int64]
 
     @property
     def n_local(self) -> int:
@@ -362,11 +393,12 @@ class PowerIteration:
             cursor=izeros.copy(),
             incomplete=izeros.copy(),
             snapshot_missing=izeros.copy(),
+            rayleigh_step=np.full(n, -1, dtype=np.int64),
+            origins_at_correction=np.zeros((n, 2), dtype=np.int64),
         )
 
     def outgoing(self, state: PowerIterationState) -> Broadcast:
         """Per robot ``[x, k, v̂, x(s_e), e]``; records: new ones plus round-robin re-sends."""
-        n = state.n_local
         values = np.stack(
             [
                 state.x,
@@ -377,20 +409,43 @@ class PowerIteration:
             ],
             axis=1,
         )
+        rec = state.table.take(self._sent(state))
+        records = FloodRecords(rec.receiver, rec.origin, rec.epoch, rec.values)
+        return Broadcast(values, self.topic, records, self.record_topic)
+
+    def with_record_budget(self, records_per_step: int) -> PowerIteration:
+        """The same estimator sending at most ``records_per_step`` records per step."""
+        return PowerIteration(replace(self.params, records_per_step=int(records_per_step)))
+
+    def _sent(self, state: PowerIterationState) -> NDArray[np.bool_]:
+        """(M,) table entries sent this step: own, then relays, then re-sends (≤ K each)."""
+        n = state.n_local
         table = state.table
         # As in the field `floatcounter` traffic, every robot repeats its own latest
         # record every step; others' records go out once when new, plus re-sends.
-        send = table.relay | (table.origin == state.robot_id[table.receiver])
+        own = table.origin == state.robot_id[table.receiver]
+        resent = np.zeros(table.size, dtype=bool)
         resend = self.params.resend_per_step
         if resend and table.size:
             start, count = _group_bounds(table.receiver, n)
             for j in range(resend):
                 ok = count > j
                 pos = start[ok] + (state.cursor[ok] + j) % count[ok]
-                send[pos] = True
-        rec = table.take(send)
-        records = FloodRecords(rec.receiver, rec.origin, rec.epoch, rec.values)
-        return Broadcast(values, self.topic, records, self.record_topic)
+                resent[pos] = True
+        send = own | table.relay | resent
+        cap = self.params.records_per_step
+        if cap is None or not send.any():
+            return send
+        # Priority own < relay < re-send, then table order; keep the first K per robot.
+        prio = np.where(own, 0, np.where(table.relay, 1, 2))
+        cand = np.flatnonzero(send)
+        order = cand[np.lexsort((cand, prio[cand], table.receiver[cand]))]
+        rec = table.receiver[order]
+        first = np.searchsorted(rec, rec, side="left")
+        rank = np.arange(order.size) - first
+        out = np.zeros(table.size, dtype=bool)
+        out[order[rank < cap]] = True
+        return out
 
     def step(
         self,
@@ -435,8 +490,9 @@ class PowerIteration:
         with np.errstate(divide="ignore", invalid="ignore"):
             lam_local = np.where(state.x != 0, lx / state.x, state.lambda_local)
 
-        # Flood: records from others that are newer than what the table holds.
+        # Relays the record cap held back last step stay pending.
         table = state.table
+        pending = replace(table, relay=table.relay & ~self._sent(state))
         if records.n_records:
             if records.receiver.min() < 0 or records.receiver.max() >= n:
                 raise ValueError(f"record receivers must lie in [0, {n})")
@@ -449,6 +505,7 @@ class PowerIteration:
             )
         else:
             table = replace(table, relay=np.zeros(table.size, dtype=bool))
+        table = replace(table, relay=table.relay | _carry_flags(pending, table))
 
         step = state.step
         epoch_now = step // period
@@ -491,6 +548,8 @@ class PowerIteration:
         corrections, shift, scale = state.corrections, state.shift, state.scale
         snapshot_step, lam_table = state.snapshot_step, state.lambda_table
         incomplete, fiedler = state.incomplete, state.fiedler
+        rayleigh_step = state.rayleigh_step
+        origins_at = state.origins_at_correction
         correct = (step % period == wait) & (step >= wait)
         if correct.any():
             tr = table.receiver
@@ -518,6 +577,11 @@ class PowerIteration:
             rq_ok = correct & (pcnt >= 2) & (pdev > 0) & (cnt >= np.bincount(tr, minlength=n))
             with np.errstate(divide="ignore", invalid="ignore"):
                 lam_table = np.where(rq_ok, plx / pdev, lam_table)
+            rayleigh_step = np.where(rq_ok, step, rayleigh_step)
+            known_now = np.bincount(tr, minlength=n).astype(np.int64)
+            origins_at = np.where(
+                correct[:, None], np.column_stack([origins_at[:, 1], known_now]), origins_at
+            )
 
         return PowerIterationState(
             robot_id=state.robot_id,
@@ -538,6 +602,8 @@ class PowerIteration:
             cursor=state.cursor + p.resend_per_step,
             incomplete=incomplete,
             snapshot_missing=missing,
+            rayleigh_step=rayleigh_step,
+            origins_at_correction=origins_at,
         )
 
     def lambda2(self, state: PowerIterationState) -> NDArray[np.float64]:
@@ -562,7 +628,30 @@ class PowerIteration:
         even when loss lets the mean of the running ``x`` grow between corrections. It
         lags by up to T + W steps. Before the first correction: the raw ``x_i``.
         """
-        return np.where(np.isfinite(state.fiedler), state.fiedler, state.x)
+        if self.params.fiedler_readout == "snapshot":
+            return np.where(np.isfinite(state.fiedler), state.fiedler, state.x)
+        # Current entry: x decays by (1 − λ2/γ) per step since the corrected snapshot.
+        lam = self.lambda2_rayleigh(state)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            rate = np.clip(1.0 - lam / state.gamma, 1e-3, 1.0)
+            growth = rate ** -(state.step - state.snapshot_step).astype(np.float64)
+        cur = state.x * growth
+        ok = np.isfinite(state.fiedler) & np.isfinite(cur)
+        return np.where(ok, cur, np.where(np.isfinite(state.fiedler), state.fiedler, state.x))
+
+    def valid(self, state: PowerIterationState) -> NDArray[np.bool_]:
+        """(n,) the robot's read-out is usable: a complete Rayleigh quotient > 0 from one
+        of the last two corrections, with the origin count unchanged between them (a
+        rising count means the flood has not reached everyone yet)."""
+        p = self.params
+        fresh = (state.rayleigh_step >= 0) & (
+            state.step - state.rayleigh_step <= 2 * p.correction_period_steps
+        )
+        steady = state.origins_at_correction[:, 0] == state.origins_at_correction[:, 1]
+        lam = state.lambda_table
+        return (
+            fresh & steady & np.isfinite(lam) & (lam > 0) & (state.origins_at_correction[:, 1] >= 2)
+        )
 
     def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
         """(E,) each neighbour's own Fiedler entry estimate, as it broadcast it."""

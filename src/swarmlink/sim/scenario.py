@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from swarmlink.estimation import FloodedStateParams, PIConsensusParams, PowerIterationParams
+from swarmlink.estimation import MOVING_SWARM_PARAMS, FloodedStateParams, PIConsensusParams
 
 __all__ = [
     "CHANNEL_PRESET_NAMES",
@@ -77,7 +77,7 @@ CHANNEL_PRESET_NAMES = ("xbee868", "xbeepro900hp")
 _PRESET_DIR = "presets"
 
 
-_PI_DEFAULTS = PowerIterationParams()
+_PI_DEFAULTS = MOVING_SWARM_PARAMS
 _FS_DEFAULTS = FloodedStateParams()
 _PC_DEFAULTS = PIConsensusParams()
 
@@ -352,8 +352,9 @@ class LawConfig(_Section):
 class PowerIterationConfig(_Section):
     """Power iteration with periodic, flooded mean correction (SPEC §4.1).
 
-    Defaults are :class:`swarmlink.estimation.PowerIterationParams`' (one source of
-    truth; measured in ``benchmarks/ESTIMATORS.md``).
+    Defaults are :data:`swarmlink.estimation.MOVING_SWARM_PARAMS` (one source of truth:
+    short periods for moving robots, measured in ``benchmarks/closed_loop.py``; the
+    static-graph defaults of ``benchmarks/ESTIMATORS.md`` are T = 50, W = 25).
     """
 
     mean_correction_period: int = _field(
