@@ -14,6 +14,7 @@ __all__ = [
     "ghedini_obstacles",
     "lanzarote_waypoints",
     "load_a10s",
+    "load_a100s",
     "parse_octave_cell",
 ]
 
@@ -65,6 +66,12 @@ def parse_octave_cell(text: str, source: str = "<text>") -> list[NDArray[np.floa
 def load_a10s() -> list[NDArray[np.float64]]:
     """The 50 binary, symmetric, connected 10-node adjacency matrices of ``A10s.mat``."""
     path = _data_file("A10s.mat")
+    return parse_octave_cell(path.read_text(), str(path))
+
+
+def load_a100s() -> list[NDArray[np.float64]]:
+    """The 50 binary, symmetric, connected 100-node adjacency matrices of ``A100s.mat``."""
+    path = _data_file("A100s.mat")
     return parse_octave_cell(path.read_text(), str(path))
 
 

@@ -10,7 +10,7 @@ where ``(Lz)_i = Σ_j a_ij (z_i − z_j)`` uses only 1-hop neighbours' broadcast
 y1, y2 are PI average-consensus estimates of mean(x) and mean(x²). At equilibrium x is
 a Fiedler vector of ``s·L`` with ``‖x‖² = N·y2``, and ``k2·s·λ2 = k3·(1 − y2)``, so
 
-    λ̂2,i = (k3 / (k2·s))·(1 − y2_i),    v̂_i = x_i / sqrt(N·y2_i).
+    λ̂2,i = (k3 / (k2·s))·(1 − y2_i),    v̂_i = x_i / sqrt(N̂_i·y2_i).
 
 **Gain normalisation.** ``s = 1/D`` with D a bound on the maximum weighted degree, so
 ``s·L`` has its spectrum in ``[0, 2]`` whatever the graph. The Euler step of each PI
@@ -36,8 +36,75 @@ the fresh one: ``HOLD`` only slows the transient and the estimate stays unbiased
 j while j keeps i), the integral states no longer conserve their sum, and y drifts
 from the true means: a persistent bias that grows with the loss rate.
 
-N is needed only for the Fiedler-entry read-out: pass ``n_robots``; robots cannot learn
-it from this estimator's 1-hop traffic (the power iteration's flood table can).
+**Swarm size N, learned on board (extrema propagation, Baquero et al. 2009).** The
+Fiedler read-out needs N, which no robot knows. Each robot draws K = ``count_samples``
+i.i.d. Exp(1) variates once (``−log(1 − U)`` of K per-id uniforms,
+:func:`~swarmlink.estimation.base.per_robot_uniform`: a robot initialised alone draws
+what it draws as a row of the swarm). Every robot keeps, per sample k, the minimum
+``m_k`` of its own draw and every ``m_k`` it heard; once the minima have crossed the
+swarm every robot holds the global minima, each ~ Exp(N), and
+
+    N̂ = (K − 1) / Σ_k m_k        (unbiased; relative std 1/sqrt(K − 2): 27 % at K = 16).
+
+All robots then hold bit-identical minima, hence the same N̂: its error is one common
+factor, so v̂ is the true Fiedler vector scaled by ``sqrt(N/N̂)`` at every robot (the
+gradient of λ2 in the control law, quadratic in v̂, by ``N/N̂``: a gain error, not a
+direction error). The minima are idempotent: duplicates, held (old) values and any
+loss pattern leave them exact, unlike the consensus sums.
+
+*Traffic.* Message: ``[x, y1, y2, w1, w2, D, N̂, packed minimum × c]``
+(``message_width = 7 + c``; N̂ is there for :meth:`PIConsensus.neighbor_fiedler`). A
+minimum travels as one float32 whose low 8 mantissa bits carry its index k (6 bits, so
+K ≤ 64) and the sender's epoch mod 4 (2 bits); draws are truncated to the other 15
+mantissa bits once (relative 3e-5), so what is sent is what is stored and a float32
+radio (Buzz floats, the law program's compact rows) delivers it bit-exactly. Each
+message carries c = ``count_per_message`` of the K minima: a minimum that changed is
+sent twice ahead of the others (the one sent longest ago first), the rest go
+round-robin, staggered by robot id so neighbours do not all send the same k. K costs no
+message width, only state and time (a hop takes up to ≈ K/c steps while many minima
+change at once, at an epoch start); each c costs one float: 4 bytes as a compact
+float32 row, 14 in a Buzz float table. The default c = 1 gives 8 floats, which is also
+the most a 190-byte Buzz packet carries as a float table beside a one-entry 2-hop chunk
+(9 do not fit).
+
+*Failures and epochs.* Minima never forget a robot, so they restart every
+``epoch_steps`` steps: the epoch counter advances on each robot's own timer and jumps
+forward when a neighbour is one epoch ahead (tag difference 1 mod 4; 2 is ambiguous and
+ignored), so robots stay within a few steps of each other without a shared clock, and a
+robot merges only minima from its own epoch. A new epoch's minima need time to cross
+the swarm, so a robot keeps the previous epoch's N̂ until the new epoch has run
+``epoch_mature_steps`` (default half an epoch) steps, then follows the new minima. A
+failed robot leaves N̂ within ``epoch_steps + epoch_mature_steps`` steps (600 by
+default); a joining robot enters the current epoch's minima at once. Before the first
+epoch matures N̂ is the running estimate (too small until the minima have crossed the
+swarm) and :meth:`PIConsensus.valid` is False.
+
+*Measured* (defaults K = 16, c = 1, epochs of 400 steps maturing after 200;
+``tests/test_estimation_pi.py`` checks the first two lines on its graphs)::
+
+    N̂/N, 2600 draws (N = 10, 100, 1000): mean 1.00, std 0.267 (theory 1/sqrt(14));
+        |N̂/N − 1| ≤ 20 % in 58 % of swarms, ≤ 50 % in 95 %
+    steps until every robot holds the global minima (N̂ within 20 % of its final
+    value slightly earlier), worst robot, lossless / 30 % / 50 % Bernoulli loss, HOLD:
+        50 A10s graphs (N = 10, diameter 2–6), 3 seeds:  34 / 124 / 181
+        random geometric, N = 100, diameter 4:           24 /  26 /  30
+        random geometric, N = 1000, diameter 23:         56 /  71 /  79
+    K = 8 / 16 / 32: relative std 41 / 27 / 18 %; A10s steps 19 / 34 / 64 lossless,
+        73 / 124 / 295 at 30 % loss (K = 32 at 50 % loss needs longer epochs)
+    cost: +150 µs per step for 500 robots (+65 % over the λ2 dynamics alone)
+
+**Validity** (:meth:`PIConsensus.valid`). A robot's own estimate is usable for control
+when (1) N̂ comes from a matured epoch, (2) y2 > 0, (3) λ̂2 is finite and > 0, and (4)
+λ̂2 has settled: every W = ``settle_window_steps`` steps of its own count the robot
+compares λ̂2 with its value at the previous checkpoint; settled means that change was
+at most ``settle_rel_tol`` (relative) and λ̂2 has stayed that close to the checkpoint
+value since. So a robot is valid no earlier than 2W steps after start (and after any
+jump of λ̂2, e.g. a topology change or a new degree bound). Settling is not
+convergence: an estimate crawling past a saddle (graphs with small λ3 − λ2, see
+*Speed*) may look settled. Measured on the 50 A10s graphs without loss (W = 200,
+tol = 1 %): a robot is first valid at step ~1800 (median) with error 1.4 %; 6 % of
+valid robot-steps have an error above 10 %, nearly all of them saddle plateaus (5.6 %
+above 30 %).
 """
 
 from __future__ import annotations
@@ -59,9 +126,74 @@ from swarmlink.graph import segment_sum
 
 __all__ = ["PIConsensus", "PIConsensusParams", "PIConsensusState"]
 
-#: Columns of the per-step message.
-MSG_X, MSG_Y1, MSG_Y2, MSG_W1, MSG_W2, MSG_DEGREE_BOUND = range(6)
-MSG_WIDTH = 6
+#: Columns of the per-step message; ``count_per_message`` packed minima follow from
+#: ``MSG_COUNT`` on (see :func:`pack_minima`).
+MSG_X, MSG_Y1, MSG_Y2, MSG_W1, MSG_W2, MSG_DEGREE_BOUND, MSG_N_ESTIMATE, MSG_COUNT = range(8)
+#: Width of the message without the packed minima.
+MSG_HEAD_WIDTH = MSG_COUNT
+
+#: Low mantissa bits of a packed minimum: sample index (6 bits), epoch mod 4 (2 bits).
+_SLOT_BITS = 6
+_EPOCH_BITS = 2
+_TAG_BITS = _SLOT_BITS + _EPOCH_BITS
+#: Most samples K a packed minimum can index.
+MAX_COUNT_SAMPLES = 1 << _SLOT_BITS
+_EPOCH_MOD = 1 << _EPOCH_BITS
+_TAG_MASK = np.uint32((1 << _TAG_BITS) - 1)
+_EPOCH_MASK_INT = _EPOCH_MOD - 1
+_SLOT_FIELD = np.uint32(MAX_COUNT_SAMPLES - 1)
+_EPOCH_FIELD = np.uint32(_EPOCH_MASK_INT << _SLOT_BITS)
+_ONE_EPOCH = np.uint32(1 << _SLOT_BITS)
+#: Range of a stored minimum (normal float32 numbers; Exp(1) draws lie in [0, 37)).
+_MIN_SAMPLE, _MAX_SAMPLE = 2.0**-100, 2.0**100
+#: Bits of the smallest packed value and the width of the valid range above it: for
+#: positive float32 numbers the bit pattern orders like the value, and NaN, ±inf, zero
+#: and negatives all fall outside ``[_LOW_BITS, _LOW_BITS + _SPAN_BITS]``.
+_LOW_BITS = np.float32(_MIN_SAMPLE).view(np.uint32)
+_SPAN_BITS = np.uint32(np.float32(_MAX_SAMPLE).view(np.uint32) - _LOW_BITS + _TAG_MASK)
+#: Send-key tiers (module docs): a changed minimum is sent twice ahead of the
+#: round-robin; each tier spans ``_TIER`` steps of the key's time field.
+_TIER = np.int64(1) << np.int64(40)
+
+
+def truncate_minimum(values: NDArray[np.float64]) -> NDArray[np.float32]:
+    """Values clipped to the stored range, as float32 with the 8 tag bits cleared."""
+    v = np.clip(np.asarray(values, dtype=np.float64), _MIN_SAMPLE, _MAX_SAMPLE)
+    return (v.astype(np.float32).view(np.uint32) & ~_TAG_MASK).view(np.float32)
+
+
+def pack_minima(
+    minima: NDArray[np.floating], slot: NDArray[np.int64], epoch: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """One float per minimum: the minimum (truncated, :func:`truncate_minimum`) with
+    ``slot`` and ``epoch mod 4`` in its low mantissa bits; exactly a float32.
+    ``epoch`` broadcasts against ``slot``."""
+    bits = truncate_minimum(minima).view(np.uint32)
+    tag = ((np.asarray(epoch, dtype=np.int64) & _EPOCH_MASK_INT) << _SLOT_BITS) | slot
+    return (bits | tag.astype(np.uint32)).view(np.float32).astype(np.float64)
+
+
+def _decode(
+    packed: NDArray[np.float64], n_samples: int
+) -> tuple[NDArray[np.uint32], NDArray[np.uint32], NDArray[np.bool_]]:
+    """(float32 bits, tag bits, ok) of packed floats (see :func:`unpack_minima`)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        bits = np.asarray(packed, dtype=np.float64).astype(np.float32).view(np.uint32)
+    ok = (bits - _LOW_BITS) <= _SPAN_BITS
+    tag = bits & _TAG_MASK
+    if n_samples < MAX_COUNT_SAMPLES:
+        ok &= (tag & _SLOT_FIELD) < n_samples
+    return bits, tag, ok
+
+
+def unpack_minima(
+    packed: NDArray[np.float64], n_samples: int
+) -> tuple[NDArray[np.float32], NDArray[np.uint32], NDArray[np.uint32], NDArray[np.bool_]]:
+    """(minimum, slot, epoch mod 4, ok) of packed floats; ``ok`` is False for anything
+    :func:`pack_minima` cannot have made (non-positive, non-finite, out of range)."""
+    bits, tag, ok = _decode(packed, n_samples)
+    slot, epoch = tag & _SLOT_FIELD, tag >> np.uint32(_SLOT_BITS)
+    return (bits ^ tag).view(np.float32), slot, epoch, ok
 
 
 @dataclass(frozen=True)
@@ -83,6 +215,12 @@ class PIConsensusParams:
     and 9 % at 20 000 without loss on A10s (graphs with small λ3 − λ2 sit near the λ3
     saddle for 10⁴–10⁵ steps) — but unbiased under loss with ``HOLD``.
 
+    Swarm size (module docs): K = 16 gives N̂ within 27 % (one std) for 2 message
+    floats (N̂ and one packed minimum, c = 1) and 3·K numbers of state per robot; epochs
+    of 400 steps (40 s at 10 Hz) forget failed robots within 600 steps and leave 200
+    steps for the minima to cross the swarm (measured ≤ 124 at 30 % loss, ≤ 181 at 50 %,
+    A10s graphs). The settling test uses W = 200 steps and 1 %.
+
     Attributes:
         k1: gain of the mean-removal term.
         k2: gain of the Laplacian term.
@@ -91,9 +229,23 @@ class PIConsensusParams:
         kp, ki: proportional and integral consensus gains.
         h: Euler step (per estimator iteration).
         degree_bound: fixed D (the Laplacian is used as L/D); None learns it.
-        n_robots: N for :meth:`PIConsensus.fiedler_entry` (None: that read-out errors).
+        count_samples: K, Exp(1) samples per robot of the swarm-size estimate (≤ 64).
+        count_per_message: c, packed minima per message (1 ≤ c ≤ K); the message has
+            ``7 + c`` floats.
+        epoch_steps: steps between restarts of the minima (forgets failed robots).
+        epoch_mature_steps: steps into an epoch after which its N̂ is used (must exceed
+            the steps the minima need to cross the swarm); None: ``epoch_steps // 2``.
+        settle_window_steps: W, steps between the settling checkpoints of
+            :meth:`PIConsensus.valid`.
+        settle_rel_tol: largest relative change of λ̂2 over a window (and since its
+            end) that counts as settled.
+        n_robots: test/benchmark override: use this N instead of learning it (N̂ is then
+            this value and always mature). None (the default, and what the scenario
+            builder uses): learn N on board.
         policy: what to do with a neighbour whose value did not arrive this step.
             ``DROP`` biases the consensus (see the module docs) and is not recommended.
+            (The minima use every value up to ``max_age_steps`` old under either policy:
+            a minimum is idempotent, an old one of the same epoch is still right.)
         max_age_steps: oldest held value used under ``HOLD``.
     """
 
@@ -105,23 +257,66 @@ class PIConsensusParams:
     ki: float = 45.0
     h: float = 0.01
     degree_bound: float | None = None
+    count_samples: int = 16
+    count_per_message: int = 1
+    epoch_steps: int = 400
+    epoch_mature_steps: int | None = None
+    settle_window_steps: int = 200
+    settle_rel_tol: float = 0.01
     n_robots: int | None = None
     policy: MissingPolicy = MissingPolicy.HOLD
     max_age_steps: int = 20
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "k3", "gamma", "kp", "h"):
+        for name in ("k1", "k2", "k3", "gamma", "kp", "h", "settle_rel_tol"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.ki < 0:
             raise ValueError(f"ki must be >= 0, got {self.ki}")
         if self.degree_bound is not None and not self.degree_bound > 0:
             raise ValueError(f"degree_bound must be > 0, got {self.degree_bound}")
+        if not 3 <= self.count_samples <= MAX_COUNT_SAMPLES:
+            raise ValueError(
+                f"count_samples must be in 3..{MAX_COUNT_SAMPLES}, got {self.count_samples}"
+            )
+        if not 1 <= self.count_per_message <= self.count_samples:
+            raise ValueError(
+                f"count_per_message must be in 1..count_samples, got {self.count_per_message}"
+            )
+        if self.epoch_steps < 2:
+            raise ValueError(f"epoch_steps must be >= 2, got {self.epoch_steps}")
+        mature = self.epoch_mature_steps
+        if mature is not None and not 1 <= mature < self.epoch_steps:
+            raise ValueError(f"epoch_mature_steps must be in 1..epoch_steps − 1, got {mature}")
+        if self.settle_window_steps < 1:
+            raise ValueError(f"settle_window_steps must be >= 1, got {self.settle_window_steps}")
         if self.n_robots is not None and self.n_robots < 1:
             raise ValueError(f"n_robots must be >= 1, got {self.n_robots}")
         if self.max_age_steps < 0:
             raise ValueError(f"max_age_steps must be >= 0, got {self.max_age_steps}")
         object.__setattr__(self, "policy", MissingPolicy(self.policy))
+
+    @property
+    def mature_steps(self) -> int:
+        """Steps into an epoch after which its N̂ is used."""
+        if self.epoch_mature_steps is None:
+            return self.epoch_steps // 2
+        return self.epoch_mature_steps
+
+
+#: State fields owned by the swarm-size count (:meth:`PIConsensus._count_step`).
+_COUNT_FIELDS = (
+    "samples",
+    "minima",
+    "epoch",
+    "phase",
+    "send_key",
+    "sending",
+    "outbox",
+    "n_running",
+    "n_estimate",
+    "n_mature",
+)
 
 
 @dataclass(frozen=True)
@@ -135,6 +330,23 @@ class PIConsensusState:
         y: (n, 2) consensus estimates of mean(x), mean(x²).
         w: (n, 2) integral states of the two PI consensus filters.
         degree_bound: (n,) D in use (learned or fixed).
+        samples: (n, K) float32, the robot's own Exp(1) draws (truncated as sent).
+        minima: (n, K) float32, minima of this epoch: own draws and every one heard.
+        epoch: (n,) epoch number (restarts of the minima; sent mod 4).
+        phase: (n,) steps since the robot entered its epoch.
+        send_key: (n, K) send priority of each minimum, smallest first:
+            ``(t_k + 2^40·tier_k)·K + k`` with t_k = K + the step at which it was last
+            sent (a stagger by robot id in [0, K) at the start) and tier_k = 0 if it
+            changed since, 1 if sent once since it changed, 2 otherwise.
+        sending: (n, c) samples the next message carries (the c smallest keys).
+        outbox: (n, c) those minima packed as sent (:func:`pack_minima`).
+        n_running: (n,) ``max(1, (K − 1)/Σ_k m_k)`` of the current minima.
+        n_estimate: (n,) N̂ in use (see :meth:`PIConsensus.n_robots_estimate`).
+        n_mature: (n,) N̂ comes from a matured epoch (or the ``n_robots`` override).
+        lambda_ref: (n,) λ̂2 at the robot's last settling checkpoint (every W steps;
+            NaN before the first).
+        lambda_held: (n,) at that checkpoint λ̂2 was within ``settle_rel_tol`` of its
+            value at the checkpoint before (see :meth:`PIConsensus.valid`).
     """
 
     robot_id: NDArray[np.int64]
@@ -143,6 +355,18 @@ class PIConsensusState:
     y: NDArray[np.float64]
     w: NDArray[np.float64]
     degree_bound: NDArray[np.float64]
+    samples: NDArray[np.float32]
+    minima: NDArray[np.float32]
+    epoch: NDArray[np.int64]
+    phase: NDArray[np.int64]
+    send_key: NDArray[np.int64]
+    sending: NDArray[np.int64]
+    outbox: NDArray[np.float64]
+    n_running: NDArray[np.float64]
+    n_estimate: NDArray[np.float64]
+    n_mature: NDArray[np.bool_]
+    lambda_ref: NDArray[np.float64]
+    lambda_held: NDArray[np.bool_]
 
     @property
     def n_local(self) -> int:
@@ -150,22 +374,39 @@ class PIConsensusState:
 
 
 class PIConsensus:
-    """The PI-consensus estimator (see module docs)."""
+    """The PI-consensus estimator with an on-board swarm-size estimate (see module docs).
+
+    Message columns: ``[x, y1, y2, w1, w2, D, N̂, packed minimum × c]``
+    (``message_width = 7 + c``, 8 by default).
+    """
 
     topic = "lambda"
-    message_width = MSG_WIDTH
+    message_width = MSG_HEAD_WIDTH + 1
 
     def __init__(self, params: PIConsensusParams | None = None) -> None:
         self.params = params or PIConsensusParams()
+        self.message_width = MSG_HEAD_WIDTH + self.params.count_per_message
+        self._row_cache: dict[int, NDArray[np.int64]] = {}
 
     def init(self, robot_ids: NDArray[np.int64], rng: np.random.Generator) -> PIConsensusState:
-        """``x_i ~ U(−1, 1)`` (depends only on the rng draw and the id), ``y = α``, ``w = 0``."""
+        """``x_i ~ U(−1, 1)``, ``y = α``, ``w = 0``; K samples ``−log(1 − U)`` (one rng
+        draw each, hashed with the id), minima = own samples, epoch 0."""
         ids = np.asarray(robot_ids, dtype=np.int64).ravel()
         if np.unique(ids).size != ids.size:
             raise ValueError("robot_ids must be unique")
-        n = ids.size
+        p = self.params
+        n, k, c = ids.size, p.count_samples, p.count_per_message
         x = per_robot_uniform(ids, rng)
-        bound = self.params.degree_bound
+        uniform = np.stack([per_robot_uniform(ids, rng, 0.0, 1.0) for _ in range(k)], 1)
+        samples = truncate_minimum(-np.log1p(-uniform.reshape(n, k)))
+        bound = p.degree_bound
+        # All minima are news; ties broken by a round-robin staggered by id: robot i
+        # sends samples (i·c) mod K, … first.
+        stagger = (np.arange(k)[None, :] - ids[:, None] * c) % k
+        send_key = (stagger * k + np.arange(k)).astype(np.int64)
+        sending = self._count_slots(send_key)
+        epoch = np.zeros(n, dtype=np.int64)
+        count = self._estimate_from(samples)
         return PIConsensusState(
             robot_id=ids,
             step=np.zeros(n, dtype=np.int64),
@@ -173,11 +414,25 @@ class PIConsensus:
             y=np.stack([x, x * x], 1),
             w=np.zeros((n, 2)),
             degree_bound=np.full(n, 0.0 if bound is None else float(bound)),
+            lambda_ref=np.full(n, np.nan),
+            lambda_held=np.zeros(n, dtype=bool),
+            samples=samples,
+            minima=samples.copy(),
+            epoch=epoch,
+            phase=np.zeros(n, dtype=np.int64),
+            send_key=send_key,
+            sending=sending,
+            outbox=self._pack(samples, sending, epoch),
+            n_running=count,
+            n_estimate=count if p.n_robots is None else np.full(n, float(p.n_robots)),
+            n_mature=np.full(n, p.n_robots is not None),
         )
 
     def outgoing(self, state: PIConsensusState) -> Broadcast:
-        """``[x, y1, y2, w1, w2, D]`` per robot; no flood records."""
-        values = np.column_stack([state.x, state.y, state.w, state.degree_bound])
+        """``[x, y1, y2, w1, w2, D, N̂, packed minima]`` per robot; no flood records."""
+        values = np.column_stack(
+            [state.x, state.y, state.w, state.degree_bound, state.n_estimate, state.outbox]
+        )
         return Broadcast(values, self.topic, FloodRecords.empty(1))
 
     def step(
@@ -186,14 +441,16 @@ class PIConsensus:
         neighbors: NeighborValues,
         records: FloodRecords | None = None,
     ) -> PIConsensusState:
-        """One forward-Euler step from the neighbours' values (records are ignored)."""
+        """One forward-Euler step and one extrema-propagation step from the neighbours'
+        values (records are ignored)."""
         p = self.params
         n = state.n_local
         if neighbors.n_receivers != n:
             raise ValueError(f"neighbors are for {neighbors.n_receivers} robots, state has {n}")
-        if neighbors.values.shape[1] != MSG_WIDTH:
+        width = self.message_width
+        if neighbors.values.shape[1] != width:
             raise ValueError(
-                f"PI-consensus messages have {MSG_WIDTH} floats, got {neighbors.values.shape[1]}"
+                f"PI-consensus messages have {width} floats, got {neighbors.values.shape[1]}"
             )
         rec = neighbors.receiver
         known = neighbors.age <= p.max_age_steps
@@ -221,30 +478,179 @@ class PIConsensus:
         dx = -p.k1 * y[:, 0] - p.k2 * lx - p.k3 * (y[:, 1] - 1.0) * x
         dy = p.gamma * (alpha - y) - p.kp * ly + p.ki * lw
         dw = -p.ki * ly
+        new_y = y + p.h * dy
+
+        # Settling checkpoint every W steps (of the robot's own count).
+        ref, held = state.lambda_ref, state.lambda_held
+        check = (state.step + 1) % p.settle_window_steps == 0
+        if check.any():
+            lam_new = (p.k3 / p.k2) * bound * (1.0 - new_y[:, 1])
+            close = np.abs(lam_new - ref) <= p.settle_rel_tol * np.abs(lam_new)
+            held = np.where(check, close, held)
+            ref = np.where(check, lam_new, ref)
+
+        if p.n_robots is None:
+            count = self._count_step(state, neighbors, known)
+        else:  # N is given: nothing to learn, the count state stays as initialised
+            count = {name: getattr(state, name) for name in _COUNT_FIELDS}
         return PIConsensusState(
             robot_id=state.robot_id,
             step=state.step + 1,
             x=x + p.h * dx,
-            y=y + p.h * dy,
+            y=new_y,
             w=w + p.h * dw,
             degree_bound=bound,
+            lambda_ref=ref,
+            lambda_held=held,
+            **count,
         )
+
+    # -- read-outs ------------------------------------------------------------------
 
     def lambda2(self, state: PIConsensusState) -> NDArray[np.float64]:
         """(n,) ``λ̂2 = (k3/k2)·D·(1 − y2)``."""
         p = self.params
         return (p.k3 / p.k2) * state.degree_bound * (1.0 - state.y[:, 1])
 
+    def n_robots_estimate(self, state: PIConsensusState) -> NDArray[np.float64]:
+        """(n,) N̂ in use: the latest matured epoch's ``max(1, (K − 1)/Σ_k m_k)``;
+        before the first epoch matures, that of the minima heard so far (too small
+        until they have crossed the swarm; :meth:`valid` is False meanwhile)."""
+        return state.n_estimate.copy()
+
+    def valid(self, state: PIConsensusState) -> NDArray[np.bool_]:
+        """(n,) whether the robot's own λ̂2 and v̂ are usable for control: N̂ from a
+        matured epoch, y2 > 0, λ̂2 finite and > 0, and λ̂2 settled: it moved by at most
+        ``settle_rel_tol`` (relative) over the last completed window of W steps and
+        since (module docs)."""
+        p = self.params
+        lam = self.lambda2(state)
+        with np.errstate(invalid="ignore"):
+            since = np.abs(lam - state.lambda_ref) <= p.settle_rel_tol * np.abs(lam)
+            ok = (state.y[:, 1] > 0) & np.isfinite(lam) & (lam > 0)
+        return state.n_mature & ok & state.lambda_held & since
+
     def fiedler_entry(self, state: PIConsensusState) -> NDArray[np.float64]:
-        """(n,) ``v̂ = x / sqrt(N·y2)`` (needs ``params.n_robots``)."""
-        return self._fiedler(state.x, state.y[:, 1])
+        """(n,) ``v̂ = x / sqrt(N̂·y2)`` with the robot's own N̂."""
+        return self._fiedler(state.x, state.y[:, 1], state.n_estimate)
 
     def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
-        """(E,) ``x_j / sqrt(N·y2_j)`` from each neighbour's broadcast values."""
-        return self._fiedler(neighbors.values[:, MSG_X], neighbors.values[:, MSG_Y2])
+        """(E,) ``x_j / sqrt(N̂_j·y2_j)`` from each neighbour's broadcast values."""
+        v = neighbors.values
+        return self._fiedler(v[:, MSG_X], v[:, MSG_Y2], v[:, MSG_N_ESTIMATE])
 
-    def _fiedler(self, x: NDArray[np.float64], y2: NDArray[np.float64]) -> NDArray[np.float64]:
-        n_robots = self.params.n_robots
-        if n_robots is None:
-            raise ValueError("PIConsensus.fiedler_entry needs PIConsensusParams.n_robots")
-        return x / np.sqrt(n_robots * np.maximum(y2, 1e-12))
+    @staticmethod
+    def _fiedler(
+        x: NDArray[np.float64], y2: NDArray[np.float64], n_robots: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        return x / np.sqrt(np.maximum(n_robots, 1.0) * np.maximum(y2, 1e-12))
+
+    # -- swarm size -----------------------------------------------------------------
+
+    def _rows(self, n: int) -> NDArray[np.int64]:
+        """(n, 1) flat offsets ``i·K`` of each robot's row in an (n, K) array."""
+        rows = self._row_cache.get(n)
+        if rows is None:
+            rows = (np.arange(n, dtype=np.int64) * self.params.count_samples)[:, None]
+            if len(self._row_cache) > 8:
+                self._row_cache.clear()
+            self._row_cache[n] = rows
+        return rows
+
+    @staticmethod
+    def _estimate_from(minima: NDArray[np.float32]) -> NDArray[np.float64]:
+        """(n,) ``max(1, (K − 1)/Σ_k m_k)``."""
+        k = minima.shape[1]
+        return np.maximum((k - 1) / minima.sum(axis=1, dtype=np.float64), 1.0)
+
+    def _pack(
+        self, minima: NDArray[np.float32], slots: NDArray[np.int64], epoch: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
+        """(n, c) :func:`pack_minima` of the minima in ``slots`` (already truncated)."""
+        picked = minima.reshape(-1)[self._rows(slots.shape[0]) + slots]
+        tag = (((epoch & _EPOCH_MASK_INT) << _SLOT_BITS)[:, None] | slots).astype(np.uint32)
+        return (picked.view(np.uint32) | tag).view(np.float32).astype(np.float64)
+
+    def _count_slots(self, send_key: NDArray[np.int64]) -> NDArray[np.int64]:
+        """(n, c) samples to send: the c smallest keys (distinct), smallest first."""
+        c = self.params.count_per_message
+        if c == 1:
+            return np.argmin(send_key, axis=1)[:, None]
+        part = np.argpartition(send_key, c - 1, axis=1)[:, :c]
+        order = np.argsort(np.take_along_axis(send_key, part, axis=1), axis=1)
+        return np.take_along_axis(part, order, axis=1)
+
+    def _count_step(
+        self, state: PIConsensusState, neighbors: NeighborValues, known: NDArray[np.bool_]
+    ) -> dict[str, NDArray]:
+        """Epoch bookkeeping, minima merge and N̂ for one step (fields of the new state)."""
+        p = self.params
+        n, k = state.n_local, p.count_samples
+        tier = _TIER * k
+        # What outgoing(state) sent is now "sent at this step", one tier further back
+        # (changed → sent once → round-robin; _NEWS_SENDS = 2).
+        key = state.send_key.copy()
+        flat_key = key.reshape(-1)
+        sent_at = self._rows(n) + state.sending
+        back = np.where(flat_key[sent_at] >= tier, 2 * tier, tier)
+        flat_key[sent_at] = ((state.step + k) * k)[:, None] + state.sending + back
+
+        # Epoch: own timer, then a jump to a neighbour one epoch ahead. Tags compare
+        # as (tag − own epoch << 6) & 0xC0 = ((epoch_j − epoch_i) mod 4) << 6.
+        phase = state.phase + 1
+        restart = phase >= p.epoch_steps
+        rec = neighbors.receiver
+        bits, tag, ok = _decode(neighbors.values[:, MSG_COUNT:], k)
+        if not known.all():
+            ok &= known[:, None]
+        own_tag = (((state.epoch + restart) & _EPOCH_MASK_INT) << _SLOT_BITS).astype(np.uint32)
+        lag = (tag - own_tag[rec][:, None]) & _EPOCH_FIELD
+        ahead = lag == _ONE_EPOCH
+        if ahead.any():
+            ahead &= ok
+            jumped = np.zeros(n, dtype=bool)
+            jumped[rec[ahead.any(axis=1)]] = True
+            restart = restart | jumped
+            lag = (lag - (jumped[rec][:, None] * _ONE_EPOCH).astype(np.uint32)) & _EPOCH_FIELD
+        epoch, minima, running = state.epoch, state.minima, state.n_running
+        changed = bool(restart.any())
+        if changed:
+            epoch = epoch + restart
+            phase = np.where(restart, 0, phase)
+            minima = np.where(restart[:, None], state.samples, minima)
+            key = np.where(restart[:, None], key % tier, key)
+            flat_key = key.reshape(-1)
+
+        # Merge the minima heard from robots in the same epoch that improve on ours.
+        flat = rec[:, None] * k + (tag & _SLOT_FIELD)
+        heard = np.where(ok & (lag == 0), (bits ^ tag).view(np.float32), np.float32(np.inf))
+        better = heard < minima.reshape(-1)[flat]
+        if better.any():
+            flat, heard = flat[better], heard[better]
+            if minima is state.minima:
+                minima = minima.copy()
+            np.minimum.at(minima.reshape(-1), flat, heard)
+            flat_key[flat] %= tier
+            changed = True
+        if changed:
+            running = self._estimate_from(minima)
+
+        mature = phase >= p.mature_steps
+        if state.n_mature.all():
+            n_estimate, n_mature = np.where(mature, running, state.n_estimate), state.n_mature
+        else:
+            n_estimate = np.where(mature | ~state.n_mature, running, state.n_estimate)
+            n_mature = state.n_mature | mature
+        sending = self._count_slots(key)
+        return {
+            "samples": state.samples,
+            "minima": minima,
+            "epoch": epoch,
+            "phase": phase,
+            "send_key": key,
+            "sending": sending,
+            "outbox": self._pack(minima, sending, epoch),
+            "n_running": running,
+            "n_estimate": n_estimate,
+            "n_mature": n_mature,
+        }

@@ -409,9 +409,7 @@ class LawProgram:
         u = saturate(u, p.v_max_mps)
         if p.link_guard != "off":
             active = np.ones(n, dtype=bool) if p.link_guard == "always" else ~valid
-            u = link_guard(
-                tab_rec, tab_off, u, n, p.guard_fraction * p.comm_range_m, active=active
-            )
+            u = link_guard(tab_rec, tab_off, u, n, p.guard_fraction * p.comm_range_m, active=active)
         u = np.where(alive[:, None], u, 0.0)
 
         # 4. outgoing messages.
@@ -661,8 +659,11 @@ def _with_position_records(
     that packet's step)."""
     n, dim = own_pos.shape
     local = np.arange(n)
-    own_vals = own_pos
-    nb_vals = own_pos[table.receiver] + table.offset_m[:, :dim]
+    # Rounded as the flood carries positions (float32), so every copy of one fix is the
+    # same number whether it came in a header or was relayed.
+    own_vals = own_pos.astype(np.float32).astype(np.float64)
+    nb_vals = (own_pos[table.receiver] + table.offset_m[:, :dim]).astype(np.float32)
+    nb_vals = nb_vals.astype(np.float64)
     width = records.values.shape[1] if records.n_records else dim
     if width != dim:
         raise ValueError(f"position records have {dim} values, received records have {width}")

@@ -124,7 +124,7 @@ def build_estimator(scenario: Scenario):
                 kp=c.kp,
                 ki=c.ki,
                 h=c.step_h,
-                n_robots=scenario.robots.count,
+                # No n_robots: the robots learn the swarm size on board.
                 policy=policy,
                 max_age_steps=est.max_age_steps,
             )

@@ -410,7 +410,9 @@ class PowerIterationConfig(_Section):
 class PIConsensusConfig(_Section):
     """PI-consensus estimator of Yang et al. 2010 (SPEC §4.2), on the Laplacian divided by
     a learned degree bound. Defaults are :class:`swarmlink.estimation.PIConsensusParams`'
-    (stable on any graph; slow: see ``benchmarks/ESTIMATORS.md``)."""
+    (stable on any graph; slow: see ``benchmarks/ESTIMATORS.md``). The swarm size N of
+    the Fiedler read-out is learned on board (extrema propagation), never taken from
+    ``robots.count``."""
 
     k1: float = _field(_PC_DEFAULTS.k1, "Gain k1 on the mean estimate y1 (k1 > k3)", "1/s", gt=0)
     k2: float = _field(_PC_DEFAULTS.k2, "Gain k2 on the Laplacian term", "1/s", gt=0)

@@ -1,0 +1,228 @@
+"""Compact binary payloads: round trips, exact byte counts, wrapping counters, rejects."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarmlink.radio import codec
+from swarmlink.radio.codec import CorruptPacketError
+from swarmlink.radio.compact import RecordLayout, float32_layout, unwrap_u16
+
+#: A 2-D position flood record: origin id, stamp (wraps), east, north.
+POSITION = RecordLayout(("u2", "u2", "f4", "f4"), wrap=(False, True, False, False))
+MIXED = RecordLayout(("u2", "i2", "f4", "u2", "f4"), wrap=(False, False, False, True, False))
+
+ids = st.integers(0, 65535)
+counters = st.integers(-(10**9), 10**9)
+shorts = st.integers(-32768, 32767)
+floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+def _rows(draw_row, max_rows=12):
+    return st.lists(draw_row, min_size=0, max_size=max_rows)
+
+
+mixed_rows = _rows(st.tuples(ids, shorts, floats, counters, floats))
+
+
+# --- round trip -------------------------------------------------------------------
+
+
+@settings(max_examples=150, deadline=None)
+@given(mixed_rows)
+def test_decode_of_encode_is_quantize(rows):
+    vals = np.array(rows, dtype=np.float64).reshape(len(rows), MIXED.width)
+    q = MIXED.quantize(vals)
+    data = MIXED.encode(vals)
+    assert len(data) == len(rows) * MIXED.itemsize
+    back = MIXED.decode(data)
+    assert back.shape == (len(rows), MIXED.width)
+    np.testing.assert_array_equal(back, q)  # NaN == NaN here, bit-level float32 values
+    # What quantize does, column by column.
+    if rows:
+        np.testing.assert_array_equal(q[:, 0], vals[:, 0])
+        np.testing.assert_array_equal(q[:, 1], vals[:, 1])
+        with np.errstate(over="ignore"):
+            for col in (2, 4):
+                np.testing.assert_array_equal(
+                    q[:, col], vals[:, col].astype(np.float32).astype(np.float64)
+                )
+        np.testing.assert_array_equal(q[:, 3], np.mod(vals[:, 3], 65536))
+        # Quantizing twice changes nothing (what a relay re-sends is what it received).
+        np.testing.assert_array_equal(MIXED.quantize(q), q)
+
+
+def test_hand_computed_bytes():
+    row = [258, 65537, 1.0, -2.5]  # stamp 65537 wraps to 1
+    data = POSITION.encode(row)
+    assert data == b"\x01\x02\x00\x01" + struct.pack(">ff", 1.0, -2.5)
+    assert data.hex() == "010200013f800000c0200000"
+    signed = RecordLayout(("i2", "f4")).encode([[-2, 0.1]])
+    assert signed == b"\xff\xfe" + struct.pack(">f", 0.1)
+    np.testing.assert_array_equal(
+        RecordLayout(("i2", "f4")).decode(signed), [[-2.0, float(np.float32(0.1))]]
+    )
+    # Big-endian float32, with the float32 rounding of 0.1.
+    assert float32_layout(1).decode(struct.pack(">f", 0.1))[0, 0] == float(np.float32(0.1))
+
+
+def test_itemsize_and_width():
+    assert POSITION.itemsize == 12 and POSITION.width == 4
+    assert RecordLayout(("u2", "u2", "f4", "f4", "f4")).itemsize == 16
+    assert MIXED.itemsize == 2 + 2 + 4 + 2 + 4
+    assert float32_layout(5).itemsize == 20 and float32_layout(5).width == 5
+    assert POSITION.dtype.itemsize == POSITION.itemsize
+
+
+def test_empty_payload_decodes_to_no_rows():
+    assert POSITION.encode(np.zeros((0, 4))) == b""
+    assert POSITION.decode(b"").shape == (0, 4)
+
+
+# --- sizes ------------------------------------------------------------------------
+
+
+def test_message_size_of_fourteen_position_records_by_hand():
+    # 1 (broadcast type) + (3 + len("lflood")) + (3 + 14 × 12)
+    expected = 1 + (3 + 6) + (3 + 14 * 12)
+    assert expected == 181
+    assert int(POSITION.message_size("lflood", 14)) == expected
+    assert int(POSITION.message_size(6, 14)) == expected  # topic given by its byte length
+    assert int(codec.string_message_size("lflood", 14 * 12)) == expected
+    # With the stack's 2-byte length prefix and the 4-byte buffer header: 187 ≤ 190.
+    assert expected + codec.MESSAGE_LENGTH_BYTES + codec.BUFFER_HEADER_BYTES == 187
+    np.testing.assert_array_equal(
+        POSITION.message_size("lflood", np.arange(4)), 1 + 9 + 3 + 12 * np.arange(4)
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.sampled_from(["u2", "i2", "f4"]), min_size=1, max_size=8),
+    st.integers(0, 40),
+    st.integers(0, 300),
+)
+def test_message_size_matches_codec_string_size(cols, topic_len, n_rows):
+    layout = RecordLayout(tuple(cols))
+    topic = "t" * topic_len
+    expect = 1 + (3 + topic_len) + (3 + n_rows * layout.itemsize)
+    assert int(layout.message_size(topic, n_rows)) == expect
+    assert int(codec.string_message_size(topic, n_rows * layout.itemsize)) == expect
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.sampled_from(["u2", "i2", "f4"]), min_size=1, max_size=8),
+    st.integers(0, 20),
+    st.integers(-5, 400),
+)
+def test_rows_that_fit_is_the_largest_count(cols, topic_len, free):
+    layout = RecordLayout(tuple(cols))
+    k = layout.rows_that_fit(topic_len, free)
+    assert k >= 0
+
+    def cost(r):
+        return int(layout.message_size(topic_len, r)) + 2
+
+    if k > 0:
+        assert cost(k) <= free
+    else:
+        assert cost(1) > free
+    assert cost(k + 1) > free
+
+
+def test_rows_that_fit_by_hand():
+    # 190 − 4 (buffer header) = 186 free: 2 + 13 + 12 k ≤ 186 → k = 14.
+    assert POSITION.rows_that_fit(6, 186) == 14
+    assert POSITION.rows_that_fit(6, 2 + 13 + 12 * 14) == 14
+    assert POSITION.rows_that_fit(6, 2 + 13 + 12 * 14 - 1) == 13
+    assert POSITION.rows_that_fit(6, 0) == 0
+
+
+# --- rejects ----------------------------------------------------------------------
+
+
+def test_truncated_payload_is_corrupt():
+    data = POSITION.encode([[1, 2, 3.0, 4.0], [5, 6, 7.0, 8.0], [9, 10, 11.0, 12.0]])
+    for cut in range(1, len(data)):
+        if cut % POSITION.itemsize:
+            with pytest.raises(CorruptPacketError):
+                POSITION.decode(data[:cut])
+        else:
+            assert POSITION.decode(data[:cut]).shape == (cut // POSITION.itemsize, 4)
+    with pytest.raises(CorruptPacketError):
+        POSITION.decode(data + b"\x00")
+    assert issubclass(CorruptPacketError, ValueError)
+
+
+def test_bad_ids_raise_value_error():
+    with pytest.raises(ValueError, match=r"\[0, 65535\]"):
+        POSITION.quantize([[65536, 0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"\[0, 65535\]"):
+        POSITION.encode([[-1, 0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="integers"):
+        POSITION.quantize([[1.5, 0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="integers"):
+        POSITION.quantize([[3, 0.25, 0.0, 0.0]])  # counters must be integers too
+    with pytest.raises(ValueError, match="integers"):
+        POSITION.quantize([[np.nan, 0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="integers"):
+        POSITION.quantize([[0, np.inf, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"\[-32768, 32767\]"):
+        RecordLayout(("i2",)).quantize([[32768]])
+    with pytest.raises(ValueError):
+        POSITION.quantize(np.zeros((2, 3)))  # wrong width
+    # The largest id passes.
+    assert POSITION.quantize([[65535, 0, 0.0, 0.0]])[0, 0] == 65535
+
+
+def test_bad_layouts():
+    with pytest.raises(ValueError):
+        RecordLayout(())
+    with pytest.raises(ValueError):
+        RecordLayout(("u4",))
+    with pytest.raises(ValueError):
+        RecordLayout(("u2", "f4"), wrap=(True,))
+
+
+# --- wrapping counters ------------------------------------------------------------
+
+
+def test_counters_wrap_modulo_2_16():
+    vals = [[0, 65535, 0.0, 0.0], [0, 65536, 0.0, 0.0], [0, 70000, 0.0, 0.0], [0, -1, 0.0, 0.0]]
+    q = POSITION.quantize(vals)
+    np.testing.assert_array_equal(q[:, 1], [65535, 0, 70000 - 65536, 65535])
+    np.testing.assert_array_equal(POSITION.decode(POSITION.encode(vals))[:, 1], q[:, 1])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**40), st.integers(0, 32767))
+def test_unwrap_round_trip_up_to_32767_behind(reference, behind):
+    full = reference - behind
+    wire = POSITION.quantize([[0, full, 0.0, 0.0]])[0, 1]
+    assert 0 <= wire < 65536
+    assert int(unwrap_u16(int(wire), reference)) == full
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**40), st.lists(st.integers(0, 32767), min_size=1, max_size=30))
+def test_unwrap_is_vectorised(reference, behinds):
+    full = reference - np.array(behinds, dtype=np.int64)
+    wire = np.mod(full, 65536)
+    np.testing.assert_array_equal(unwrap_u16(wire, reference), full)
+    # A per-record reference (each receiver's own counter).
+    refs = full + np.array(behinds[::-1], dtype=np.int64) % 32768
+    np.testing.assert_array_equal(unwrap_u16(wire, refs), full)
+
+
+def test_unwrap_limit_is_32768_steps():
+    # 32 768 behind is ambiguous and read as 32 768 ahead: the documented limit.
+    ref = 100_000
+    assert int(unwrap_u16((ref - 32768) % 65536, ref)) == ref + 32768
+    assert int(unwrap_u16((ref - 32767) % 65536, ref)) == ref - 32767
+    assert int(unwrap_u16(ref % 65536, ref)) == ref
