@@ -16,6 +16,7 @@ app = typer.Typer(
     add_completion=False,
 )
 console = Console()
+err_console = Console(stderr=True)
 err = Console(stderr=True)
 
 
@@ -80,9 +81,12 @@ def run(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar or table")] = False,
 ) -> None:
     """Simulate a scenario and write its run directory (truth, radio, field logs, summary)."""
+    from swarmlink.sim.build import scenario_warnings
     from swarmlink.sim.run import run_scenario
 
     sc = _load(scenario, set_, seed)
+    for line in scenario_warnings(sc):
+        err_console.print(f"warning: {line}")
     out_dir = out if out is not None else Path("runs") / sc.name
     result = run_scenario(sc, out_dir, progress=not quiet)
     if quiet:

@@ -33,6 +33,7 @@ from swarmlink.law import (
     robustness_control,
     saturate,
 )
+from swarmlink.law.collision import collision_avoidance, obstacle_offsets
 from swarmlink.law.guard import link_guard
 from swarmlink.radio import codec
 from swarmlink.radio.compact import RecordLayout, float32_layout
@@ -81,6 +82,8 @@ class LawParams:
     dead_zone: float = 0.0  # |λ̂2 − ε| below this switches u_c off (Ghedini: 0.01)
     cap_above_epsilon: bool = True  # cap csch² at below_epsilon_gain just above ε
     goal_speed_mps: float = 0.0  # speed toward the robot's own goal (0: no goal term)
+    collision_gain: float = 0.0  # Ghedini's collision avoidance (0: off; their value 1)
+    collision_radius_m: float = 2.0
     goal_slowdown_m: float = 2.0  # the goal term shrinks linearly inside this distance
 
 
@@ -150,13 +153,18 @@ class LawProgram:
             ``with_record_budget``, it is specialised to the records that fit a packet.
         params: law parameters and messaging policy.
         goals_m: (n, dimension) each local robot's own goal position, or None.
+        obstacles_m: (K, dimension) static obstacle points the robots know (a map), for
+            collision avoidance, or None.
 
     Raises:
         ValueError: when the estimator's per-step traffic cannot fit the packet budget.
     """
 
-    def __init__(self, estimator, params: LawParams | None = None, goals_m=None) -> None:
+    def __init__(
+        self, estimator, params: LawParams | None = None, goals_m=None, obstacles_m=None
+    ) -> None:
         self.params = params or LawParams()
+        self.obstacles_m = None if obstacles_m is None else np.asarray(obstacles_m, float)
         self.plan = self._plan(estimator)
         if self.plan.records_per_step and hasattr(estimator, "with_record_budget"):
             estimator = estimator.with_record_budget(self.plan.records_per_step)
@@ -313,7 +321,11 @@ class LawProgram:
         own_pos = None
         if own_position_m is not None:
             own_pos = np.asarray(own_position_m, dtype=np.float64)[:, :dim]
-        elif getattr(est, "wants_positions", False) or self.goals_m is not None:
+        elif (
+            getattr(est, "wants_positions", False)
+            or self.goals_m is not None
+            or (self.obstacles_m is not None and p.collision_gain > 0)
+        ):
             raise ValueError(f"{type(est).__name__} and goals need own_position_m")
 
         # 1. store receptions.
@@ -406,6 +418,19 @@ class LawProgram:
         u = combined_control(u_c, u_r, u_lj, p.sigma, p.psi, p.zeta, None)
         if self.goals_m is not None and p.goal_speed_mps > 0:
             u = u + goal_control(own_pos, self.goals_m, p.goal_speed_mps, p.goal_slowdown_m)
+        if p.collision_gain > 0:
+            obs_rec = obs_off = None
+            if self.obstacles_m is not None:
+                obs_rec, obs_off = obstacle_offsets(own_pos, self.obstacles_m, p.collision_radius_m)
+            u = u + collision_avoidance(
+                tab_rec,
+                tab_off,
+                n,
+                radius_m=p.collision_radius_m,
+                gain=p.collision_gain,
+                obstacle_receiver=obs_rec,
+                obstacle_offsets_m=obs_off,
+            )
         u = saturate(u, p.v_max_mps)
         if p.link_guard != "off":
             active = np.ones(n, dtype=bool) if p.link_guard == "always" else ~valid

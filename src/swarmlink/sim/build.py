@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from swarmlink import graph
+from swarmlink.datasets import ghedini_obstacles
 from swarmlink.estimation import (
     FloodedState,
     FloodedStateParams,
@@ -38,6 +39,7 @@ __all__ = [
     "build_estimator",
     "goal_positions",
     "n_steps",
+    "scenario_warnings",
     "true_graph_range_m",
 ]
 
@@ -156,6 +158,21 @@ def build_estimator(scenario: Scenario):
             )
         )
     return Oracle(OracleParams(true_graph=est.oracle.graph == "true"))
+
+
+def scenario_warnings(scenario: Scenario) -> list[str]:
+    """Things that are valid but probably not what the user wants (one line each)."""
+    out = []
+    period = 1.0 / scenario.loop_rate_hz
+    pacing = scenario.radio.stack.min_frame_interval_s
+    if pacing > period:
+        out.append(
+            f"loop_rate_hz = {scenario.loop_rate_hz:g}: the loop ({period * 1e3:.0f} ms) is "
+            f"faster than the frame pacing (radio.stack.min_frame_interval_s = "
+            f"{pacing * 1e3:.0f} ms): robots send a packet only every "
+            f"{math.ceil(pacing / period - 1e-9)} loops and the pacing is the bottleneck"
+        )
+    return out
 
 
 def goal_positions(scenario: Scenario, start_m: np.ndarray) -> np.ndarray | None:
@@ -294,8 +311,15 @@ def build_engine(scenario: Scenario) -> Engine:
                 cap_above_epsilon=lw.cap_above_epsilon,
                 goal_speed_mps=scenario.goals.speed_mps,
                 goal_slowdown_m=scenario.goals.slowdown_m,
+                collision_gain=lw.collision_gain,
+                collision_radius_m=lw.collision_radius_m,
             ),
             goals_m=goal_positions(scenario, start),
+            obstacles_m=(
+                ghedini_obstacles(robots.ghedini_network)[:, :dim]
+                if lw.obstacles == "ghedini"
+                else None
+            ),
         )
 
     return Engine(

@@ -321,6 +321,23 @@ class LawConfig(_Section):
     guard_fraction: float = _field(
         0.8, "Link-guard radius as a fraction of comm_range_m", "-", gt=0, le=1
     )
+    collision_gain: float = _field(
+        0.0,
+        "Ghedini's collision avoidance gain (their value: 1): repulsion "
+        "(R³ − d³)(p_i − p_j)/d from neighbours and obstacles closer than collision_radius_m; "
+        "0 = off",
+        "1/(m²·s)",
+        ge=0,
+        le=1e6,
+    )
+    collision_radius_m: float = _field(
+        2.0, "Collision-avoidance radius R (Ghedini: 2 m)", "m", gt=0, le=1e3
+    )
+    obstacles: Literal["none", "ghedini"] = _field(
+        "none",
+        "Static obstacle points for collision avoidance: none, or the obstacles stored with "
+        "robots.ghedini_network (100 points in x ∈ [55, 500], y ∈ [1, 50] m)",
+    )
     flood_budget_fraction: float = _field(
         0.6,
         "With ψ > 0: share of a packet's free bytes (after the estimate) given to flood "
@@ -970,6 +987,8 @@ class Scenario(_Section):
             raise ValueError(
                 f"script = {_show(self.script)}: a script is given exactly when mode = 'script'"
             )
+        if self.law.obstacles != "none" and self.robots.dimension != 2:
+            raise ValueError("law.obstacles = 'ghedini': obstacle points are 2-D (dimension = 2)")
         goals = self.goals
         if goals.positions is not None:
             if len(goals.positions) != n:
