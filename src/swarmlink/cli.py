@@ -187,23 +187,32 @@ def _demo_law(out: Path) -> None:
     sc = _load("ghedini-2017", [], None)
     result = run_scenario(sc, out)
     table = pq.read_table(
-        out / "truth.parquet", columns=["step", "time_s", "lambda2_est", "lambda2_true"]
+        out / "truth.parquet",
+        columns=["step", "time_s", "lambda2_est", "estimate_valid", "lambda2_true"],
     )
     step = table.column("step").to_numpy()
     time_s = table.column("time_s").to_numpy()
     est = table.column("lambda2_est").to_numpy()
+    valid = table.column("estimate_valid").to_numpy()
     true = table.column("lambda2_true").to_numpy()
     view = Table(
-        title="ghedini-2017: λ2 over time (20 robots, R = 16 m, gains σ=2 ψ=1 ζ=1)",
+        title=(
+            f"ghedini-2017: λ2 over time (20 robots, R = 16 m, gains σ=2 ψ=1 ζ=1, "
+            f"{sc.estimator.kind} over the {sc.radio.stack.payload_budget_bytes}-byte stack)"
+        ),
         title_justify="left",
     )
-    for name in ("t [s]", "true λ2", "median est.", "min est.", "max est.", "median rel. err"):
+    columns = ("t [s]", "true λ2", "median est.", "min est.", "max est.", "median rel. err")
+    for name in (*columns, "valid"):
         view.add_column(name, justify="right")
     every = round(5.0 * sc.loop_rate_hz)
     for k in np.unique(step)[::every]:
         sel = step == k
         lam = float(true[sel][0])
-        e = est[sel]
+        e = est[sel][np.isfinite(est[sel])]
+        if e.size == 0:
+            view.add_row(f"{time_s[sel][0]:.1f}", f"{lam:.4f}", "—", "—", "—", "—", "0 %")
+            continue
         rel = float(np.median(np.abs(e - lam) / lam)) if lam > 0 else float("nan")
         view.add_row(
             f"{time_s[sel][0]:.1f}",
@@ -212,6 +221,7 @@ def _demo_law(out: Path) -> None:
             f"{e.min():.4f}",
             f"{e.max():.4f}",
             f"{rel:.1%}",
+            f"{np.mean(valid[sel]):.0%}",
         )
     console.print(view)
     s = result.summary

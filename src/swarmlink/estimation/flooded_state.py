@@ -47,7 +47,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse.csgraph as csgraph
 from numpy.typing import NDArray
 
 from swarmlink.estimation.base import Broadcast, FloodRecords, NeighborValues
@@ -55,6 +54,10 @@ from swarmlink.radio.compact import RecordLayout, unwrap_u16
 from swarmlink.radio.rng import mix64
 
 __all__ = ["FloodedState", "FloodedStateParams", "FloodedStateState"]
+
+#: Graphs up to this size are decomposed in one batched LAPACK call per size; larger
+#: ones one at a time, lowest eigenpairs only.
+_BATCH_MAX_NODES = 48
 
 
 @dataclass(frozen=True)
@@ -324,52 +327,60 @@ class FloodedState:
         return lam[inv], connected[inv], vectors[inv], cluster[inv], mean_age
 
     def _decompose_rows(self, stamp, position):
-        """Exact lowest eigenpairs of each row's believed graph (one LAPACK call each).
+        """Exact lowest eigenpairs of each row's believed graph.
 
-        Only the c + 2 lowest eigenpairs are computed (``scipy.linalg.eigh`` with
-        ``subset_by_index``, ~8× faster than a full ``numpy.linalg.eigh`` at 50 robots);
-        connectivity is decided on the graph itself (components), not on λ2's rounding.
+        Rows are grouped by graph size k (no padding, so a robot's result never depends
+        on the others'): up to ``_BATCH_MAX_NODES`` nodes one batched LAPACK ``eigh``
+        per group, above that ``scipy.linalg.eigh`` for the c + 2 lowest pairs only
+        (~8× faster than a full decomposition at 50 nodes). Connected ⇔ λ2 above
+        rounding (1e-10 × the largest degree); disconnected graphs give λ2 ≈ 1e-16.
         """
         p = self.params
         n, span = stamp.shape
         c = p.max_cluster
         held = stamp >= 0
+        count = held.sum(axis=1)
         lam = np.full(n, np.nan)
         connected = np.zeros(n, dtype=bool)
         vectors = np.zeros((n, span, c))
         cluster = np.ones(n, dtype=np.int64)
         s2 = 2.0 * p.width_m * p.width_m
         r2 = p.comm_range_m**2
-        for row in range(n):
-            slots = np.flatnonzero(held[row])
-            k = slots.size
+        for k in np.unique(count):
             if k < 2:
                 continue
-            pos = position[row, slots]
-            diff = pos[:, None, :] - pos[None, :, :]
-            d2 = np.einsum("ijm,ijm->ij", diff, diff)
+            rows = np.flatnonzero(count == k)
+            slots = np.nonzero(held[rows])[1].reshape(rows.size, k)  # id order per row
+            pos = position[rows[:, None], slots]  # (b, k, m)
+            diff = pos[:, :, None, :] - pos[:, None, :, :]
+            d2 = np.einsum("bijm,bijm->bij", diff, diff)
             adj = np.where(d2 <= r2, np.exp(-d2 / s2), 0.0)
-            np.fill_diagonal(adj, 0.0)
-            lap = np.diag(adj.sum(axis=1)) - adj
+            idx = np.arange(k)
+            adj[:, idx, idx] = 0.0
+            degree = adj.sum(axis=2)
+            lap = -adj
+            lap[:, idx, idx] = degree
             top = min(k - 1, c + 1)
-            w, v = scipy.linalg.eigh(lap, subset_by_index=[0, top])
-            comps, _ = csgraph.connected_components(adj > 0, directed=False)
-            connected[row] = comps == 1
-            lam[row] = max(float(w[1]), 0.0)
-            size = 1
+            if k <= _BATCH_MAX_NODES:
+                w, v = np.linalg.eigh(lap)
+                w, v = w[:, : top + 1], v[:, :, : top + 1]
+            else:
+                pairs = [scipy.linalg.eigh(m, subset_by_index=[0, top]) for m in lap]
+                w = np.stack([q[0] for q in pairs])
+                v = np.stack([q[1] for q in pairs])
+            lam[rows] = np.maximum(w[:, 1], 0.0)
+            connected[rows] = w[:, 1] > 1e-10 * np.maximum(degree.max(axis=1), 1.0)
+            size = np.ones(rows.size, dtype=np.int64)
             for m in range(1, min(c, top)):
-                if w[1 + m] - w[1] <= p.cluster_rel_tol * max(w[1], 0.0):
-                    size += 1
-                else:
-                    break
-            cluster[row] = size
+                near = w[:, 1 + m] - w[:, 1] <= p.cluster_rel_tol * np.maximum(w[:, 1], 0.0)
+                size += near & (size == m)
+            cluster[rows] = size
             for m in range(min(c, top)):
-                vec = v[:, 1 + m]
+                vec = v[:, :, 1 + m]
                 # Sign: first non-negligible entry (id order) positive, as graph.fiedler.
-                lead = np.flatnonzero(np.abs(vec) > 1e-9)
-                if lead.size and vec[lead[0]] < 0:
-                    vec = -vec
-                vectors[row, slots, m] = vec
+                lead = np.argmax(np.abs(vec) > 1e-9, axis=1)
+                vec = vec * np.where(vec[np.arange(rows.size), lead] < 0, -1.0, 1.0)[:, None]
+                vectors[rows[:, None], slots, m] = vec
         return lam, connected, vectors, cluster
 
     def lambda2(self, state: FloodedStateState) -> NDArray[np.float64]:

@@ -89,6 +89,7 @@ TRUTH_SCHEMA = pa.schema(
         ("lon", pa.float64()),
         ("alive", pa.bool_()),
         ("lambda2_est", pa.float64()),
+        ("estimate_valid", pa.bool_()),
         ("lambda2_true", pa.float64()),
         ("components", pa.int32()),
     ]

@@ -150,6 +150,12 @@ class _Recorder:
             lam, comps = float("nan"), -1
         if self.truth is not None:
             est = rec.lambda2_estimate if rec.lambda2_estimate is not None else np.full(n, np.nan)
+            law_out = self.engine.last_law_output
+            valid = (
+                law_out.estimate_valid
+                if law_out is not None and law_out.estimate_valid is not None
+                else np.zeros(n, dtype=bool)
+            )
             self.truth.append(
                 {
                     "step": np.full(n, rec.step),
@@ -162,6 +168,7 @@ class _Recorder:
                     "lon": latlon[:, 1],
                     "alive": rec.alive,
                     "lambda2_est": est,
+                    "estimate_valid": valid,
                     "lambda2_true": np.full(n, lam),
                     "components": np.full(n, comps),
                 }
