@@ -70,6 +70,16 @@ def scenarios() -> dict[str, tuple[str, list[str]]]:
 
 
 def run_one(job: dict) -> dict:
+    """One closed-loop run; a run that raises becomes a row with its ``error``."""
+    try:
+        return _run_one(job)
+    except Exception as exc:  # recorded, not fatal: one bad run must not lose the rest
+        return {k: job[k] for k in ("scenario", "network", "estimator", "channel", "gains")} | {
+            "error": f"{type(exc).__name__}: {exc}"
+        }
+
+
+def _run_one(job: dict) -> dict:
     """One closed-loop run; returns its row (and the λ2 traces when asked)."""
     preset, overrides = job["preset"], job["overrides"]
     sc = load_scenario(preset, [*overrides, f"duration_s={job['duration_s']}"])
@@ -126,6 +136,11 @@ def jobs(duration_s: float, quick: bool) -> list[dict]:
     out = []
     chans = channels()
     scen = scenarios()
+    # The headline channel first, so its rows exist early in a long run.
+    chans = {
+        k: chans[k]
+        for k in ("bernoulli-10%", "bernoulli-50%", "ideal", "bernoulli-30%", "log-distance")
+    }
     if quick:
         chans = {k: chans[k] for k in ("bernoulli-10%",)}
         scen = {k: scen[k] for k in ("ghedini-3", "dispersal")}
@@ -237,8 +252,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figure", default=None, help="write the λ2(t) figure (PNG) here")
     args = ap.parse_args(argv)
     todo = jobs(args.duration, args.quick)
+    rows = []
     with Pool(max(args.jobs, 1)) as pool:
-        rows = pool.map(run_one, todo, chunksize=1)
+        for row in pool.imap(run_one, todo, chunksize=1):
+            rows.append(row)
+            brief = {k: v for k, v in row.items() if k != "trace"}
+            print(json.dumps(brief), file=sys.stderr, flush=True)
+    failed = [r for r in rows if "error" in r]
+    rows = [r for r in rows if "error" not in r]
     if args.figure:
         figure(rows, args.figure)
     for r in rows:
@@ -248,7 +269,12 @@ def main(argv: list[str] | None = None) -> int:
         print()
     else:
         print(table(rows))
-    return 0
+    for r in failed:
+        print(
+            f"failed: {r['scenario']} {r['channel']} {r['gains']} {r['estimator']}: {r['error']}",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,16 @@ then the mean over graphs.
 All graphs and all loss levels run as one block-diagonal swarm (robots of different
 blocks never hear each other), so one vectorized run per estimator × policy covers the
 whole table. Run ``python benchmarks/estimators.py --help``.
+
+``--budget BYTES`` runs the same protocol *through the packet budget* of the control-law
+program (:class:`~swarmlink.runtime.law_program.LawProgram`, ψ = 0, compact payloads):
+each estimator is the program's budget-specialised one (flood capped at the plan's K
+records per step), per-step values and records reach the receivers quantized as on the
+wire (float32 values; records as ``(origin, epoch, floats)`` rows of the program's record
+layout), and every robot's per-step packet is counted: the 4-byte buffer header, the
+estimate message and the records message for the records it actually sends. Rows gain
+``mean_packet_bytes`` / ``peak_packet_bytes`` (over robots and steps up to the row's
+iteration). ``--graph-set A100s`` uses the 50 100-node graphs instead of A10s.
 """
 
 from __future__ import annotations
@@ -25,8 +35,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmlink.datasets import load_a10s
+from swarmlink.datasets import load_a10s, load_a100s
 from swarmlink.estimation import (
+    FloodedState,
+    FloodRecords,
     MissingPolicy,
     PIConsensus,
     PIConsensusParams,
@@ -34,12 +46,24 @@ from swarmlink.estimation import (
     PowerIterationParams,
 )
 from swarmlink.graph import EdgeList, fiedler
+from swarmlink.radio.codec import BUFFER_HEADER_BYTES
+from swarmlink.radio.compact import RecordLayout, float32_layout
 from swarmlink.runtime.cache import NeighborCache
+from swarmlink.runtime.law_program import BudgetPlan, LawParams, LawProgram
 
 LOSS_LEVELS = (0.0, 0.005, 0.01, 0.05, 0.1, 0.2)
 ITERATIONS = (500, 1000, 2000)
 OCTAVE_DIR = Path(__file__).resolve().parent / "octave-curves"
 OCTAVE_GRAPHS = 10
+GRAPH_SETS: dict[str, Callable[[], list[NDArray[np.float64]]]] = {
+    "A10s": load_a10s,
+    "A100s": load_a100s,
+}
+#: Why the flooded-state estimator has no rows on the adjacency-matrix graph sets.
+FLOODED_STATE_NOTE = (
+    "flooded-state skipped: FloodedState floods robot positions and rebuilds the disk "
+    "graph from them; the A10s/A100s graphs are adjacency matrices without positions"
+)
 
 
 @dataclass(frozen=True)
@@ -102,6 +126,116 @@ def build_swarm(adjacencies: Sequence[NDArray], loss_levels: Sequence[float]) ->
     )
 
 
+@dataclass(frozen=True)
+class Wire:
+    """Per-step traffic through a packet budget, as :class:`LawProgram` sends it.
+
+    Attributes:
+        program: the control-law program whose plan and specialised estimator are used.
+        estimate_layout: compact layout of the per-step values (None: the estimator
+            sends none).
+        record_layout: compact rows ``(origin, epoch, floats…)`` of flood records.
+        records_per_step: K, the most records a robot sends per step (0: no flood).
+        records_bytes: (K + 1,) bytes of the records message for 0..K records.
+    """
+
+    program: LawProgram
+    estimate_layout: RecordLayout | None
+    record_layout: RecordLayout
+    records_per_step: int
+    records_bytes: NDArray[np.int64]
+
+    @classmethod
+    def through(cls, estimator, budget_bytes: int) -> Wire:
+        """The program of ``estimator`` at ``budget_bytes`` (ψ = 0, compact payloads)."""
+        params = LawParams(psi=0.0, payload_budget_bytes=int(budget_bytes), compact_payloads=True)
+        program = LawProgram(estimator, params)
+        est = program.estimator
+        width = int(getattr(est, "message_width", 0))
+        k = program.plan.records_per_step
+        return cls(
+            program=program,
+            estimate_layout=float32_layout(width) if width else None,
+            record_layout=program.record_layout(est),
+            records_per_step=k,
+            records_bytes=np.array([program._records_bytes(est, c) for c in range(k + 1)]),
+        )
+
+    @property
+    def estimator(self):
+        return self.program.estimator
+
+    @property
+    def plan(self) -> BudgetPlan:
+        return self.program.plan
+
+    @property
+    def estimate_bytes(self) -> int:
+        """Bytes of the estimate message, length prefix included (0: none)."""
+        width = 0 if self.estimate_layout is None else self.estimate_layout.width
+        return self.program._estimate_size(width)
+
+    def send(
+        self, values: NDArray[np.float64], records: FloodRecords, block_start: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], FloodRecords, NDArray[np.int64]]:
+        """What goes on the wire this step: quantized values, the records each robot
+        sends (own first, at most K, quantized) and each robot's packet bytes.
+
+        As :meth:`LawProgram._outgoing` / ``_record_messages``: values through
+        ``float32_layout(k).quantize``; records cut to K per sender (own first, then in
+        the estimator's order) and their ``(origin, epoch, floats)`` rows through the
+        record layout's ``quantize``. Origins are quantized as ids *within their graph*
+        (``block_start`` = each robot's block offset): every graph is its own swarm.
+        """
+        n = values.shape[0]
+        if self.estimate_layout is not None:
+            values = self.estimate_layout.quantize(values)
+        count = np.zeros(n, dtype=np.int64)
+        if records.n_records and self.records_per_step:
+            own = records.origin == records.receiver
+            order = np.lexsort((~own, records.receiver))
+            counts = np.bincount(records.receiver, minlength=n)
+            first = np.cumsum(counts) - counts
+            rank = np.empty(records.n_records, dtype=np.int64)
+            rank[order] = np.arange(records.n_records) - first[records.receiver[order]]
+            keep = order[rank[order] < self.records_per_step]
+            sender, origin = records.receiver[keep], records.origin[keep]
+            offset = block_start[origin]
+            rows = self.record_layout.quantize(
+                np.column_stack([origin - offset, records.epoch[keep], records.values[keep]])
+            )
+            records = FloodRecords(
+                sender,
+                rows[:, 0].astype(np.int64) + offset,
+                rows[:, 1].astype(np.int64),
+                rows[:, 2:],
+            )
+            count = np.bincount(sender, minlength=n)
+        else:
+            records = FloodRecords.empty(max(records.values.shape[1], 1))
+        size = BUFFER_HEADER_BYTES + self.estimate_bytes + self.records_bytes[count]
+        return values, records, size
+
+
+@dataclass
+class Traffic:
+    """Per-block packet bytes, accumulated over steps, snapshotted at checkpoints."""
+
+    total: dict[int, NDArray[np.float64]]  # iteration → (B,) sum over robots and steps
+    peak: dict[int, NDArray[np.float64]]  # iteration → (B,) largest packet
+
+    @classmethod
+    def empty(cls) -> Traffic:
+        return cls({}, {})
+
+    def stats(self, swarm: Swarm, in_blocks: NDArray[np.bool_], iteration: int):
+        """(mean, peak) packet bytes over the robots of ``in_blocks`` and ``iteration``
+        steps."""
+        robots = np.bincount(swarm.block)[in_blocks].sum()
+        mean = self.total[iteration][in_blocks].sum() / (robots * iteration)
+        return float(mean), float(self.peak[iteration][in_blocks].max())
+
+
 def simulate(
     estimator,
     swarm: Swarm,
@@ -109,6 +243,8 @@ def simulate(
     seed: int,
     readouts: dict[str, Callable] | None = None,
     view_max_age_steps: int | None = None,
+    wire: Wire | None = None,
+    traffic: Traffic | None = None,
 ) -> dict[str, dict[int, NDArray[np.float64]]]:
     """Run ``estimator`` on ``swarm`` under its per-link loss; λ̂2 per robot at ``iterations``.
 
@@ -116,6 +252,10 @@ def simulate(
     ``view_max_age_steps`` (the robot's neighbour table); the estimator applies its own
     missing-value policy. ``readouts`` maps names to ``f(state) -> (N,)`` (default:
     ``estimator.lambda2``). Same seed → same losses for every estimator.
+
+    With ``wire`` (:meth:`Wire.through`; ``estimator`` should be ``wire.estimator``) the
+    per-step values and records go through the packet budget (:meth:`Wire.send`) and,
+    if ``traffic`` is given, each robot's packet bytes are accumulated into it.
     """
     readouts = readouts or {"lambda2": estimator.lambda2}
     init_seq, loss_seq = np.random.SeedSequence(seed).spawn(2)
@@ -130,18 +270,32 @@ def simulate(
     out: dict[str, dict[int, NDArray]] = {name: {} for name in readouts}
     want = set(iterations)
     last = max(iterations)
+    if wire is not None:
+        counts = np.bincount(swarm.block)
+        starts = np.cumsum(counts) - counts
+        block_start = starts[swarm.block]
+        n_blocks = swarm.lambda2.size
+        total, peak = np.zeros(n_blocks), np.zeros(n_blocks)
     for t in range(last):
         sent = estimator.outgoing(state)
+        values, records = sent.values, sent.records
+        if wire is not None:
+            values, records, size = wire.send(values, records, block_start)
+            total += np.bincount(swarm.block, weights=size, minlength=n_blocks)
+            peak = np.maximum(peak, np.maximum.reduceat(size, starts))
         delivered = loss_rng.random(edges.n_edges) >= swarm.drop_prob
         r, s = edges.receiver[delivered], edges.sender[delivered]
-        cache = cache.merge(r, s, sent.values[s], t)
+        cache = cache.merge(r, s, values[s], t)
         if max_age is not None and t % 16 == 0:
             cache = cache.purge(t - max_age)
         neighbors = cache.view_edges(t, edges, swarm.weights, max_age_steps=max_age)
-        state = estimator.step(state, neighbors, sent.records.deliver(r, s))
+        state = estimator.step(state, neighbors, records.deliver(r, s))
         if t + 1 in want:
             for name, fn in readouts.items():
                 out[name][t + 1] = np.asarray(fn(state), dtype=np.float64)
+            if wire is not None and traffic is not None:
+                traffic.total[t + 1] = total.copy()
+                traffic.peak[t + 1] = peak.copy()
     return out
 
 
@@ -197,27 +351,53 @@ POWER_VARIANTS: dict[str, dict] = {
 }
 
 
-def configurations(args: argparse.Namespace) -> list[tuple[str, MissingPolicy, object, dict]]:
-    """(family, policy, estimator, {row name: read-out}) for every row family of the table."""
+def configurations(
+    args: argparse.Namespace, n_robots: int = 10
+) -> list[tuple[str, MissingPolicy, object, dict, Wire | None]]:
+    """(family, policy, estimator, {row name: read-out}, wire) for every row family.
+
+    With ``args.budget`` each estimator is replaced by its packet-budget program's
+    (``wire.estimator``) and the read-outs are that estimator's; otherwise ``wire`` is
+    None. ``n_robots``: the graph size PI-consensus is told (its Fiedler read-out)."""
+    budget = getattr(args, "budget", None)
+
+    def through(est):
+        wire = None if budget is None else Wire.through(est, budget)
+        return (est if wire is None else wire.estimator), wire
+
     out = []
     for policy in (MissingPolicy.HOLD, MissingPolicy.DROP):
         overrides = {} if args.resend is None else {"resend_per_step": args.resend}
-        power = PowerIteration(replace(PowerIterationParams(policy=policy), **overrides))
+        power, wire = through(
+            PowerIteration(replace(PowerIterationParams(policy=policy), **overrides))
+        )
         readouts = {
             "power-rayleigh": power.lambda2_rayleigh,
             "power-local": power.lambda2_local,
             "power" + FIEDLER: power.fiedler_entry,
         }
-        out.append(("power", policy, power, readouts))
-        pi = PIConsensus(PIConsensusParams(policy=policy, n_robots=10))
+        out.append(("power", policy, power, readouts, wire))
+        pi, wire = through(PIConsensus(PIConsensusParams(policy=policy, n_robots=n_robots)))
         out.append(
-            ("pi", policy, pi, {"pi-consensus": pi.lambda2, "pi" + FIEDLER: pi.fiedler_entry})
+            (
+                "pi",
+                policy,
+                pi,
+                {"pi-consensus": pi.lambda2, "pi" + FIEDLER: pi.fiedler_entry},
+                wire,
+            )
         )
     if args.variants:
         for label, overrides in POWER_VARIANTS.items():
-            power = PowerIteration(replace(PowerIterationParams(), **overrides))
+            power, wire = through(PowerIteration(replace(PowerIterationParams(), **overrides)))
             out.append(
-                ("power", MissingPolicy.HOLD, power, {f"power-rayleigh[{label}]": power.lambda2})
+                (
+                    "power",
+                    MissingPolicy.HOLD,
+                    power,
+                    {f"power-rayleigh[{label}]": power.lambda2},
+                    wire,
+                )
             )
     return out
 
@@ -228,7 +408,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="one JSON object per row")
     parser.add_argument("--octave", action="store_true", help="print the Octave curves beside ours")
     parser.add_argument(
-        "--graphs", type=int, default=50, help="use the first GRAPHS A10s graphs (default 50)"
+        "--graphs", type=int, default=50, help="use the first GRAPHS graphs of the set (default 50)"
+    )
+    parser.add_argument(
+        "--graph-set",
+        choices=sorted(GRAPH_SETS),
+        default=None,
+        help="graph set: A10s (default) or A100s (50 graphs of 100 robots)",
+    )
+    parser.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        metavar="BYTES",
+        help="run through the control-law program's packet budget of BYTES bytes",
     )
     parser.add_argument("--p", type=float, nargs="+", default=list(LOSS_LEVELS), help="loss levels")
     parser.add_argument(
@@ -241,23 +434,77 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--only", choices=["power", "pi"], default=None, help="run one estimator family"
     )
+    parser.add_argument(
+        "--policy",
+        choices=[str(m) for m in MissingPolicy],
+        default=None,
+        help="run one missing-value policy (default: both)",
+    )
     args = parser.parse_args(argv)
+    graph_set = args.graph_set or "A10s"
+    if args.octave and graph_set != "A10s":
+        parser.error("--octave: the Octave curves are for the A10s graphs")
+    # Rows name the graph set and the budget when either option is given (without them
+    # the output is exactly the plain A10s benchmark's).
+    extended = args.budget is not None or args.graph_set is not None
 
-    graphs = load_a10s()[: args.graphs]
+    graphs = GRAPH_SETS[graph_set]()[: args.graphs]
+    n_robots = int(graphs[0].shape[0])
     swarm = build_swarm(graphs, args.p)
     first10 = swarm.block_graph < OCTAVE_GRAPHS
     rows: list[dict] = []
     fiedler_rows: list[dict] = []
+    byte_rows: list[dict] = []
+    plans: dict[str, BudgetPlan] = {}
+    notes: list[str] = []
+    if args.budget is not None and args.only is None and FloodedState.wants_positions:
+        # The graph sets carry no positions for it to flood (see FLOODED_STATE_NOTE).
+        notes.append(FLOODED_STATE_NOTE)
+    try:
+        configs = configurations(args, n_robots)
+    except ValueError as exc:  # the budget cannot carry an estimator's traffic
+        parser.error(f"--budget {args.budget}: {exc}")
     t0 = time.perf_counter()
-    for family, policy, estimator, readouts in configurations(args):
+    for family, policy, estimator, readouts, wire in configs:
         if args.only is not None and family != args.only:
             continue
-        result = simulate(estimator, swarm, args.iterations, args.seed, readouts)
+        if args.policy is not None and str(policy) != args.policy:
+            continue
+        first = next(iter(readouts))
+        run = family + (first[first.index("[") :] if "[" in first else "")
+        traffic = Traffic.empty() if wire is not None else None
+        if wire is not None:
+            plans[run] = wire.plan
+        result = simulate(
+            estimator, swarm, args.iterations, args.seed, readouts, wire=wire, traffic=traffic
+        )
+        packet: dict[tuple[float, int], tuple[float, float]] = {}
+        for p in args.p:
+            for it in args.iterations:
+                in_p = swarm.block_p == p
+                packet[p, it] = (
+                    traffic.stats(swarm, in_p, it) if traffic is not None else (None, None)
+                )
+                if traffic is not None:
+                    byte_rows.append(
+                        {
+                            "estimator": run,
+                            "policy": str(policy),
+                            "p": p,
+                            "iteration": it,
+                            "mean_packet_bytes": packet[p, it][0],
+                            "peak_packet_bytes": packet[p, it][1],
+                        }
+                    )
         for name, by_iter in result.items():
             for p in args.p:
                 in_p = swarm.block_p == p
                 for it in args.iterations:
                     row = {"estimator": name, "policy": str(policy), "p": p, "iteration": it}
+                    if extended:
+                        row["graph_set"] = graph_set
+                        row["budget_bytes"] = args.budget
+                        row["mean_packet_bytes"], row["peak_packet_bytes"] = packet[p, it]
                     if name.endswith(FIEDLER):
                         err = fiedler_errors(swarm, by_iter[it])
                         row["fiedler_max_abs_error"] = float(np.nanmean(err[in_p]))
@@ -279,11 +526,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         for row in rows + fiedler_rows:
             print(json.dumps(row))
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
     else:
         _print_table(rows, args, elapsed)
         if fiedler_rows:
             _print_table(fiedler_rows, args, elapsed, metric="fiedler_max_abs_error")
+        if byte_rows:
+            _print_table(byte_rows, args, elapsed, metric="packet_bytes")
+        for run, plan in plans.items():
+            print(
+                f"plan {run}: estimate {plan.estimate_bytes} B, {plan.records_per_step} "
+                f"records/step ({plan.record_bytes} B), largest packet {plan.total_bytes} B"
+            )
+        for note in notes:
+            print(f"note: {note}")
     return 0
+
+
+def _fmt_bytes(row: dict) -> str:
+    return f"{row['mean_packet_bytes']:.1f} / {row['peak_packet_bytes']:.0f} B"
 
 
 def _fmt(value: float | None) -> str:
@@ -315,9 +577,12 @@ def _print_table(
         values = []
         for p in ps:
             r = cell.get((est, pol, it, p))
-            values.append(
-                "—" if r is None else f"{_fmt(r[metric])} ({_fmt(r[metric + '_first10'])})"
-            )
+            if r is None:
+                values.append("—")
+            elif metric == "packet_bytes":
+                values.append(_fmt_bytes(r))
+            else:
+                values.append(f"{_fmt(r[metric])} ({_fmt(r[metric + '_first10'])})")
         lines.append([est, pol, str(it), *values])
     if args.octave and metric == "median_rel_error":
         for alg in ("bertrand", "dilorenzo", "sahai"):
@@ -340,6 +605,18 @@ def _print_table(
         f"mean over graphs of {what}: all {args.graphs} graphs (first 10) — "
         f"seed {args.seed}, {elapsed:.0f} s"
     )
+    if args.budget is not None or args.graph_set is not None:
+        graph_set = args.graph_set or "A10s"
+        budget = "no packet budget" if args.budget is None else f"{args.budget}-byte budget"
+        title = (
+            f"mean over graphs of {what}: {args.graphs} {graph_set} graphs (first 10), "
+            f"{budget} — seed {args.seed}, {elapsed:.0f} s"
+        )
+        if metric == "packet_bytes":
+            title = (
+                f"packet bytes per robot and step, mean / peak over robots and steps 1..iter: "
+                f"{args.graphs} {graph_set} graphs, {budget} — seed {args.seed}"
+            )
     try:
         from rich.console import Console
         from rich.markup import escape

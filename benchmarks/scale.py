@@ -35,13 +35,14 @@ TOLERANCE = 0.10
 #: Per-step cost caps (steps) where a run would take hours on one core: the flooded
 #: state decomposes an N × N graph per robot per step until the swarm agrees on one.
 STEP_CAP = {
-    ("flooded_state", 500): 600,
-    ("flooded_state", 1000): 300,
-    ("power_iteration", 500): 4000,
-    ("power_iteration", 1000): 2000,
-    ("pi_consensus", 500): 5000,
-    ("pi_consensus", 1000): 3000,
+    ("power_iteration", 500): 1500,
+    ("power_iteration", 1000): 800,
+    ("pi_consensus", 500): 1500,
+    ("pi_consensus", 1000): 800,
 }
+#: Above this the flooded state is not run: one N × N decomposition per robot per step
+#: (~10 s per step at N = 500 on one core) until the swarm agrees on one graph.
+FLOODED_MAX_ROBOTS = 200
 
 
 def arena_side_m(n: int) -> float:
@@ -177,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for est in args.estimators.split(","):
         for n in map(int, args.sizes.split(",")):
+            if est == "flooded_state" and n > FLOODED_MAX_ROBOTS:
+                continue
             row = run_one(est, n, args.max_steps, args.settle, args.seed)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)

@@ -365,7 +365,7 @@ class FloodedState:
                 w, v = np.linalg.eigh(lap)
                 w, v = w[:, : top + 1], v[:, :, : top + 1]
             else:
-                pairs = [scipy.linalg.eigh(m, subset_by_index=[0, top]) for m in lap]
+                pairs = [_lowest_eigenpairs(m, top) for m in lap]
                 w = np.stack([q[0] for q in pairs])
                 v = np.stack([q[1] for q in pairs])
             lam[rows] = np.maximum(w[:, 1], 0.0)
@@ -416,6 +416,16 @@ class FloodedState:
     def n_robots_estimate(self, state: FloodedStateState) -> NDArray[np.int64]:
         """(n,) robots in each robot's believed graph (itself included)."""
         return (state.stamp >= 0).sum(axis=1)
+
+
+def _lowest_eigenpairs(lap: NDArray[np.float64], top: int) -> tuple[NDArray, NDArray]:
+    """Eigenpairs 0..top of a symmetric matrix; LAPACK's MRRR (``evr``) can fail on
+    nearly repeated eigenvalues ("Internal Error"), then the full ``eigh`` is used."""
+    try:
+        return scipy.linalg.eigh(lap, subset_by_index=[0, top])
+    except np.linalg.LinAlgError:
+        w, v = np.linalg.eigh(lap)
+        return w[: top + 1], v[:, : top + 1]
 
 
 def _slot_weights(span: int) -> NDArray[np.uint64]:
