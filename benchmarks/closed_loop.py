@@ -250,8 +250,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=80.0, help="simulated seconds per run")
     ap.add_argument("--quick", action="store_true", help="layout 3 + dispersal, 10 %% loss")
     ap.add_argument("--figure", default=None, help="write the λ2(t) figure (PNG) here")
+    ap.add_argument(
+        "--estimators", default=None, help="comma-separated subset (e.g. power_iteration)"
+    )
     args = ap.parse_args(argv)
     todo = jobs(args.duration, args.quick)
+    if args.estimators:
+        keep = set(args.estimators.split(","))
+        todo = [j for j in todo if j["estimator"] in keep]
     rows = []
     with Pool(max(args.jobs, 1)) as pool:
         for row in pool.imap(run_one, todo, chunksize=1):

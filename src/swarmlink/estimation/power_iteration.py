@@ -137,6 +137,8 @@ class PowerIterationParams:
         records_per_step: K, records a robot sends per step (own, then pending relays,
             then re-sends); None = no cap. Relays that do not fit stay pending for the
             next steps. The law program sets it to what fits its packet budget.
+        settle_rel_tol: :meth:`PowerIteration.valid` needs the last two Rayleigh
+            read-outs within this fraction of each other.
         fiedler_readout: ``snapshot`` (default): ``c·(x_i(s_e) − m)`` of the last
             correction, exactly mean-free but up to T + W steps old; ``current``: the
             running ``x_i`` rescaled by ``(1 − λ̂2/γ)^{-(t − s_e)}``, the entry *now* —
@@ -156,6 +158,7 @@ class PowerIterationParams:
     table_keep_epochs: int = 3
     records_per_step: int | None = None
     fiedler_readout: str = "snapshot"
+    settle_rel_tol: float = 0.05
 
     def __post_init__(self) -> None:
         if self.correction_period_steps < 2:
@@ -341,6 +344,7 @@ class PowerIterationState:
     snapshot_missing: NDArray[np.int64]
     rayleigh_step: NDArray[np.int64]
     origins_at_correction: NDArray[np.int64]
+    lambda_previous: NDArray[np.float64]
 
     @property
     def n_local(self) -> int:
@@ -395,6 +399,7 @@ class PowerIteration:
             snapshot_missing=izeros.copy(),
             rayleigh_step=np.full(n, -1, dtype=np.int64),
             origins_at_correction=np.zeros((n, 2), dtype=np.int64),
+            lambda_previous=np.full(n, np.nan),
         )
 
     def outgoing(self, state: PowerIterationState) -> Broadcast:
@@ -550,6 +555,7 @@ class PowerIteration:
         incomplete, fiedler = state.incomplete, state.fiedler
         rayleigh_step = state.rayleigh_step
         origins_at = state.origins_at_correction
+        lambda_previous = state.lambda_previous
         correct = (step % period == wait) & (step >= wait)
         if correct.any():
             tr = table.receiver
@@ -575,6 +581,7 @@ class PowerIteration:
             # A sum that lacks some robots' terms is not a Rayleigh quotient: keep the
             # previous value when the epoch's table is incomplete.
             rq_ok = correct & (pcnt >= 2) & (pdev > 0) & (cnt >= np.bincount(tr, minlength=n))
+            lambda_previous = np.where(rq_ok, lam_table, lambda_previous)
             with np.errstate(divide="ignore", invalid="ignore"):
                 lam_table = np.where(rq_ok, plx / pdev, lam_table)
             rayleigh_step = np.where(rq_ok, step, rayleigh_step)
@@ -604,6 +611,7 @@ class PowerIteration:
             snapshot_missing=missing,
             rayleigh_step=rayleigh_step,
             origins_at_correction=origins_at,
+            lambda_previous=lambda_previous,
         )
 
     def lambda2(self, state: PowerIterationState) -> NDArray[np.float64]:
@@ -642,13 +650,18 @@ class PowerIteration:
     def valid(self, state: PowerIterationState) -> NDArray[np.bool_]:
         """(n,) the robot's read-out is usable: a complete Rayleigh quotient > 0 from one
         of the last two corrections, with the origin count unchanged between them (a
-        rising count means the flood has not reached everyone yet)."""
+        rising count means the flood has not reached everyone yet) and within
+        ``settle_rel_tol`` of the previous read-out."""
         p = self.params
         fresh = (state.rayleigh_step >= 0) & (
             state.step - state.rayleigh_step <= 2 * p.correction_period_steps
         )
         steady = state.origins_at_correction[:, 0] == state.origins_at_correction[:, 1]
         lam = state.lambda_table
+        # The read-out has settled: the iterate is near the Fiedler vector (an early,
+        # unconverged iterate gives a Rayleigh quotient that still moves epoch to epoch).
+        with np.errstate(invalid="ignore"):
+            steady &= np.abs(lam - state.lambda_previous) <= p.settle_rel_tol * np.abs(lam)
         return (
             fresh & steady & np.isfinite(lam) & (lam > 0) & (state.origins_at_correction[:, 1] >= 2)
         )
