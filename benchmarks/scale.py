@@ -91,6 +91,8 @@ def run_one(estimator: str, n: int, max_steps: int, settle: int, seed: int) -> d
         if first_ok is not None and k - first_ok >= max(settle, first_ok):
             break
     wall = time.perf_counter() - t0
+    if first_ok is not None and steps - first_ok < min(settle, steps):
+        first_ok = None  # got there in the last steps of the cap: not shown to stay
     return {
         "estimator": estimator,
         "robots": n,
