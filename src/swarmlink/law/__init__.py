@@ -1,4 +1,4 @@
-"""Control-law kernels: connectivity u_c, robustness u_r, coverage u_LJ, combined law.
+"""Control-law kernels: u_c, u_r, u_LJ, collision avoidance, goal term, link guard, combined law.
 
 Every kernel is a pure function over edges grouped by receiver (``receiver`` (E,) local
 index, per-edge payloads as the receiver perceives/received them). The swarm engine calls
@@ -29,6 +29,8 @@ from swarmlink.law.coverage import (
     lennard_jones_magnitude,
     lennard_jones_potential,
 )
+from swarmlink.law.goal import goal_control
+from swarmlink.law.guard import link_guard
 from swarmlink.law.robustness import (
     RobustnessTerms,
     TwoHopReports,
@@ -49,9 +51,11 @@ __all__ = [
     "connectivity_control",
     "coverage_control",
     "energy_derivative",
+    "goal_control",
     "lambda2_gradient",
     "lennard_jones_magnitude",
     "lennard_jones_potential",
+    "link_guard",
     "obstacle_offsets",
     "oracle_two_hop_reports",
     "robustness_control",

@@ -34,6 +34,7 @@ from swarmlink.law import (
     saturate,
 )
 from swarmlink.law.collision import collision_avoidance, obstacle_offsets
+from swarmlink.law.goal import goal_control
 from swarmlink.law.guard import link_guard
 from swarmlink.radio import codec
 from swarmlink.radio.compact import RecordLayout, float32_layout
@@ -41,7 +42,7 @@ from swarmlink.runtime.cache import NeighborCache
 from swarmlink.runtime.messages import SUFFIX, VALUE_WIDTH, MessageBatch, MessageKind
 from swarmlink.runtime.neighbors import NeighborEntries
 
-__all__ = ["BudgetPlan", "LawParams", "LawProgram", "LawState", "LawStepOutput", "goal_control"]
+__all__ = ["BudgetPlan", "LawParams", "LawProgram", "LawState", "LawStepOutput"]
 
 #: How often old entries are dropped from the received-value caches (they are ignored
 #: by age in between).
@@ -656,22 +657,6 @@ class LawProgram:
         )
 
 
-def goal_control(
-    position_m: NDArray[np.float64],
-    goals_m: NDArray[np.float64],
-    speed_mps: float,
-    slowdown_m: float,
-) -> NDArray[np.float64]:
-    """(n, m) velocity toward each robot's goal: ``speed`` far away, linear inside
-    ``slowdown_m`` (0 at the goal)."""
-    to_goal = goals_m - position_m
-    dist = np.linalg.norm(to_goal, axis=1)
-    scale = speed_mps * np.minimum(dist / max(slowdown_m, 1e-9), 1.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        unit = np.where(dist[:, None] > 0, to_goal / np.maximum(dist, 1e-300)[:, None], 0.0)
-    return unit * scale[:, None]
-
-
 def _with_position_records(
     records: FloodRecords,
     ids: NDArray[np.int64],
@@ -686,9 +671,9 @@ def _with_position_records(
     local = np.arange(n)
     # Rounded as the flood carries positions (float32), so every copy of one fix is the
     # same number whether it came in a header or was relayed.
-    own_vals = own_pos.astype(np.float32).astype(np.float64)
-    nb_vals = (own_pos[table.receiver] + table.offset_m[:, :dim]).astype(np.float32)
-    nb_vals = nb_vals.astype(np.float64)
+    wire = float32_layout(dim)
+    own_vals = wire.quantize(own_pos)
+    nb_vals = wire.quantize(own_pos[table.receiver] + table.offset_m[:, :dim])
     width = records.values.shape[1] if records.n_records else dim
     if width != dim:
         raise ValueError(f"position records have {dim} values, received records have {width}")
