@@ -54,6 +54,8 @@ from typing import Union
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from swarmlink.errors import SwarmlinkError
+
 __all__ = [
     "BROADCAST_OVERHEAD",
     "BUFFER_HEADER_BYTES",
@@ -129,7 +131,7 @@ _FLOAT_BODY = struct.Struct(">ii")
 _CRC_START = 8
 
 
-class CorruptPacketError(ValueError):
+class CorruptPacketError(SwarmlinkError, ValueError):
     """Raised when bytes are not a well-formed message or packet (truncated, bit errors)."""
 
 

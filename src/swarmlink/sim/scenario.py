@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from swarmlink.errors import SwarmlinkError
 from swarmlink.estimation import MOVING_SWARM_PARAMS, FloodedStateParams, PIConsensusParams
 
 __all__ = [
@@ -82,7 +83,7 @@ _FS_DEFAULTS = FloodedStateParams()
 _PC_DEFAULTS = PIConsensusParams()
 
 
-class ScenarioError(ValueError):
+class ScenarioError(SwarmlinkError, ValueError):
     """A scenario that cannot be loaded or is invalid; the message is one line."""
 
     def __init__(

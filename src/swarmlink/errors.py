@@ -1,0 +1,28 @@
+"""The errors swarmlink raises for bad input, one base class for all of them.
+
+Every *expected* failure — a wrong scenario value, a malformed log, a corrupt packet, a
+run directory that would be overwritten — raises a :class:`SwarmlinkError` whose
+message is one line that says what is wrong and where. The command line prints that
+line (``error: …``) and exits with status 2; anything else is a bug, reported with
+where its traceback was written (see :mod:`swarmlink.cli`).
+"""
+
+from __future__ import annotations
+
+__all__ = ["LogError", "RunDirError", "SwarmlinkError"]
+
+
+class SwarmlinkError(Exception):
+    """Bad input that swarmlink detected; ``str(exc)`` is one line for the user."""
+
+
+class LogError(SwarmlinkError, ValueError):
+    """Logs that cannot be analysed at all (no logs in a folder, not a folder, …).
+
+    Problems of single lines are warnings (:class:`swarmlink.logs.readers.LogWarning`),
+    never this: the rest of the file is still read.
+    """
+
+
+class RunDirError(SwarmlinkError, ValueError):
+    """A run directory that cannot be written (it holds another run, it is a file, …)."""
