@@ -1,36 +1,168 @@
-"""The ``swarmlink`` command line (typer + rich)."""
+"""The ``swarmlink`` command line (typer + rich).
+
+One error path for every command (:class:`_OneErrorPath`):
+
+* an expected failure — a :class:`swarmlink.errors.SwarmlinkError` (bad scenario value,
+  logs that cannot be analysed, a run directory that would be overwritten) or a bad
+  command-line argument — prints one line ``error: …`` and exits with status 2;
+* anything else is a bug: one line naming the exception and the file the full
+  traceback was written to, exit status 1;
+* Ctrl-C: ``error: interrupted``, exit status 130.
+
+Warnings raised while a command runs are collected: swarmlink's own (log problems,
+:class:`swarmlink.errors.SwarmlinkWarning`) print as ``warning: …`` lines, and any other
+(numpy's RuntimeWarnings) is not shown raw but counted in one line and written to a
+diagnostics file.
+"""
 
 from __future__ import annotations
 
+import datetime
 import json
+import os
+import sys
+import tempfile
+import traceback
+import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
+from typer.core import TyperGroup
+
+from swarmlink.errors import SwarmlinkError, SwarmlinkWarning
+
+console = Console()
+err = Console(stderr=True)
+
+#: Environment variable naming the folder for traceback and diagnostics files
+#: (default: the system temporary folder).
+CRASH_DIR_ENV = "SWARMLINK_CRASH_DIR"
+#: At most this many ``warning:`` lines per command; the rest are counted.
+MAX_WARNING_LINES = 20
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split()) or "(no message)"
+
+
+def _error(message: str) -> None:
+    err.print(f"[red]error:[/red] {escape(_one_line(message))}", highlight=False, soft_wrap=True)
+
+
+def _report_file(kind: str, body: str) -> Path | None:
+    """Write ``body`` to a new ``swarmlink-<kind>-<time>-<pid>.txt``; None if impossible."""
+    folder = Path(os.environ.get(CRASH_DIR_ENV) or tempfile.gettempdir())
+    stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
+    path = folder / f"swarmlink-{kind}-{stamp}-{os.getpid()}.txt"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        path.write_text(body, encoding="utf-8")
+    except OSError:
+        return None
+    return path
+
+
+def _show_warnings(caught: list[warnings.WarningMessage]) -> None:
+    from swarmlink.logs.readers import LogWarning
+
+    own: list[str] = []
+    other: list[warnings.WarningMessage] = []
+    for w in caught:
+        if isinstance(w.message, LogWarning | SwarmlinkWarning):
+            text = _one_line(str(w.message))
+            if text not in own:
+                own.append(text)
+        else:
+            other.append(w)
+    for text in own[:MAX_WARNING_LINES]:
+        err.print(f"[yellow]warning:[/yellow] {escape(text)}", highlight=False, soft_wrap=True)
+    if len(own) > MAX_WARNING_LINES:
+        err.print(f"[yellow]warning:[/yellow] {len(own) - MAX_WARNING_LINES} more warnings")
+    if other:
+        body = "\n".join(
+            f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}" for w in other
+        )
+        path = _report_file("warnings", body + "\n")
+        where = f" (details: {path})" if path is not None else ""
+        err.print(
+            f"[yellow]warning:[/yellow] {len(other)} internal numerical warning(s) while "
+            f"computing; the results above may be affected{escape(where)}",
+            highlight=False,
+            soft_wrap=True,
+        )
+
+
+class _OneErrorPath(TyperGroup):
+    """Runs a command with the error handling the module docstring describes."""
+
+    def main(self, args: Any = None, prog_name: Any = None, *a: Any, **kw: Any) -> Any:
+        from typer import _click
+
+        kw["standalone_mode"] = False
+        code = 0
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                rv = super().main(args, prog_name, *a, **kw)
+                code = rv if isinstance(rv, int) else 0
+                if code == 130:  # typer turns Ctrl-C into Exit(130)
+                    _error("interrupted")
+            except SwarmlinkError as exc:
+                _error(str(exc))
+                code = 2
+            except _click.exceptions.NoArgsIsHelpError as exc:
+                typer.echo(exc.format_message())
+                code = 0
+            except _click.exceptions.ClickException as exc:
+                hint = ""
+                ctx = getattr(exc, "ctx", None)
+                if ctx is not None:
+                    hint = f" (see '{ctx.command_path} --help')"
+                _error(exc.format_message() + hint)
+                code = 2
+            except (KeyboardInterrupt, typer.Abort):
+                _error("interrupted")
+                code = 130
+            except BrokenPipeError:
+                # `swarmlink … | head`: the reader left; nothing more to say.
+                sys.stderr = open(os.devnull, "w")
+                code = 1
+            except Exception as exc:
+                path = _report_file("traceback", traceback.format_exc())
+                where = (
+                    f"full traceback in {path}"
+                    if path is not None
+                    else "the traceback could not be written"
+                )
+                _error(
+                    f"internal error {type(exc).__name__}: {_one_line(str(exc))[:200]} "
+                    f"(a bug in swarmlink; {where})"
+                )
+                code = 1
+            _show_warnings(caught)
+        sys.exit(code)
+
 
 app = typer.Typer(
+    cls=_OneErrorPath,
     help="Decentralized connectivity control of robot swarms over lossy radios.",
     no_args_is_help=True,
     add_completion=False,
+    pretty_exceptions_enable=False,
 )
-console = Console()
-err_console = Console(stderr=True)
-err = Console(stderr=True)
 
 
 def _load(scenario: str, overrides: list[str] | None, seed: int | None):
-    from swarmlink.sim.scenario import ScenarioError, load_scenario
+    from swarmlink.sim.scenario import load_scenario
 
     sets = list(overrides or [])
     if seed is not None:
         sets.append(f"seed={seed}")
-    try:
-        return load_scenario(scenario, sets)
-    except ScenarioError as exc:
-        err.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from None
+    return load_scenario(scenario, sets)
 
 
 def _summary_table(summary: dict, title: str) -> Table:
@@ -79,6 +211,9 @@ def run(
     ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Override the scenario seed")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar or table")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace a run already in the run directory")
+    ] = False,
 ) -> None:
     """Simulate a scenario and write its run directory (truth, radio, field logs, summary)."""
     from swarmlink.sim.build import scenario_warnings
@@ -86,9 +221,9 @@ def run(
 
     sc = _load(scenario, set_, seed)
     for line in scenario_warnings(sc):
-        err_console.print(f"warning: {line}")
-    out_dir = out if out is not None else Path("runs") / sc.name
-    result = run_scenario(sc, out_dir, progress=not quiet)
+        err.print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
+    out_dir = out if out is not None else _default_run_dir(sc.name)
+    result = run_scenario(sc, out_dir, progress=not quiet, force=force)
     if quiet:
         typer.echo(json.dumps({"out": str(out_dir), "steps_per_s": result.summary["steps_per_s"]}))
         return
@@ -107,19 +242,13 @@ def analyze(
     no_figures: Annotated[bool, typer.Option("--no-figures", help="Tables only (faster)")] = False,
 ) -> None:
     """Analyse logs: Table I, message counts and recentness, distances, report files."""
-    import warnings
-
     from swarmlink.analysis import analyze as run_analysis
     from swarmlink.analysis import print_summary
+    from swarmlink.errors import LogError
 
     if not directory.exists():
-        err.print(f"[red]error:[/red] {directory}: no such directory", soft_wrap=True)
-        raise typer.Exit(2)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = run_analysis(directory, out, make_figures=not no_figures)
-    for w in caught:
-        err.print(f"[yellow]warning:[/yellow] {w.message}", highlight=False, soft_wrap=True)
+        raise LogError(f"{directory}: no such directory")
+    result = run_analysis(directory, out, make_figures=not no_figures)
     print_summary(result, console)
     console.print(f"report: [bold]{result.paths.get('report_html', result.out_dir)}[/bold]")
 
@@ -143,15 +272,14 @@ def demo(
     if law:
         _demo_law(out)
         return
-    import warnings
-
     from swarmlink.analysis import analyze as run_analysis
     from swarmlink.analysis import print_summary
     from swarmlink.sim.run import run_scenario
 
     sc = _load("field-study", [], None)
     console.print(f"simulating [bold]{sc.name}[/bold]: {sc.description}")
-    result = run_scenario(sc, out)
+    # The demo's folder is its own: a demo run there before is replaced (atomically).
+    result = run_scenario(sc, out, force=True)
     with warnings.catch_warnings():
         # The report lists them (print_summary shows the count and the first).
         warnings.simplefilter("ignore")
@@ -171,6 +299,17 @@ def demo(
     console.print(f"report: [bold]{report.paths.get('report_html', report.out_dir)}[/bold]")
 
 
+def _default_run_dir(name: str) -> Path:
+    """``runs/<name>``; a name that would leave ``runs/`` is an error, never a path."""
+    base = Path("runs")
+    target = base / name
+    if not name or Path(name).is_absolute() or target.resolve().parent != base.resolve():
+        raise SwarmlinkError(
+            f"scenario name {name!r}: cannot be a folder name under runs/ (use --out)"
+        )
+    return target
+
+
 PAPER_TABLE1 = (
     ("mars", "0.240", "0.266", "−0.115", "0.088"),
     ("pluto", "0.265", "0.255", "+0.129", "0.051"),
@@ -185,7 +324,7 @@ def _demo_law(out: Path) -> None:
     from swarmlink.sim.run import run_scenario
 
     sc = _load("ghedini-2017", [], None)
-    result = run_scenario(sc, out)
+    result = run_scenario(sc, out, force=True)
     table = pq.read_table(
         out / "truth.parquet",
         columns=["step", "time_s", "lambda2_est", "estimate_valid", "lambda2_true"],

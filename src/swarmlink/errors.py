@@ -9,7 +9,7 @@ where its traceback was written (see :mod:`swarmlink.cli`).
 
 from __future__ import annotations
 
-__all__ = ["LogError", "RunDirError", "SwarmlinkError"]
+__all__ = ["LogError", "RunDirError", "SwarmlinkError", "SwarmlinkWarning"]
 
 
 class SwarmlinkError(Exception):
@@ -26,3 +26,8 @@ class LogError(SwarmlinkError, ValueError):
 
 class RunDirError(SwarmlinkError, ValueError):
     """A run directory that cannot be written (it holds another run, it is a file, …)."""
+
+
+class SwarmlinkWarning(UserWarning):
+    """Something the user should know that does not stop the command (shown as a
+    ``warning:`` line by the command line)."""

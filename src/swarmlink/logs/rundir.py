@@ -18,19 +18,95 @@ Layout of a run directory::
                          final_lambda2, lambda2_median_rel_error, delivery_ratio, …
 
 Tables are written in row groups of ``chunk_steps`` steps, so memory stays bounded on
-long runs, and everything already written stays readable if a run stops early.
+long runs, and everything already written stays readable if a run stops early
+(``summary.json`` is written last: a run directory without it is an unfinished run).
+
+Run directories never mix two runs (:func:`run_directory`): a run goes into a new or
+empty folder; a folder that holds an earlier run is refused unless ``force``, and then
+the new run is written beside it and swapped in only once it is complete.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-__all__ = ["ParquetStream", "write_summary"]
+from swarmlink.errors import RunDirError
+
+__all__ = ["RUN_MARKERS", "ParquetStream", "is_run_directory", "run_directory", "write_summary"]
+
+#: Files whose presence makes a folder a run directory (scenario.toml comes first).
+RUN_MARKERS = ("scenario.toml", "summary.json", "truth.parquet", "radio.parquet")
+
+
+def is_run_directory(path: Path | str) -> bool:
+    """Whether ``path`` is a folder holding (part of) a swarmlink run."""
+    folder = Path(path)
+    return folder.is_dir() and any((folder / name).is_file() for name in RUN_MARKERS)
+
+
+@contextlib.contextmanager
+def run_directory(out_dir: Path | str, *, force: bool = False) -> Iterator[Path]:
+    """The folder a run writes into; the run directory ``out_dir`` never mixes two runs.
+
+    * ``out_dir`` missing or empty: the run streams straight into it (what was written
+      stays if the run stops early; ``summary.json`` comes last).
+    * ``out_dir`` holds an earlier run: :class:`RunDirError` naming ``--force``; with
+      ``force`` the run is written to a hidden sibling folder and swapped in by two
+      renames once it is complete. If the run fails, the earlier run is left as it was.
+    * ``out_dir`` is a file, or a non-empty folder that holds no run: RunDirError
+      (swarmlink deletes only what it wrote).
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"{out}: exists and is not a folder (choose another --out)")
+    try:
+        entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    except OSError as exc:
+        raise RunDirError(f"{out}: cannot list the folder ({exc.strerror})") from None
+    if not entries:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunDirError(f"{out}: cannot create the folder ({exc.strerror})") from None
+        yield out
+        return
+    if not is_run_directory(out):
+        shown = ", ".join(entries[:3]) + (", …" if len(entries) > 3 else "")
+        raise RunDirError(
+            f"{out}: the folder is not empty ({shown}) and holds no swarmlink run; "
+            "choose another --out"
+        )
+    if not force:
+        state = "a finished" if (out / "summary.json").is_file() else "an unfinished"
+        raise RunDirError(
+            f"{out}: holds {state} earlier run; pass --force to replace it, or choose another --out"
+        )
+    stage = out.with_name(f".{out.name}.new-{os.getpid()}")
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    for leftover in (stage, old):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    try:
+        stage.mkdir()
+    except OSError as exc:
+        raise RunDirError(f"{stage}: cannot create the folder ({exc.strerror})") from None
+    try:
+        yield stage
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    os.rename(out, old)
+    os.rename(stage, out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 class ParquetStream:

@@ -16,6 +16,7 @@ from swarmlink.logs.rundir import (
     RADIO_SCHEMA,
     TRUTH_SCHEMA,
     ParquetStream,
+    run_directory,
     write_summary,
 )
 from swarmlink.sim.build import build_engine, n_steps, true_graph_range_m
@@ -67,7 +68,6 @@ class _Recorder:
         self.field = self.rosbuzz = None
         if out_dir is None:
             return
-        out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         if scenario.logging.truth:
             self.truth = ParquetStream(out_dir / "truth.parquet", TRUTH_SCHEMA, chunk)
@@ -314,15 +314,29 @@ def run_scenario(
     *,
     progress: bool = True,
     trace_memory: bool = False,
+    force: bool = False,
 ) -> RunResult:
     """Build and run ``scenario``; write its run directory to ``out_dir`` (if given).
 
+    ``out_dir`` must be new or empty; one that holds an earlier run raises
+    :class:`swarmlink.errors.RunDirError` unless ``force``, which replaces it once the new
+    run is complete (:func:`swarmlink.logs.rundir.run_directory`). The engine is built
+    before anything is written, so a scenario that cannot run leaves no folder behind.
     A rich progress bar appears once a run has taken more than a second.
     """
-    out = None if out_dir is None else Path(out_dir)
+    engine = build_engine(scenario)
+    if out_dir is None:
+        return _run(scenario, engine, None, progress, trace_memory)
+    with run_directory(out_dir, force=force) as stage:
+        result = _run(scenario, engine, stage, progress, trace_memory)
+    return RunResult(result.summary, Path(out_dir))
+
+
+def _run(
+    scenario: Scenario, engine: Engine, out: Path | None, progress: bool, trace_memory: bool
+) -> RunResult:
     if trace_memory:
         tracemalloc.start()
-    engine = build_engine(scenario)
     total = n_steps(scenario)
     recorder = _Recorder(scenario, engine, out)
     bar = None

@@ -1,0 +1,197 @@
+"""One error path for the command line, and run directories that never mix two runs."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from swarmlink import cli
+from swarmlink.cli import app
+from swarmlink.errors import RunDirError, SwarmlinkError
+from swarmlink.logs.rundir import run_directory
+from swarmlink.sim.run import run_scenario
+from swarmlink.sim.scenario import load_scenario
+
+runner = CliRunner()
+SHORT = ["--set", "duration_s=0.5", "--quiet"]
+
+
+def lines(output: str) -> list[str]:
+    return [line for line in output.splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["run"], "error: Missing argument 'scenario'."),
+        (["run", "khepera-lab", "--bogus"], "error: No such option: --bogus"),
+        (["run", "khepera-lab", "--seed", "abc"], "error: Invalid value for '--seed'"),
+        (["nosuchcommand"], "error: No such command 'nosuchcommand'"),
+        (["run", "no-such-preset"], "error: unknown scenario 'no-such-preset'"),
+        (["run", "khepera-lab", "--set", "robots.count=-3"], "error: robots.count = -3"),
+    ],
+)
+def test_usage_and_input_errors_are_one_line_exit_2(args, expected):
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert len(lines(result.output)) == 1, result.output
+    assert lines(result.output)[0].startswith(expected)
+
+
+def test_a_swarmlink_error_from_deep_inside_is_one_line(monkeypatch):
+    def fail(*args, **kwargs):
+        raise SwarmlinkError("deep: something the user did")
+
+    monkeypatch.setattr("swarmlink.sim.run.run_scenario", fail)
+    result = runner.invoke(app, ["run", "khepera-lab", *SHORT])
+    assert result.exit_code == 2
+    assert lines(result.output) == ["error: deep: something the user did"]
+
+
+def test_an_unexpected_error_is_one_line_and_a_traceback_file(monkeypatch, tmp_path):
+    def boom(*args, **kwargs):
+        raise ZeroDivisionError("a bug\nwith two lines")
+
+    monkeypatch.setattr("swarmlink.sim.run.run_scenario", boom)
+    monkeypatch.setenv(cli.CRASH_DIR_ENV, str(tmp_path / "crash"))
+    result = runner.invoke(app, ["run", "khepera-lab", *SHORT])
+    assert result.exit_code == 1
+    (line,) = lines(result.output)
+    assert line.startswith("error: internal error ZeroDivisionError: a bug with two lines")
+    (written,) = (tmp_path / "crash").glob("swarmlink-traceback-*.txt")
+    assert str(written) in line
+    text = written.read_text()
+    assert "Traceback" in text and "ZeroDivisionError" in text and "boom" in text
+
+
+def test_ctrl_c_is_one_line_exit_130(monkeypatch):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("swarmlink.sim.run.run_scenario", interrupt)
+    result = runner.invoke(app, ["run", "khepera-lab", *SHORT])
+    assert result.exit_code == 130
+    assert lines(result.output) == ["error: interrupted"]
+
+
+def test_numpy_warnings_are_not_shown_raw(monkeypatch, tmp_path):
+    def noisy():
+        np.mean(np.array([]))  # RuntimeWarning: Mean of empty slice
+        warnings.warn("logs: 3 bad lines", cli.SwarmlinkWarning, stacklevel=1)
+        return [("p", "d")]
+
+    monkeypatch.setattr("swarmlink.sim.scenario.list_presets", noisy)
+    monkeypatch.setenv(cli.CRASH_DIR_ENV, str(tmp_path))
+    result = runner.invoke(app, ["scenarios"])
+    assert result.exit_code == 0
+    assert "Mean of empty slice" not in result.output
+    assert "RuntimeWarning" not in result.output
+    assert "warning: logs: 3 bad lines" in result.output
+    (note,) = [line for line in lines(result.output) if "internal numerical" in line]
+    assert "2 internal numerical warning(s)" in note  # mean of empty slice, 0/0
+    (details,) = tmp_path.glob("swarmlink-warnings-*.txt")
+    assert "Mean of empty slice" in details.read_text()
+
+
+# --------------------------------------------------------------------- run directories
+
+
+def _run(tmp_path, *extra):
+    return runner.invoke(app, ["run", "khepera-lab", *SHORT, "--out", str(tmp_path), *extra])
+
+
+def test_run_refuses_a_folder_holding_an_earlier_run(tmp_path):
+    out = tmp_path / "run"
+    assert _run(out).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    result = _run(out, "--set", "seed=5")
+    assert result.exit_code == 2
+    (line,) = lines(result.output)
+    assert "holds a finished earlier run" in line and "--force" in line
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_force_replaces_the_whole_run_and_leaves_nothing_of_the_old_one(tmp_path):
+    out = tmp_path / "run"
+    first = ["--set", "logging.rosbuzz_log=true"]
+    assert _run(out, *first).exit_code == 0
+    assert (out / "rosbuzz").is_dir()
+    (out / "analysis").mkdir()  # an old report would mix with the new run too
+    result = _run(out, "--force", "--set", "seed=7")
+    assert result.exit_code == 0, result.output
+    assert not (out / "rosbuzz").exists() and not (out / "analysis").exists()
+    assert "seed = 7" in (out / "scenario.toml").read_text()
+    assert json.loads((out / "summary.json").read_text())["steps"] == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no staging folders left
+
+
+def test_a_failed_forced_run_leaves_the_earlier_run_as_it_was(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    assert _run(out).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+    def broken_step(self):
+        raise SwarmlinkError("robot script failed")
+
+    monkeypatch.setattr("swarmlink.sim.engine.Engine.step", broken_step)
+    result = _run(out, "--force")
+    assert result.exit_code == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_run_refuses_a_non_empty_folder_that_is_not_a_run_even_with_force(tmp_path):
+    (tmp_path / "thesis.tex").write_text("precious")
+    for extra in ((), ("--force",)):
+        result = _run(tmp_path, *extra)
+        assert result.exit_code == 2
+        assert "holds no swarmlink run" in lines(result.output)[0]
+    assert (tmp_path / "thesis.tex").read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["thesis.tex"]
+
+
+def test_run_into_a_file_is_an_error(tmp_path):
+    target = tmp_path / "file"
+    target.write_text("x")
+    result = _run(target)
+    assert result.exit_code == 2 and "is not a folder" in result.output
+
+
+def test_run_into_an_empty_folder_writes_there(tmp_path):
+    assert _run(tmp_path).exit_code == 0
+    assert (tmp_path / "summary.json").is_file()
+
+
+def test_a_bad_scenario_writes_no_folder(tmp_path):
+    out = tmp_path / "never"
+    result = runner.invoke(
+        app, ["run", "khepera-lab", "--set", "robots.count=0", "--out", str(out)]
+    )
+    assert result.exit_code == 2 and not out.exists()
+
+
+@pytest.mark.parametrize("name", ["../../x", "/tmp/x", "..", "a/../../b"])
+def test_a_scenario_name_never_leaves_runs(tmp_path, monkeypatch, name):
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["run", "khepera-lab", "--set", f'name="{name}"', *SHORT])
+    assert result.exit_code == 2, result.output
+    assert lines(result.output)[0].startswith("error:")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_unfinished_runs_are_named_as_such(tmp_path):
+    (tmp_path / "scenario.toml").write_text("")
+    with pytest.raises(RunDirError, match="unfinished"):
+        with run_directory(tmp_path):
+            pass
+
+
+def test_demo_replaces_its_own_earlier_run(tmp_path, monkeypatch):
+    sc = load_scenario("khepera-lab", ["duration_s=0.5"])
+    run_scenario(sc, tmp_path / "d", progress=False)
+    run_scenario(sc, tmp_path / "d", progress=False, force=True)
+    assert (tmp_path / "d" / "summary.json").is_file()
