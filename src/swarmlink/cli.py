@@ -274,9 +274,11 @@ def demo(
         return
     from swarmlink.analysis import analyze as run_analysis
     from swarmlink.analysis import print_summary
+    from swarmlink.logs.rundir import check_run_directory
     from swarmlink.sim.run import run_scenario
 
     sc = _load("field-study", [], None)
+    check_run_directory(out, force=True)  # before the first line is printed
     console.print(f"simulating [bold]{sc.name}[/bold]: {sc.description}")
     # The demo's folder is its own: a demo run there before is replaced (atomically).
     result = run_scenario(sc, out, force=True)

@@ -41,7 +41,14 @@ import pyarrow.parquet as pq
 
 from swarmlink.errors import RunDirError
 
-__all__ = ["RUN_MARKERS", "ParquetStream", "is_run_directory", "run_directory", "write_summary"]
+__all__ = [
+    "RUN_MARKERS",
+    "ParquetStream",
+    "check_run_directory",
+    "is_run_directory",
+    "run_directory",
+    "write_summary",
+]
 
 #: Files whose presence makes a folder a run directory (scenario.toml comes first).
 RUN_MARKERS = ("scenario.toml", "summary.json", "truth.parquet", "radio.parquet")
@@ -51,6 +58,40 @@ def is_run_directory(path: Path | str) -> bool:
     """Whether ``path`` is a folder holding (part of) a swarmlink run."""
     folder = Path(path)
     return folder.is_dir() and any((folder / name).is_file() for name in RUN_MARKERS)
+
+
+def check_run_directory(out_dir: Path | str, *, force: bool = False) -> bool:
+    """Raise :class:`RunDirError` if a run may not be written to ``out_dir``.
+
+    Returns whether the run goes straight into ``out_dir`` (missing or empty) rather
+    than replacing an earlier run (``force``). See :func:`run_directory`.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"{out}: exists and is not a folder (choose another --out)")
+    try:
+        entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    except OSError as exc:
+        raise RunDirError(f"{out}: cannot list the folder ({exc.strerror})") from None
+    if not entries:
+        for parent in out.absolute().parents:
+            if parent.exists():
+                if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+                    raise RunDirError(f"{out}: cannot create the folder in {parent}")
+                break
+        return True
+    if not is_run_directory(out):
+        shown = ", ".join(entries[:3]) + (", …" if len(entries) > 3 else "")
+        raise RunDirError(
+            f"{out}: the folder is not empty ({shown}) and holds no swarmlink run; "
+            "choose another --out"
+        )
+    if not force:
+        state = "a finished" if (out / "summary.json").is_file() else "an unfinished"
+        raise RunDirError(
+            f"{out}: holds {state} earlier run; pass --force to replace it, or choose another --out"
+        )
+    return False
 
 
 @contextlib.contextmanager
@@ -66,30 +107,13 @@ def run_directory(out_dir: Path | str, *, force: bool = False) -> Iterator[Path]
       (swarmlink deletes only what it wrote).
     """
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise RunDirError(f"{out}: exists and is not a folder (choose another --out)")
-    try:
-        entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
-    except OSError as exc:
-        raise RunDirError(f"{out}: cannot list the folder ({exc.strerror})") from None
-    if not entries:
+    if check_run_directory(out, force=force):
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise RunDirError(f"{out}: cannot create the folder ({exc.strerror})") from None
         yield out
         return
-    if not is_run_directory(out):
-        shown = ", ".join(entries[:3]) + (", …" if len(entries) > 3 else "")
-        raise RunDirError(
-            f"{out}: the folder is not empty ({shown}) and holds no swarmlink run; "
-            "choose another --out"
-        )
-    if not force:
-        state = "a finished" if (out / "summary.json").is_file() else "an unfinished"
-        raise RunDirError(
-            f"{out}: holds {state} earlier run; pass --force to replace it, or choose another --out"
-        )
     stage = out.with_name(f".{out.name}.new-{os.getpid()}")
     old = out.with_name(f".{out.name}.old-{os.getpid()}")
     for leftover in (stage, old):
