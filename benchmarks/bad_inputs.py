@@ -206,7 +206,7 @@ def _log_cases(base: Path):
             path = _first(folder, "tel")
             lines = path.read_text().split("\n")
             cells = lines[10].split(",")
-            cells[1] = str(int(cells[1]) + amount)
+            cells[1] = f"{float(cells[1]) + amount:.6f}"  # tel: id,counter,lat,lon
             lines[10] = ",".join(cells)
             path.write_text("\n".join(lines))
 
