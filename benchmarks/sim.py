@@ -9,6 +9,12 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py            # table
     python benchmarks/sim.py --json     # one JSON object per size
     python benchmarks/sim.py --sizes 10 100
+    python benchmarks/sim.py --profile  # also: share of a step per phase
+
+The floor (issue 9): on the same positions as the measured steps, the least any engine
+must do per step — cKDTree neighbour pairs within the radio range, one channel draw per
+directed pair, one pass over the bytes received (every delivered pair carries a full
+``payload_budget_bytes`` packet). ``ratio_to_floor`` = engine ms/step ÷ floor ms/step.
 """
 
 from __future__ import annotations
@@ -23,12 +29,14 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 STEPS = {10: 400, 100: 200, 1000: 60, 10000: 12}
 WARMUP = 3
 DENSITY_PER_M2 = 1000 / 220.0**2
 
 
-def measure(n: int, steps: int, robustness_every: int = 1) -> dict:
+def measure(n: int, steps: int, robustness_every: int = 1, profile: bool = False) -> dict:
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.scenario import load_scenario
 
@@ -49,10 +57,19 @@ def measure(n: int, steps: int, robustness_every: int = 1) -> dict:
         engine.step()
     t0 = time.perf_counter()
     edges = 0
+    positions = []
     for _ in range(steps):
+        positions.append(engine.positions.copy())
         edges += engine.step().table.count
     wall = time.perf_counter() - t0
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    floor_s = floor_seconds(
+        positions,
+        sc.radio_range_m,
+        sc.radio.channel.loss_prob,
+        sc.radio.stack.payload_budget_bytes,
+    )
+    row_profile = phase_shares(engine, max(3, steps // 4)) if profile else None
     return {
         "robots": n,
         "robustness_every_steps": robustness_every,
@@ -62,7 +79,82 @@ def measure(n: int, steps: int, robustness_every: int = 1) -> dict:
         "mean_table_entries_per_robot": edges / steps / n,
         "build_s": build_s,
         "peak_rss_mb": peak_kb / 1024,
+        "floor_ms_per_step": 1000 * floor_s / steps,
+        "ratio_to_floor": wall / floor_s,
+        **({"phases": row_profile} if row_profile is not None else {}),
     }
+
+
+def floor_seconds(positions, range_m: float, loss_prob: float, packet_bytes: int) -> float:
+    """Seconds for the floor's work over these per-step positions (see the docstring)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for pos in positions:
+        pairs = cKDTree(pos).query_pairs(range_m, output_type="ndarray")
+        receiver = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        delivered = rng.random(receiver.size) >= loss_prob
+        received = np.zeros(int(delivered.sum()) * packet_bytes, dtype=np.uint8)
+        int(received.sum())
+    return time.perf_counter() - t0
+
+
+#: Phases of a step, by the functions whose cumulative time they are (cProfile).
+PHASES = {
+    "deliveries (stack, latency)": ("_collect_deliveries",),
+    "channel draws": ("_channel",),
+    "neighbour table": ("receive", "entries"),
+    "estimate cache": ("merge<step",),
+    "2-hop reports": ("_store_reports",),  # includes its own cache merge
+    "estimator": ("step@estimation",),
+    "u_r": ("_robustness",),
+    "u_LJ": ("coverage_control",),
+    "u_c": ("connectivity_control",),
+    "outgoing + pack": ("_outgoing", "pack", "enqueue"),
+}
+
+
+def phase_shares(engine, steps: int) -> dict[str, float]:
+    """Share of a step's time per phase (cProfile cumulative times; overlaps avoided)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        engine.step()
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(
+        ct
+        for (f, _, name), (_, _, _, ct, _) in stats.items()
+        if name == "step" and f.endswith("sim/engine.py")
+    )
+    shares: dict[str, float] = {}
+    for label, names in PHASES.items():
+        spent = 0.0
+        for (path, _, name), (_, _, _, cum, callers) in stats.items():
+            for want in names:
+                if "<" in want:  # time of `fn` spent when called from `caller`
+                    fn, _, caller = want.partition("<")
+                    if name == fn and "swarmlink" in path:
+                        spent += sum(
+                            c[3]
+                            for (cp, _, cn), c in callers.items()
+                            if cn == caller and cp.endswith("law_program.py")
+                        )
+                    continue
+                fn, _, where = want.partition("@")
+                if name != fn:
+                    continue
+                if where == "estimation" and "/estimation/" not in path:
+                    continue
+                if not where and "swarmlink" not in path:
+                    continue
+                spent += cum
+        shares[label] = spent / total if total else float("nan")
+    return shares
 
 
 def main() -> None:
@@ -76,17 +168,27 @@ def main() -> None:
         default=[1, 5],
         help="u_r evaluated every n-th step (held in between); one row per value",
     )
+    parser.add_argument("--profile", action="store_true", help="share of a step per phase")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--child-every", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(measure(args.child, STEPS.get(args.child, 20), args.child_every)))
+        steps = STEPS.get(args.child, 20)
+        print(json.dumps(measure(args.child, steps, args.child_every, args.profile)))
         return
     rows = []
     for n in args.sizes:
         for every in args.robustness_every:
             out = subprocess.run(
-                [sys.executable, __file__, "--child", str(n), "--child-every", str(every)],
+                [
+                    sys.executable,
+                    __file__,
+                    "--child",
+                    str(n),
+                    "--child-every",
+                    str(every),
+                    *(["--profile"] if args.profile else []),
+                ],
                 check=True,
                 capture_output=True,
                 text=True,
@@ -99,13 +201,22 @@ def main() -> None:
     cpu = platform.processor() or platform.machine()
     print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}")
     head = f"{'robots':>7} {'u_r every':>9} {'steps/s':>9} {'ms/step':>9} {'nbrs/robot':>11}"
-    print(head + f" {'peak RSS MB':>12}")
+    print(head + f" {'peak RSS MB':>12} {'floor ms':>9} {'× floor':>8}")
     for r in rows:
         print(
             f"{r['robots']:>7} {r['robustness_every_steps']:>9} {r['steps_per_s']:>9.1f} "
             f"{r['ms_per_step']:>9.1f} {r['mean_table_entries_per_robot']:>11.1f} "
-            f"{r['peak_rss_mb']:>12.0f}"
+            f"{r['peak_rss_mb']:>12.0f} {r['floor_ms_per_step']:>9.2f} "
+            f"{r['ratio_to_floor']:>8.1f}"
         )
+    if args.profile:
+        print("\nshare of a step per phase (cProfile, cumulative):")
+        labels = list(PHASES)
+        print(f"{'robots':>7} {'u_r every':>9} " + " ".join(f"{lb[:12]:>12}" for lb in labels))
+        for r in rows:
+            shares = r["phases"]
+            cells = " ".join(f"{shares[lb]:>12.0%}" for lb in labels)
+            print(f"{r['robots']:>7} {r['robustness_every_steps']:>9} {cells}")
 
 
 if __name__ == "__main__":
