@@ -192,6 +192,48 @@ def test_frame_clamp_and_fragmentation():
         sk.StackConfig(max_frame_bytes=44)
 
 
+def test_header_sizes_change_packets_frames_and_what_fits():
+    """buffer_header_bytes, message_overhead_bytes and packet_header_bytes are what the
+    stack charges: payload, frame size, the largest message and the frame clamp."""
+    base = sk.StackConfig()
+    assert (base.buffer_header_bytes, base.message_overhead_bytes) == (
+        codec.BUFFER_HEADER_BYTES,
+        codec.MESSAGE_LENGTH_BYTES,
+    )
+    assert base.packet_header_bytes == codec.PACKET_HEADER_BYTES == 40
+    big = sk.StackConfig(buffer_header_bytes=10, message_overhead_bytes=5, packet_header_bytes=60)
+    results = {}
+    for name, cfg in (("base", base), ("big", big)):
+        state = sk.init_stack(1, cfg)
+        state, _ = sk.enqueue(state, [0, 0, 0], [20, 20, 20], [1, 2, 3])
+        _, res = sk.pack(state, step=0)
+        results[name] = res
+    assert results["base"].payload_bytes.tolist() == [4 + 3 * (20 + 2)]
+    assert results["base"].frame_bytes.tolist() == [40 + 4 + 3 * 22]
+    assert results["big"].payload_bytes.tolist() == [10 + 3 * (20 + 5)]
+    assert results["big"].frame_bytes.tolist() == [60 + 10 + 3 * 25]
+    # The frame clamp uses the packet header: 250 − 1 − 60 = 189 usable bytes.
+    assert big.effective_budget_bytes == 189
+    assert big.max_message_bytes == 189 - 10 - 5
+    assert base.max_message_bytes == 190 - 4 - 2
+    # What fits one 190-byte packet follows the overheads: eight 20-byte messages with the
+    # codec's (4 + 8·22 = 180), seven with 5-byte prefixes (4 + 7·25 = 179), six with a
+    # 40-byte buffer header too (40 + 6·25 = 190).
+    for kwargs, sent in (
+        ({}, 8),
+        ({"message_overhead_bytes": 5}, 7),
+        ({"message_overhead_bytes": 5, "buffer_header_bytes": 40}, 6),
+    ):
+        state = sk.init_stack(1, sk.StackConfig(**kwargs))
+        state, _ = sk.enqueue(state, [0] * 8, [20] * 8, list(range(8)))
+        _, res = sk.pack(state, step=0)
+        assert res.n_messages.tolist() == [sent], kwargs
+    with pytest.raises(ValueError, match=">= 0"):
+        sk.StackConfig(buffer_header_bytes=-1)
+    with pytest.raises(ValueError, match="payload_budget_bytes"):
+        sk.StackConfig(payload_budget_bytes=20, buffer_header_bytes=18)
+
+
 def test_pacing_at_ten_hertz_and_with_a_fast_clock():
     def send_count(period):
         state = sk.init_stack(1)

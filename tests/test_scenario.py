@@ -31,6 +31,7 @@ from swarmlink.sim.scenario import (
 )
 
 PRESETS = ["dispersal", "field-study", "ghedini-2017", "khepera-lab", "large-swarm"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _leaf_fields():
@@ -140,8 +141,13 @@ def test_large_swarm_preset_connected_and_10000_variant_validates():
     assert s.radio.channel.kind != "bernoulli" or s.radio.channel.loss_prob > 0
     pos = initial_positions(s)
     assert connected_components(range_edges(pos, s.law.comm_range_m))[0] == 1
-    big = load_scenario("large-swarm", ["robots.count=10000"])
+    # 10 000 robots in the same arena have ≈ 166 neighbours each: the law's 2-hop tables
+    # (N·d² entries) need ~40 GB, more than the default memory guard allows.
+    with pytest.raises(ScenarioError, match=re.escape("mostly 2-hop tables of u_r")):
+        load_scenario("large-swarm", ["robots.count=10000"])
+    big = load_scenario("large-swarm", ["robots.count=10000", "law.psi=0"])
     assert big.robots.count == 10000
+    assert load_scenario("large-swarm", ["robots.count=10000", "limits.max_memory_gib=64"])
 
 
 # ------------------------------------------------------------------------ overrides
@@ -155,7 +161,7 @@ def test_overrides_parse_toml_literals_else_strings():
             "radio.channel.kind=ideal",
             "law.threshold=0.3",
             "robots.arena_m=[100, 80]",
-            'name="quoted name"',
+            'name="quoted.name"',
             "description=plain words here",
             "traffic.alg=true",
             "robots.count=12",  # later wins
@@ -165,7 +171,7 @@ def test_overrides_parse_toml_literals_else_strings():
     assert s.radio.channel.kind == "ideal"
     assert s.law.threshold == 0.3
     assert s.robots.arena_m == (100.0, 80.0)
-    assert s.name == "quoted name" and s.description == "plain words here"
+    assert s.name == "quoted.name" and s.description == "plain words here"
     assert s.traffic.alg is True
 
 
@@ -235,7 +241,7 @@ def test_apply_overrides_to_a_scenario():
         ),
         (
             ["estimator.power_iteration.flood_wait_steps=80"],
-            "estimator.power_iteration.flood_wait_steps = 80: must be ≤ mean_correction_period",
+            "estimator.power_iteration.flood_wait_steps = 80: must be < mean_correction_period",
         ),
         (["radio.stack.payload_budget_bytes=6"], "radio.stack.payload_budget_bytes = 6: must"),
         (["radio.channel.loss_prob=1.5"], "radio.channel.loss_prob = 1.5: must be ≤ 1"),
@@ -350,20 +356,21 @@ def test_round_trip_of_nested_arrays_and_optionals():
 
 
 text_st = st.text(
-    alphabet=st.characters(blacklist_categories=("Cs",)),
+    alphabet=st.characters(blacklist_categories=("Cs", "Cc", "Zl", "Zp")),
     max_size=30,
 )
+name_st = st.from_regex(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", fullmatch=True)
 
 
 @settings(max_examples=100, deadline=None)
 @given(
-    name=text_st,
+    name=name_st,
     description=text_st,
-    seed=st.integers(0, 2**63),
-    duration=st.floats(0.1, 1e9, allow_nan=False),
+    seed=st.integers(0, 2**63 - 1),
+    duration=st.floats(0.1, 1e5, allow_nan=False),
     threshold=st.one_of(st.just("stochastic"), st.floats(0.0, 1.0)),
-    sigma=st.floats(0.0, 1e300),
-    origin=st.tuples(st.floats(-89, 89), st.floats(-180, 180)),
+    sigma=st.floats(0.0, 1e6),
+    origin=st.tuples(st.floats(-80, 80), st.floats(-180, 180)),
 )
 def test_round_trip_is_exact_for_any_strings_and_floats(
     name, description, seed, duration, threshold, sigma, origin
@@ -439,7 +446,7 @@ def test_require_connected_redraws_and_fails_clearly():
     assert connected_components(range_edges(pos, 20.0))[0] == 1
     hopeless = load_scenario(
         None,
-        ["robots.count=3", "robots.require_connected=true", "robots.arena_m=[1e6, 1e6]"],
+        ["robots.count=3", "robots.require_connected=true", "robots.arena_m=[1e5, 1e5]"],
     )
     with pytest.raises(ScenarioError, match="no connected uniform layout"):
         initial_positions(hopeless)
@@ -509,3 +516,335 @@ def test_every_section_is_strict_and_frozen():
         assert model.model_config.get("extra") == "forbid", model.__name__
         assert model.model_config.get("frozen") is True, model.__name__
         assert model.__doc__, model.__name__
+
+
+# ------------------------------------------------------- bad input (issue 8)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["robots.count=true"], "robots.count = true: must be a number, not true/false"),
+        (["robots.arena_m=[true, 5]"], "robots.arena_m = [true, 5]: must be a number"),
+        (["duration_s=inf"], "duration_s = inf: must be finite"),
+        (["loop_rate_hz=inf"], "loop_rate_hz = inf: must be finite"),
+        (["neighbors.purge_period_s=inf"], "neighbors.purge_period_s = inf: must be finite"),
+        (["law.comm_range_m=inf"], "law.comm_range_m = inf: must be finite"),
+        (["law.sigma=inf"], "law.sigma = inf: must be finite"),
+        (["radio.channel.tx_power_dbm=nan"], "radio.channel.tx_power_dbm = nan: must be finite"),
+        (["estimator.pi_consensus.kp=inf"], "estimator.pi_consensus.kp = inf: must be finite"),
+        (["neighbors.position_noise_m=inf"], "neighbors.position_noise_m = inf: must be finite"),
+        (["robots.arena_m=[inf, 5]"], "robots.arena_m[0] = inf: must be finite"),
+        (["failures.schedule=[[1, nan]]"], "failures.schedule[0][1] = nan: must be finite"),
+        (
+            ["robots.count=1000000000"],
+            "robots.count = 1000000000: must be ≤ 1e6 (a million robots",
+        ),
+        (
+            ["loop_rate_hz=1e9"],
+            "loop_rate_hz = 1000000000.0: must be ≤ 1000 (a control loop faster",
+        ),
+        (["duration_s=1e7"], "duration_s = 10000000.0: must be ≤ 1e6 (10⁶ s ≈ 11.6 days"),
+        (["law.comm_range_m=1e6"], "law.comm_range_m = 1000000.0: must be ≤ 1e5 (100 km"),
+        (["law.sigma=1e7"], "law.sigma = 10000000.0: must be ≤ 1e6 (a gain above 10⁶"),
+        (["radio.stack.payload_budget_bytes=70000"], "radio.stack.payload_budget_bytes = 70000"),
+        (["radio.channel.tx_power_dbm=61"], "radio.channel.tx_power_dbm = 61: must be ≤ 60"),
+        (["radio.channel.tx_power_dbm=-51"], "radio.channel.tx_power_dbm = -51: must be ≥ -50"),
+        (["seed=9223372036854775808"], "seed = 9223372036854775808: must be ≤ 9223372036854775807"),
+        (["estimator.pi_consensus.kp=1e6"], "estimator.pi_consensus.step_h = 0.01: h·(γ + 2·K_P)"),
+        (["estimator.pi_consensus.ki=1e3"], "estimator.pi_consensus.ki = 1000.0: 4·h·K_I²"),
+        (["traffic.stigmergy_bytes=0"], "traffic.stigmergy_bytes = 0: must be ≥ 1"),
+        (["law.below_epsilon_gain=0"], "law.below_epsilon_gain = 0: must be > 0"),
+        (
+            ["radio.stack.frame_header_bytes=245"],
+            "radio.stack.max_frame_bytes = 250: leaves 4 bytes after the 1-byte margin and "
+            "frame_header_bytes = 245",
+        ),
+        (["name=../../x"], "name = '../../x': must be 1–64 letters, digits"),
+        (["name=/abs/path"], "name = '/abs/path': must be 1–64"),
+        (["name=.."], "name = '..': must be 1–64"),
+        (['name=""'], "name = '': must be 1–64"),
+        (['description="two\\nlines"'], 'description = "two\\nlines": must be one line'),
+        ([f'description="{"x" * 301}"'], "description = 'xxxx"),
+        (["mode=script", "script=foo"], "script = 'foo': must be 'path/to/file.py:ClassName'"),
+        (["mode=script", "script=a/b:C"], "script = 'a/b:C': 'a/b' is neither a .py file"),
+        (["mode=script", "script=x.py:1C"], "script = 'x.py:1C': must be 'path/to/file.py"),
+        (
+            ["robots.count=50000", "limits.max_memory_gib=0"],
+            "robots.count = 50000: the law program keys 2-hop reports",
+        ),
+        (
+            ["robots.v_max_mps=1000", "duration_s=1e6"],
+            "robots.geo_origin = [29.067899, -13.662235]: the robots can get 1e6 km",
+        ),
+    ],
+)
+def test_bad_values_are_refused_with_the_reason(overrides, message):
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(None, overrides)
+    text = str(info.value)
+    assert "\n" not in text and text.isprintable(), text
+    assert text.startswith(message), text
+
+
+def test_booleans_only_where_a_field_is_boolean():
+    s = load_scenario(None, ["estimator.oracle.graph=true", "traffic.alg=true"])
+    assert s.estimator.oracle.graph == "true" and s.traffic.alg is True
+    assert load_scenario(None, ["estimator.oracle.graph=false"]).estimator.oracle.graph == (
+        "believed"
+    )
+    with pytest.raises(ScenarioError, match="must be a number, not true/false"):
+        load_scenario(None, ["robots.ids=[true]", "robots.count=1"])
+    with pytest.raises(
+        ScenarioError, match=re.escape("law.threshold = true: must be 'stochastic'")
+    ):
+        load_scenario(None, ["law.threshold=true"])
+
+
+def test_every_bound_names_its_reason_in_the_reference():
+    text = sc.scenario_reference_markdown()
+    assert "| `loop_rate_hz` | `10.0` | Hz | number ≥ 1e-3, ≤ 1000 (a control loop" in text
+    assert "| `limits.max_robot_steps` |" in text and "| `limits.max_memory_gib` |" in text
+
+
+def test_unreadable_sources_give_one_line(tmp_path: Path):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ScenarioError, match=re.escape("binary.toml: not a UTF-8 text file")):
+        load_scenario(binary)
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('description = "caf\xe9"\n'.encode("latin-1"))
+    with pytest.raises(ScenarioError, match="not a UTF-8 text file"):
+        load_scenario(latin1)
+    with pytest.raises(ScenarioError, match="is a directory, not a scenario file"):
+        load_scenario(tmp_path)
+    with pytest.raises(ScenarioError, match="is a directory"):
+        load_scenario(str(tmp_path))
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ScenarioError, match=re.escape("deep.toml: invalid TOML")):
+        load_scenario(deep)
+    with pytest.raises(ScenarioError, match="the value must be on one line"):
+        load_scenario(None, ["seed=1\n[robots]\ncount = 3"])
+    with pytest.raises(ScenarioError, match="nested too deeply"):
+        load_scenario(None, ["robots.arena_m=" + "[" * 5000 + "]" * 5000])
+    with pytest.raises(ScenarioError, match=re.escape("bad\\x00name.toml: no such scenario file")):
+        load_scenario("bad\x00name.toml")
+
+
+# ------------------------------------------------------------------ limits
+
+
+def test_work_limit_refuses_long_runs_and_can_be_raised_or_switched_off():
+    over = ["robots.count=1000", "duration_s=1e6", "loop_rate_hz=10", "law.psi=0"]
+    over += ["robots.arena_m=[1000, 1000]"]
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(None, over)
+    text = str(info.value)
+    assert text.startswith(
+        "robots.count × steps = 1000 × 10000000 = 1e10 robot-steps: more than "
+        "limits.max_robot_steps = 1e9"
+    ), text
+    assert "--set limits.max_robot_steps=10000000000" in text
+    assert load_scenario(None, [*over, "limits.max_robot_steps=10000000000"]).n_steps == 10**7
+    assert load_scenario(None, [*over, "limits.max_robot_steps=0"]).limits.max_robot_steps == 0
+    # The default allows 1000 robots for 10⁶ steps (a 1000-robot 60 s run is 6·10⁵).
+    assert load_scenario(None, [*over, "duration_s=1e5"]).n_steps == 10**6
+
+
+def test_memory_limit_names_the_estimate_and_the_override():
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("ghedini-2017", ["robots.count=1000", "robots.init=uniform"])
+    text = str(info.value)
+    assert "the run needs an estimated" in text and "flooded_state" in text, text
+    assert "limits.max_memory_gib = 8" in text and "--set limits.max_memory_gib=" in text
+    need = int(text.split("--set limits.max_memory_gib=")[1].split(" ")[0])
+    ok = load_scenario(
+        "ghedini-2017",
+        ["robots.count=1000", "robots.init=uniform", f"limits.max_memory_gib={need}"],
+    )
+    assert sum(sc.estimate_memory(ok).values()) / 2**30 <= need
+    # Every preset fits the default comfortably.
+    for name in PRESETS:
+        assert sum(sc.estimate_memory(load_scenario(name)).values()) < 2**30
+
+
+def test_memory_estimate_grows_with_the_estimators_tables():
+    def gib(*overrides):
+        s = load_scenario(
+            None, ["robots.count=400", "law.psi=0", "limits.max_memory_gib=0", *overrides]
+        )
+        return sum(sc.estimate_memory(s).values()) / 2**30
+
+    pi = gib("estimator.kind=pi_consensus")
+    power = gib("estimator.kind=power_iteration")
+    flooded = gib("estimator.kind=flooded_state")
+    assert pi < power < flooded
+    assert flooded > 3  # 400³ × 56 B: one believed 400-node graph decomposed per robot
+
+
+# ------------------------------------------------------------- stack wiring
+
+
+def _frames(overrides, steps=3):
+    from swarmlink.sim.build import build_engine
+
+    engine = build_engine(load_scenario("ghedini-2017", ["duration_s=1", *overrides]))
+    records = [engine.step() for _ in range(steps)]
+    return engine, records
+
+
+def test_stack_header_fields_reach_the_stack():
+    base, base_recs = _frames([])
+    assert base.stack_config.packet_header_bytes == 40  # the codec's PACKET_HEADER_BYTES
+    assert (base.stack_config.buffer_header_bytes, base.stack_config.message_overhead_bytes) == (
+        4,
+        2,
+    )
+    big, big_recs = _frames(
+        [
+            "radio.stack.frame_header_bytes=56",
+            "radio.stack.buffer_header_bytes=10",
+            "radio.stack.per_message_overhead_bytes=4",
+        ]
+    )
+    cfg = big.stack_config
+    assert (cfg.packet_header_bytes, cfg.buffer_header_bytes, cfg.message_overhead_bytes) == (
+        56,
+        10,
+        4,
+    )
+    for rb, rg in zip(base_recs, big_recs, strict=True):
+        sent = rb.pack.transmitted
+        # frame = header + payload; payload = buffer header + Σ(size + overhead).
+        assert np.array_equal(rb.pack.frame_bytes[sent], 40 + rb.pack.payload_bytes[sent])
+        assert np.array_equal(rg.pack.frame_bytes[sent], 56 + rg.pack.payload_bytes[sent])
+        want = 10 + np.bincount(
+            rg.pack.sent_owner, weights=rg.pack.sent_size_bytes + 4, minlength=big.n
+        )
+        assert np.array_equal(rg.pack.payload_bytes[sent], want[sent].astype(np.int64))
+    # The law plans for the bigger overheads: its packets still fit and nothing piles up.
+    assert all(np.all(r.pack.payload_bytes <= cfg.effective_budget_bytes) for r in big_recs)
+    assert all(r.pack.queue_length.max() == 0 for r in big_recs)
+    assert int(big_recs[-1].pack.frame_bytes.max()) <= 249
+
+
+# ----------------------------------------------------------------- scripts
+
+
+def test_script_loading_errors_are_scenario_errors(tmp_path: Path):
+    from swarmlink.sim.build import build_engine
+
+    (tmp_path / "syntax.py").write_text("class A:\n    def step(self, robot)\n        pass\n")
+    (tmp_path / "nostep.py").write_text("class A:\n    def init(self, robot):\n        pass\n")
+    (tmp_path / "imports.py").write_text("import no_such_module_xyz\n")
+    cases = {
+        "nonexistent.py:X": "no such file",
+        str(ROOT / "examples/max_flood.py") + ":NoSuchClass": "has no 'NoSuchClass'",
+        f"{tmp_path / 'syntax.py'}:A": "not valid Python, line 2",
+        f"{tmp_path / 'nostep.py'}:A": "the class has no step(robot) method",
+        f"{tmp_path / 'imports.py'}:A": "cannot import: No module named 'no_such_module_xyz'",
+        "no_such_package_xyz:A": "cannot import",
+    }
+    for spec, reason in cases.items():
+        s = load_scenario("ghedini-2017", ["mode=script", f"script={spec!r}".replace("'", '"')])
+        with pytest.raises(ScenarioError, match=re.escape(reason)) as info:
+            build_engine(s)
+        assert "\n" not in str(info.value)
+
+
+def test_a_script_that_fails_while_running_is_a_script_error(tmp_path: Path):
+    from swarmlink.errors import SwarmlinkError
+    from swarmlink.sim.run import run_scenario
+
+    (tmp_path / "bad.py").write_text(
+        "class Late:\n"
+        "    def step(self, robot):\n"
+        "        if robot.step_index == 2:\n"
+        "            raise KeyError('oops')\n"
+        "class Listen:\n"
+        "    def init(self, robot):\n"
+        "        robot.neighbors.listen('x', self.on)\n"
+        "    def on(self, topic, value, rid):\n"
+        "        raise RuntimeError('two\\nlines')\n"
+        "    def step(self, robot):\n"
+        "        robot.neighbors.broadcast('x', 1.0)\n"
+        "class Fast:\n"
+        "    def step(self, robot):\n"
+        "        robot.set_velocity(float('inf'), 0.0)\n"
+    )
+    expected = {
+        "Late": "robot 0 at t = 0.2 s: step raised KeyError: 'oops'",
+        "Listen": "the listener of 'x' raised RuntimeError: two lines",
+        "Fast": "the velocity must be ≤ 3 finite numbers",
+    }
+    for name, reason in expected.items():
+        spec = f"{tmp_path / 'bad.py'}:{name}"
+        s = load_scenario("ghedini-2017", ["mode=script", f'script="{spec}"', "duration_s=1"])
+        with pytest.raises(sc.ScriptError) as info:
+            run_scenario(s, tmp_path / name, progress=False)
+        assert isinstance(info.value, SwarmlinkError)
+        text = str(info.value)
+        assert text.startswith(f"script {spec}: ") and reason in text, text
+        assert "\n" not in text
+
+
+def test_impossible_require_connected_is_a_scenario_error_from_build():
+    from swarmlink.sim.build import build_engine
+
+    s = load_scenario(
+        None, ["robots.count=3", "robots.require_connected=true", "robots.arena_m=[1e5, 1e5]"]
+    )
+    with pytest.raises(ScenarioError, match="no connected uniform layout of 3 robots"):
+        build_engine(s)
+    assert sc._connected_draws(20) == 1000 and sc._connected_draws(10**6) == 20
+
+
+def test_component_errors_at_build_are_scenario_errors():
+    from swarmlink.sim.build import build_engine
+
+    tiny = load_scenario("ghedini-2017", ["radio.stack.payload_budget_bytes=20"])
+    with pytest.raises(ScenarioError, match=r"radio.stack.payload_budget_bytes = 20 .*payload"):
+        build_engine(tiny)
+    fence = load_scenario("field-study", ["trajectory.geofence_margin_m=1e5"])
+    with pytest.raises(
+        ScenarioError, match=re.escape("trajectory (kind = 'field-study'): a margin")
+    ):
+        build_engine(fence)
+
+
+def test_a_diverging_estimator_is_reported_and_never_logged_as_inf(tmp_path: Path):
+    import json
+    import warnings
+
+    import pyarrow.parquet as pq
+
+    from swarmlink.errors import SwarmlinkWarning
+    from swarmlink.sim.run import run_scenario
+
+    # PI consensus does not tolerate frames that arrive ~3 loop periods late (found by
+    # tests/test_fuzz_scenario.py: it used to log λ̂2 = inf and say nothing).
+    base = ["robots.count=5", "robots.dimension=3", "robots.arena_m=[50, 50, 10]"]
+    base.append("estimator.kind=pi_consensus")
+    slow = load_scenario(None, [*base, "duration_s=8", "radio.channel.frame_overhead_s=0.28"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = run_scenario(slow, tmp_path / "slow", progress=False)
+    (warning,) = [w.message for w in caught if isinstance(w.message, SwarmlinkWarning)]
+    text = str(warning)
+    assert text.startswith("estimator.kind = 'pi_consensus' diverged at t = ")
+    assert "loop periods" in text and "\n" not in text
+    summary = json.loads((tmp_path / "slow" / "summary.json").read_text())
+    assert summary["estimator_diverged_robots"] == result.summary["estimator_diverged_robots"]
+    assert summary["estimator_diverged_robots"] > 0 and summary["estimator_diverged_at_s"] > 0
+    truth = pq.read_table(tmp_path / "slow" / "truth.parquet").to_pandas()
+    assert not np.isinf(truth["lambda2_est"]).any()
+    late = truth["time_s"] >= summary["estimator_diverged_at_s"]
+    assert not truth.loc[late & truth["lambda2_est"].isna(), "estimate_valid"].any()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ok = run_scenario(
+            load_scenario(None, [*base, "duration_s=8"]), tmp_path / "ok", progress=False
+        )
+    assert ok.summary["steps"] == 80 and ok.summary["estimator_diverged_robots"] == 0
+    assert not [w for w in caught if isinstance(w.message, SwarmlinkWarning)]

@@ -512,6 +512,18 @@ class PIConsensus:
         p = self.params
         return (p.k3 / p.k2) * state.degree_bound * (1.0 - state.y[:, 1])
 
+    def diverged(self, state: PIConsensusState) -> NDArray[np.bool_]:
+        """(n,) whether the robot's filters have run away: a state entry is no longer
+        finite, or |λ̂2| exceeds 10⁶·N̂ (no graph with weights ≤ 1 has λ2 > N). Forward
+        Euler is stable for the gains the scenario allows, but not under frames that
+        arrive loop periods late; such a robot's estimate is never :meth:`valid`."""
+        finite = np.isfinite(state.x) & np.isfinite(state.y).all(axis=1)
+        finite &= np.isfinite(state.w).all(axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            lam = self.lambda2(state)
+            far = np.abs(lam) > 1e6 * np.maximum(state.n_estimate, 1.0)
+        return ~finite | far | ~np.isfinite(lam)
+
     def n_robots_estimate(self, state: PIConsensusState) -> NDArray[np.float64]:
         """(n,) N̂ in use: the latest matured epoch's ``max(1, (K − 1)/Σ_k m_k)``;
         before the first epoch matures, that of the minima heard so far (too small
@@ -528,7 +540,7 @@ class PIConsensus:
         with np.errstate(invalid="ignore"):
             since = np.abs(lam - state.lambda_ref) <= p.settle_rel_tol * np.abs(lam)
             ok = (state.y[:, 1] > 0) & np.isfinite(lam) & (lam > 0)
-        return state.n_mature & ok & state.lambda_held & since
+        return state.n_mature & ok & state.lambda_held & since & ~self.diverged(state)
 
     def fiedler_entry(self, state: PIConsensusState) -> NDArray[np.float64]:
         """(n,) ``v̂ = x / sqrt(N̂·y2)`` with the robot's own N̂."""

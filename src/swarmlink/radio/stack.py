@@ -8,20 +8,22 @@ Model (units: bytes, steps, seconds):
   the default priority 0 for everything the queue is one strict FIFO.
 * Each step a robot sends at most one packet. Its Buzz buffer is capped at
   ``payload_budget_bytes`` (Buzz/ROSBuzz ``MAX_MSG_SIZE``, 190 in the field), which
-  *includes* the 4-byte buffer header; each message costs its serialized size + 2 (length
-  prefix). The packet takes the **longest prefix** of the queue that fits and stops at the
-  first message that does not (as Buzz does; it never skips past it to a smaller one). The
-  rest waits for later steps, so backlog and queueing delay grow when the offered load
-  exceeds the budget.
+  *includes* the 4-byte buffer header (``buffer_header_bytes``); each message costs its
+  serialized size + 2 (``message_overhead_bytes``, its length prefix). Both default to the
+  codec's ``BUFFER_HEADER_BYTES`` and ``MESSAGE_LENGTH_BYTES``. The packet takes the
+  **longest prefix** of the queue that fits and stops at the first message that does not
+  (as Buzz does; it never skips past it to a smaller one). The rest waits for later
+  steps, so backlog and queueing delay grow when the offered load exceeds the budget.
 * A message that could never fit (size + 2 + 4 > budget) is **rejected at enqueue** and
   counted (``rejected_oversize``); it never blocks the queue (ROSBuzz's oversized message
   blocks the FIFO forever — a bug this model does not copy).
 * Optional queue bound ``max_queue_messages``: drop-tail (new arrivals beyond the bound
   are dropped and counted in ``dropped_queue_full``).
 * Framing (XbeeMav): frame = packet header (send time, lat/lon/alt doubles, sender id;
-  ``codec.PACKET_HEADER_BYTES`` = 40) + Buzz buffer. XbeeMav sends it as one XBee frame
-  only when ``frame_bytes < max_frame_bytes`` (250). ``frame_policy="clamp"`` (default)
-  shrinks the usable budget so every packet is one frame (a no-op at 190: 230 < 250);
+  ``packet_header_bytes``, default ``codec.PACKET_HEADER_BYTES`` = 40) + Buzz buffer.
+  XbeeMav sends it as one XBee frame only when ``frame_bytes < max_frame_bytes`` (250).
+  ``frame_policy="clamp"`` (default) shrinks the usable budget so every packet is one
+  frame (a no-op at 190: 230 < 250);
   ``"fragment"`` keeps the budget and splits larger packets into
   ``ceil(frame_bytes / (max_frame_bytes − 1))`` frames.
 * Pacing: XbeeMav sleeps 100 ms after each frame. A robot may send only when
@@ -81,7 +83,8 @@ class StackConfig:
             (``MAX_MSG_SIZE``; 190 at the field campaign, 250 elsewhere).
         max_queue_messages: per-robot queue bound (drop-tail), or None for unbounded
             (Buzz: unbounded).
-        packet_header_bytes: bytes before the Buzz buffer in each packet.
+        packet_header_bytes: bytes before the Buzz buffer in each packet (the frame
+            header: sender, number, CRC, time, position).
         max_frame_bytes: XbeeMav sends a packet as one frame only when it is shorter than
             this; None disables the frame check.
         frame_policy: ``"clamp"`` (budget reduced so each packet is one frame) or
@@ -89,6 +92,10 @@ class StackConfig:
         min_frame_interval_s: minimum time between frames (XbeeMav: 0.1 s); 0 disables
             pacing.
         send_empty_packets: send a header-only packet when the queue is empty (Buzz does).
+        buffer_header_bytes: header inside the Buzz buffer (length + count), charged once
+            per packet and counted in ``payload_budget_bytes``.
+        message_overhead_bytes: bytes each message costs on top of its serialized size
+            (its length prefix).
     """
 
     payload_budget_bytes: int = 190
@@ -98,9 +105,13 @@ class StackConfig:
     frame_policy: str = "clamp"
     min_frame_interval_s: float = 0.1
     send_empty_packets: bool = True
+    buffer_header_bytes: int = codec.BUFFER_HEADER_BYTES
+    message_overhead_bytes: int = codec.MESSAGE_LENGTH_BYTES
 
     def __post_init__(self) -> None:
-        smallest = codec.BUFFER_HEADER_BYTES + codec.MESSAGE_LENGTH_BYTES + 1
+        if self.buffer_header_bytes < 0 or self.message_overhead_bytes < 0:
+            raise ValueError("buffer_header_bytes and message_overhead_bytes must be >= 0")
+        smallest = self.smallest_packet_bytes
         if self.payload_budget_bytes < smallest:
             raise ValueError(
                 f"payload_budget_bytes must be >= {smallest} (buffer header + one message), "
@@ -124,6 +135,11 @@ class StackConfig:
             raise ValueError("min_frame_interval_s must be finite and >= 0")
 
     @property
+    def smallest_packet_bytes(self) -> int:
+        """Buffer bytes of a packet carrying one 1-byte message (the least a budget needs)."""
+        return self.buffer_header_bytes + self.message_overhead_bytes + 1
+
+    @property
     def effective_budget_bytes(self) -> int:
         """Usable Buzz buffer bytes per packet (the frame clamp applied)."""
         if self.max_frame_bytes is None or self.frame_policy == "fragment":
@@ -134,7 +150,7 @@ class StackConfig:
     @property
     def max_message_bytes(self) -> int:
         """Largest serialized message that can ever be sent (bigger ones are rejected)."""
-        return self.effective_budget_bytes - codec.BUFFER_HEADER_BYTES - codec.MESSAGE_LENGTH_BYTES
+        return self.effective_budget_bytes - self.buffer_header_bytes - self.message_overhead_bytes
 
     def frames_for(self, frame_bytes: ArrayLike) -> NDArray[np.int64]:
         """Frames needed to send packets of ``frame_bytes`` (1 unless fragmenting)."""
@@ -358,7 +374,8 @@ class PackResult:
         transmitted: bool, the robot sent a packet this step.
         skipped_pacing: bool, it was allowed to send but the frame pacing said too soon.
         n_messages: messages in its packet.
-        payload_bytes: Buzz buffer bytes (4 + Σ(size + 2); 0 when not transmitted).
+        payload_bytes: Buzz buffer bytes (buffer header + Σ(size + message overhead), by
+            default 4 + Σ(size + 2); 0 when not transmitted).
         frame_bytes: packet header + payload (0 when not transmitted).
         n_frames: radio frames used (0 when not transmitted).
         queue_length, queue_bytes: what is still waiting after this step.
@@ -426,19 +443,19 @@ def pack(
 
     owner = state.owner
     counts = np.bincount(owner, minlength=big_n)
-    cost = state.size_bytes + codec.MESSAGE_LENGTH_BYTES
+    cost = state.size_bytes + cfg.message_overhead_bytes
     cum = np.cumsum(cost)
     before_group = np.concatenate(([0], cum))[np.cumsum(counts) - counts]
     within = cum - np.repeat(before_group, counts)
     # Costs are positive, so `within` increases along each owner's FIFO and the messages
     # that fit form a prefix: the packet stops at the first message that does not fit.
-    fits = (within <= cfg.effective_budget_bytes - codec.BUFFER_HEADER_BYTES) & allowed[owner]
+    fits = (within <= cfg.effective_budget_bytes - cfg.buffer_header_bytes) & allowed[owner]
 
     sent_owner = owner[fits]
     n_messages = np.bincount(sent_owner, minlength=big_n).astype(np.int64)
     msg_bytes = np.bincount(sent_owner, weights=cost[fits], minlength=big_n).astype(np.int64)
     transmitted = allowed & (cfg.send_empty_packets | (n_messages > 0))
-    payload = np.where(transmitted, codec.BUFFER_HEADER_BYTES + msg_bytes, 0)
+    payload = np.where(transmitted, cfg.buffer_header_bytes + msg_bytes, 0)
     frame_bytes = np.where(transmitted, cfg.packet_header_bytes + payload, 0)
     n_frames = np.where(transmitted, cfg.frames_for(frame_bytes), 0)
     next_send = state.next_send_time_s

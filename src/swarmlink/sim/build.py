@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +24,7 @@ from swarmlink.estimation import (
     PowerReadout,
 )
 from swarmlink.radio import channel as radio_channel
+from swarmlink.radio import codec
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import rng as radio_rng
 from swarmlink.radio import stack as radio_stack
@@ -30,18 +34,42 @@ from swarmlink.runtime.law_program import LawParams, LawProgram
 from swarmlink.runtime.neighbors import NeighborTable
 from swarmlink.sim.engine import Engine
 from swarmlink.sim.failures import failure_times_from_scenario
-from swarmlink.sim.scenario import Scenario, initial_positions, stream_rng
+from swarmlink.sim.scenario import (
+    Scenario,
+    ScenarioError,
+    ScriptError,
+    initial_positions,
+    stream_rng,
+)
 from swarmlink.sim.trajectories import trajectory_from_scenario
 
 __all__ = [
+    "ScriptError",
     "build_channel",
     "build_engine",
     "build_estimator",
+    "build_stack",
     "goal_positions",
+    "load_user_script",
     "n_steps",
     "scenario_warnings",
     "true_graph_range_m",
 ]
+
+
+@contextlib.contextmanager
+def _scenario_error(what: str) -> Iterator[None]:
+    """Turn a component's ValueError (its own parameter check) into a ScenarioError.
+
+    The scenario was validated at load time; what still fails here are combinations
+    only a component can judge (e.g. a packet budget too small for an estimator).
+    """
+    try:
+        yield
+    except ScenarioError:
+        raise
+    except ValueError as exc:
+        raise ScenarioError(f"{what}: {exc}") from exc
 
 
 def n_steps(scenario: Scenario) -> int:
@@ -71,6 +99,11 @@ def build_channel(scenario: Scenario):
     A channel ``preset`` (e.g. ``xbee868``) has already filled the scenario's channel
     fields at load time, so ``--set radio.channel.shadowing_sigma_db=8`` still applies.
     """
+    with _scenario_error("radio.channel"):
+        return _build_channel(scenario)
+
+
+def _build_channel(scenario: Scenario):
     cfg = scenario.radio.channel
     latency = radio_latency.LatencyModel(
         rf_data_rate_bps=cfg.bit_rate_bps,
@@ -111,6 +144,35 @@ def build_channel(scenario: Scenario):
 
 def build_estimator(scenario: Scenario):
     """The scenario's λ2 estimator, or None (``kind = "none"``)."""
+    with _scenario_error(f"estimator.{scenario.estimator.kind}"):
+        return _build_estimator(scenario)
+
+
+def build_stack(scenario: Scenario) -> radio_stack.StackConfig:
+    """The packet stack of ``scenario.radio.stack``: every byte count is the scenario's."""
+    st = scenario.radio.stack
+    with _scenario_error("radio.stack"):
+        return radio_stack.StackConfig(
+            payload_budget_bytes=st.payload_budget_bytes,
+            max_queue_messages=st.queue_limit or None,
+            packet_header_bytes=st.frame_header_bytes,
+            max_frame_bytes=st.max_frame_bytes,
+            min_frame_interval_s=st.min_frame_interval_s,
+            buffer_header_bytes=st.buffer_header_bytes,
+            message_overhead_bytes=st.per_message_overhead_bytes,
+        )
+
+
+def _law_budget_bytes(stack: radio_stack.StackConfig) -> int:
+    """The payload budget the law plans its packet with.
+
+    The law program counts the codec's 4-byte buffer header; a stack with another
+    header leaves the difference (more or less) to the law.
+    """
+    return stack.effective_budget_bytes - (stack.buffer_header_bytes - codec.BUFFER_HEADER_BYTES)
+
+
+def _build_estimator(scenario: Scenario):
     est = scenario.estimator
     policy = MissingPolicy(est.missing_policy)
     if est.kind == "none":
@@ -150,7 +212,8 @@ def build_estimator(scenario: Scenario):
             PowerIterationParams(
                 correction_period_steps=c.mean_correction_period,
                 flood_wait_steps=c.flood_wait_steps,
-                resend_per_step=c.resend_per_step,
+                # Re-sending more records than a table holds re-marks the same ones.
+                resend_per_step=min(c.resend_per_step, scenario.robots.count),
                 gamma=None if c.gamma == "auto" else float(c.gamma),
                 readout=PowerReadout(c.readout),
                 policy=policy,
@@ -212,7 +275,8 @@ def build_engine(scenario: Scenario) -> Engine:
 
     trajectory = None
     if scenario.mode == "scripted":
-        traj = trajectory_from_scenario(scenario)
+        with _scenario_error(f"trajectory (kind = {scenario.trajectory.kind!r})"):
+            traj = trajectory_from_scenario(scenario)
         start = np.asarray(traj.positions_at(np.array([0.0])))[0]
         trajectory = _as_enu3(traj.positions_at, robots.altitude_m)
     else:
@@ -233,37 +297,23 @@ def build_engine(scenario: Scenario) -> Engine:
             true_graph_range_m(scenario),
         )
     else:
-        failures = failure_times_from_scenario(scenario)
+        with _scenario_error(f"failures (kind = {scenario.failures.kind!r})"):
+            failures = failure_times_from_scenario(scenario)
 
     channel, latency = build_channel(scenario)
-    st = scenario.radio.stack
-    stack = radio_stack.StackConfig(
-        payload_budget_bytes=st.payload_budget_bytes,
-        max_queue_messages=st.queue_limit or None,
-        max_frame_bytes=st.max_frame_bytes or None,
-        min_frame_interval_s=st.min_frame_interval_s,
-    )
-    table = NeighborTable(
-        purge=scenario.neighbors.purge,
-        purge_period_steps=max(round(scenario.neighbors.purge_period_s / period), 1),
-        planar=dim == 2 or scenario.mode == "scripted",
-    )
+    stack = build_stack(scenario)
+    with _scenario_error("neighbors"):
+        table = NeighborTable(
+            purge=scenario.neighbors.purge,
+            purge_period_steps=max(round(scenario.neighbors.purge_period_s / period), 1),
+            planar=dim == 2 or scenario.mode == "scripted",
+        )
 
     traffic = None
     t = scenario.traffic
     if t.alg or t.rob or t.lej or t.tel:
-        traffic = FieldTraffic(
-            FieldTrafficParams(
-                alg=t.alg,
-                rob=t.rob,
-                lej=t.lej,
-                tel=t.tel,
-                stigmergy_every_steps=t.stigmergy_every_steps,
-                stigmergy_bytes=t.stigmergy_bytes,
-                membership_every_steps=t.membership_every_steps,
-                membership_bytes=t.membership_bytes,
-            )
-        )
+        with _scenario_error("traffic"):
+            traffic = _field_traffic(t)
     start_skew = t.start_skew_s
     traffic_start = np.floor(
         stream_rng(scenario.seed, "traffic-start").uniform(0.0, start_skew, n) / period
@@ -271,80 +321,264 @@ def build_engine(scenario: Scenario) -> Engine:
 
     script = None
     if scenario.mode == "script":
-        script = ScriptProgram(load_script(scenario.script))
+        script = ScriptProgram(load_user_script(scenario.script))
 
     law = None
     estimator = build_estimator(scenario)
     if scenario.mode == "law":
         if estimator is None:
-            raise ValueError("estimator.kind = 'none' needs mode = 'scripted'")
-        lw = scenario.law
-        law = LawProgram(
-            estimator,
-            LawParams(
-                sigma=lw.sigma,
-                psi=lw.psi,
-                zeta=lw.zeta,
-                comm_range_m=lw.comm_range_m,
-                width_m=graph.weight_width(lw.comm_range_m, lw.edge_weight),
-                epsilon=lw.epsilon,
-                below_epsilon_gain=lw.below_epsilon_gain,
-                lj_a=lw.a,
-                lj_b=lw.b,
-                lj_delta_m=lw.delta_m,
-                lj_iota=lw.iota,
-                beta=lw.beta,
-                threshold=None if lw.threshold == "stochastic" else float(lw.threshold),
-                robustness_gain=lw.robustness_gain,
-                single_neighbor_vulnerable=lw.single_neighbor_vulnerable,
-                robustness_every_steps=lw.robustness_every_steps,
-                v_max_mps=robots.v_max_mps,
-                dimension=dim,
-                missing_policy=MissingPolicy(scenario.estimator.missing_policy),
-                max_age_steps=scenario.estimator.max_age_steps,
-                payload_budget_bytes=stack.effective_budget_bytes,
-                compact_payloads=scenario.estimator.encoding == "compact",
-                flood_budget_fraction=lw.flood_budget_fraction,
-                link_guard=lw.link_guard,
-                guard_fraction=lw.guard_fraction,
-                dead_zone=lw.dead_zone,
-                cap_above_epsilon=lw.cap_above_epsilon,
-                goal_speed_mps=scenario.goals.speed_mps,
-                goal_slowdown_m=scenario.goals.slowdown_m,
-                collision_gain=lw.collision_gain,
-                collision_radius_m=lw.collision_radius_m,
-            ),
-            goals_m=goal_positions(scenario, start),
-            obstacles_m=(
-                ghedini_obstacles(robots.ghedini_network)[:, :dim]
-                if lw.obstacles == "ghedini"
-                else None
-            ),
+            raise ScenarioError("estimator.kind = 'none' needs mode = 'scripted'")
+        law = _build_law(scenario, estimator, stack, start)
+
+    # The engine initialises every program (script init included: its errors are
+    # ScriptErrors); what it still rejects is a combination of the scenario's values.
+    with _scenario_error("scenario"):
+        return Engine(
+            ids=ids,
+            positions_m=positions,
+            period_s=period,
+            phase_s=phase,
+            jitter_s=robots.period_jitter_s,
+            stack=stack,
+            channel=channel,
+            channel_seed=radio_rng.seed_key(np.random.SeedSequence(scenario.seed, spawn_key=(7,))),
+            latency_model=latency,
+            table=table,
+            position_noise_m=scenario.neighbors.position_noise_m,
+            failure_time_s=failures,
+            targeted_failures=targeted,
+            law=law,
+            traffic=traffic,
+            traffic_start_step=traffic_start,
+            trajectory=trajectory,
+            script=script,
+            v_max_mps=robots.v_max_mps,
+            dimension=dim,
+            rng=engine_rng,
         )
 
-    return Engine(
-        ids=ids,
-        positions_m=positions,
-        period_s=period,
-        phase_s=phase,
-        jitter_s=robots.period_jitter_s,
-        stack=stack,
-        channel=channel,
-        channel_seed=radio_rng.seed_key(np.random.SeedSequence(scenario.seed, spawn_key=(7,))),
-        latency_model=latency,
-        table=table,
-        position_noise_m=scenario.neighbors.position_noise_m,
-        failure_time_s=failures,
-        targeted_failures=targeted,
-        law=law,
-        traffic=traffic,
-        traffic_start_step=traffic_start,
-        trajectory=trajectory,
-        script=script,
-        v_max_mps=robots.v_max_mps,
-        dimension=dim,
-        rng=engine_rng,
+
+def _field_traffic(t) -> FieldTraffic:
+    return FieldTraffic(
+        FieldTrafficParams(
+            alg=t.alg,
+            rob=t.rob,
+            lej=t.lej,
+            tel=t.tel,
+            stigmergy_every_steps=t.stigmergy_every_steps,
+            stigmergy_bytes=t.stigmergy_bytes,
+            membership_every_steps=t.membership_every_steps,
+            membership_bytes=t.membership_bytes,
+        )
     )
+
+
+def _law_params(scenario: Scenario, budget_bytes: int) -> LawParams:
+    lw, robots = scenario.law, scenario.robots
+    return LawParams(
+        sigma=lw.sigma,
+        psi=lw.psi,
+        zeta=lw.zeta,
+        comm_range_m=lw.comm_range_m,
+        width_m=graph.weight_width(lw.comm_range_m, lw.edge_weight),
+        epsilon=lw.epsilon,
+        below_epsilon_gain=lw.below_epsilon_gain,
+        lj_a=lw.a,
+        lj_b=lw.b,
+        lj_delta_m=lw.delta_m,
+        lj_iota=lw.iota,
+        beta=lw.beta,
+        threshold=None if lw.threshold == "stochastic" else float(lw.threshold),
+        robustness_gain=lw.robustness_gain,
+        single_neighbor_vulnerable=lw.single_neighbor_vulnerable,
+        robustness_every_steps=lw.robustness_every_steps,
+        v_max_mps=robots.v_max_mps,
+        dimension=robots.dimension,
+        missing_policy=MissingPolicy(scenario.estimator.missing_policy),
+        max_age_steps=scenario.estimator.max_age_steps,
+        payload_budget_bytes=budget_bytes,
+        compact_payloads=scenario.estimator.encoding == "compact",
+        flood_budget_fraction=lw.flood_budget_fraction,
+        link_guard=lw.link_guard,
+        guard_fraction=lw.guard_fraction,
+        dead_zone=lw.dead_zone,
+        cap_above_epsilon=lw.cap_above_epsilon,
+        goal_speed_mps=scenario.goals.speed_mps,
+        goal_slowdown_m=scenario.goals.slowdown_m,
+        collision_gain=lw.collision_gain,
+        collision_radius_m=lw.collision_radius_m,
+    )
+
+
+def _plan_messages(plan, compact: bool) -> int:
+    """Messages in the law's largest packet (estimate, flood records, 2-hop chunk)."""
+    records = plan.records_per_step > 0 if compact else plan.records_per_step
+    return int(plan.estimate_bytes > 0) + int(records) + int(plan.chunk_size > 0)
+
+
+def _build_law(
+    scenario: Scenario, estimator, stack: radio_stack.StackConfig, start: np.ndarray
+) -> LawProgram:
+    """The control-law program, its packet planned for the scenario's stack.
+
+    The law counts the codec's overheads (4-byte buffer header, 2-byte length prefix per
+    message); when the stack charges more, the budget handed to the law shrinks until
+    its largest packet fits what the stack really packs.
+    """
+    robots = scenario.robots
+    budget = _law_budget_bytes(stack)
+    extra = stack.message_overhead_bytes - codec.MESSAGE_LENGTH_BYTES
+    compact = scenario.estimator.encoding == "compact"
+    goals = goal_positions(scenario, start)
+    obstacles = (
+        ghedini_obstacles(robots.ghedini_network)[:, : robots.dimension]
+        if scenario.law.obstacles == "ghedini"
+        else None
+    )
+    st = scenario.radio.stack
+    where = (
+        f"radio.stack.payload_budget_bytes = {st.payload_budget_bytes} (usable "
+        f"{stack.effective_budget_bytes} B after the frame clamp)"
+    )
+    for _ in range(3):
+        try:
+            law = LawProgram(
+                estimator, _law_params(scenario, budget), goals_m=goals, obstacles_m=obstacles
+            )
+        except ValueError as exc:
+            text = str(exc)
+            raise ScenarioError(
+                f"{where}: {text}" if text.startswith("payload budget") else f"law: {text}"
+            ) from exc
+        over = law.plan.total_bytes + extra * _plan_messages(law.plan, compact) - budget
+        if extra <= 0 or over <= 0:
+            return law
+        budget -= over
+    return law
+
+
+def load_user_script(spec: str) -> Callable[[], Any]:
+    """The factory of ``script = spec``, checked and guarded (see :class:`ScriptError`).
+
+    Raises:
+        ScenarioError: the script cannot be loaded (no such file or module, a syntax
+            error, an exception at import, no such name, no ``step`` method).
+    """
+    where = f"script = {spec!r}"
+    try:
+        factory = load_script(spec)
+    except SyntaxError as exc:
+        at = f", line {exc.lineno}" if exc.lineno else ""
+        raise ScenarioError(f"{where}: not valid Python{at}: {exc.msg}") from exc
+    except ImportError as exc:
+        raise ScenarioError(f"{where}: cannot import: {exc}") from exc
+    except ValueError as exc:  # load_script's own checks, or a file that is not Python
+        text = str(exc)
+        raise ScenarioError(text if text.startswith("script = ") else f"{where}: {text}") from exc
+    except Exception as exc:  # the script's own module code failed
+        raise ScenarioError(f"{where}: loading it raised {type(exc).__name__}: {exc}") from exc
+    if not callable(factory):
+        raise ScenarioError(f"{where}: {type(factory).__name__} is not a class or factory")
+    if isinstance(factory, type):
+        step = getattr(factory, "step", None)
+        if not callable(step):
+            raise ScenarioError(f"{where}: the class has no step(robot) method")
+        if hasattr(factory, "init") and not callable(factory.init):
+            raise ScenarioError(f"{where}: init is not a method")
+    return _GuardedFactory(factory, spec)
+
+
+class _GuardedFactory:
+    """Makes one guarded script instance per robot: whatever the user's code raises
+    (in the constructor, init, step or a listener) becomes a one-line ScriptError naming
+    the script, the robot and the simulated time; so does a non-finite velocity.
+
+    The instance stays the user's own object (the engine's ``script_state`` holds it):
+    its ``init`` and ``step`` are replaced on the instance by guarded calls of the
+    originals; an instance that takes no attributes is wrapped instead.
+    """
+
+    def __init__(self, factory: Callable[[], Any], spec: str) -> None:
+        self.factory = factory
+        self.spec = spec
+
+    def __call__(self) -> Any:
+        try:
+            inner = self.factory()
+        except Exception as exc:
+            raise ScriptError(
+                f"script {self.spec}: creating an instance raised {type(exc).__name__}: {exc}"
+            ) from exc
+        step = getattr(inner, "step", None)
+        if not callable(step):
+            raise ScriptError(f"script {self.spec}: its instances have no step(robot) method")
+        guard = _ScriptGuard(self.spec, getattr(inner, "init", None), step)
+        try:
+            inner.init = guard.init
+            inner.step = guard.step
+        except (AttributeError, TypeError):  # __slots__, frozen: wrap it
+            return guard
+        return inner
+
+
+class _ScriptGuard:
+    def __init__(self, spec: str, init: Callable | None, step: Callable) -> None:
+        self.spec = spec
+        self._init = init
+        self._step = step
+
+    def _fail(self, robot, what: str, exc: BaseException) -> ScriptError:
+        return ScriptError(
+            f"script {self.spec}: robot {robot.id} at t = {robot.time_s:.6g} s: {what} raised "
+            f"{type(exc).__name__}: {exc}"
+        )
+
+    def init(self, robot) -> None:
+        listen = robot.neighbors.listen
+
+        def guarded_listen(topic, fn):
+            if not callable(fn):
+                raise TypeError(f"listen({topic!r}, …): the listener is not callable")
+
+            def listener(topic_, value, rid):
+                try:
+                    fn(topic_, value, rid)
+                except ScriptError:
+                    raise
+                except Exception as exc:
+                    raise self._fail(robot, f"the listener of {topic_!r}", exc) from exc
+
+            listen(topic, listener)
+
+        robot.neighbors.listen = guarded_listen
+        if self._init is None:
+            return
+        try:
+            self._init(robot)
+        except ScriptError:
+            raise
+        except Exception as exc:
+            raise self._fail(robot, "init", exc) from exc
+
+    def step(self, robot) -> None:
+        try:
+            self._step(robot)
+        except ScriptError:
+            raise
+        except Exception as exc:
+            raise self._fail(robot, "step", exc) from exc
+        try:
+            v = np.asarray(robot.velocity_mps, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise self._fail(robot, "step (robot.velocity_mps)", exc) from exc
+        if v.size > 3 or not np.all(np.isfinite(v)):
+            raise ScriptError(
+                f"script {self.spec}: robot {robot.id} at t = {robot.time_s:.6g} s: the "
+                f"velocity must be ≤ 3 finite numbers (m/s), got {v.tolist()}"
+            )
+        out = np.zeros(3)
+        out[: v.size] = v
+        robot.velocity_mps = out
 
 
 def _as_enu3(positions_at, altitude_m: float):

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import time
 import tracemalloc
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from swarmlink import geo, graph
+from swarmlink.errors import SwarmlinkWarning
 from swarmlink.logs import field as field_logs
 from swarmlink.logs.rundir import (
     LINKS_SCHEMA,
@@ -21,7 +23,7 @@ from swarmlink.logs.rundir import (
 )
 from swarmlink.sim.build import build_engine, n_steps, true_graph_range_m
 from swarmlink.sim.engine import Engine, StepRecord, true_lambda2
-from swarmlink.sim.scenario import Scenario, scenario_to_toml
+from swarmlink.sim.scenario import Scenario, max_frame_delay_s, scenario_to_toml
 
 __all__ = ["RunResult", "run_scenario"]
 
@@ -63,6 +65,8 @@ class _Recorder:
         self.valid_robot_steps = 0
         self.alive_robot_steps = 0
         self.start_m = engine.positions.copy()
+        self.diverged = np.zeros(engine.n, dtype=bool)
+        self.diverged_at_s: float | None = None
         chunk = scenario.logging.stream_chunk_steps * max(engine.n, 1)
         self.truth = self.radio = self.links = None
         self.field = self.rosbuzz = None
@@ -84,6 +88,7 @@ class _Recorder:
         if law_out is not None and law_out.estimate_valid is not None:
             self.valid_robot_steps += int((law_out.estimate_valid & rec.alive).sum())
             self.alive_robot_steps += int(rec.alive.sum())
+        self._check_divergence(rec)
         n = self.engine.n
         ids = self.engine.ids
         pack = rec.pack
@@ -150,6 +155,9 @@ class _Recorder:
             lam, comps = float("nan"), -1
         if self.truth is not None:
             est = rec.lambda2_estimate if rec.lambda2_estimate is not None else np.full(n, np.nan)
+            # A run-away estimate is not a number to analyse (it is never valid; the
+            # divergence is reported, see _check_divergence).
+            est = np.where(np.isinf(est), np.nan, est)
             law_out = self.engine.last_law_output
             valid = (
                 law_out.estimate_valid
@@ -264,6 +272,40 @@ class _Recorder:
             if writer is not None:
                 writer.close()
 
+    def _check_divergence(self, rec: StepRecord) -> None:
+        """Warn once, and count, when robots' estimators run away (PI consensus)."""
+        law = self.engine.law
+        check = getattr(law.estimator, "diverged", None) if law is not None else None
+        if check is None:
+            return
+        now = np.asarray(check(self.engine.law_state.estimator), dtype=bool) & rec.alive
+        if not now.any() or (now <= self.diverged).all():
+            return
+        first = self.diverged_at_s is None
+        self.diverged |= now
+        if not first:
+            return
+        self.diverged_at_s = rec.time_s
+        robot = int(self.engine.ids[np.flatnonzero(now)[0]])
+        delay = max_frame_delay_s(self.sc)
+        periods = delay * self.sc.loop_rate_hz
+        lag = (
+            f"; frames take up to {delay:.3g} s = {periods:.3g} loop periods, which "
+            "delayed consensus does not tolerate"
+            if periods > 0.5
+            else ""
+        )
+        warnings.warn(
+            SwarmlinkWarning(
+                f"estimator.kind = {self.sc.estimator.kind!r} diverged at t = "
+                f"{rec.time_s:.3g} s (robot {robot} first, {int(now.sum())} robots): its "
+                f"state grows without bound{lag}; those estimates are invalid from then on "
+                "(summary.json: estimator_diverged_robots). Lower the gains or step_h, or "
+                "use another estimator"
+            ),
+            stacklevel=2,
+        )
+
     def summary(self, steps: int, wall_s: float, peak_bytes: int | None) -> dict:
         counters = self.engine.counters
         attempts = counters["channel_attempts"]
@@ -293,6 +335,8 @@ class _Recorder:
                 self.valid_robot_steps / self.alive_robot_steps if self.alive_robot_steps else None
             ),
             "goal_progress": self.goal_progress(),
+            "estimator_diverged_robots": int(self.diverged.sum()),
+            "estimator_diverged_at_s": self.diverged_at_s,
         }
 
     def goal_progress(self) -> float | None:

@@ -20,6 +20,7 @@ import itertools
 import math
 import re
 import tomllib
+import unicodedata
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import resources
@@ -33,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from swarmlink.errors import SwarmlinkError
 from swarmlink.estimation import MOVING_SWARM_PARAMS, FloodedStateParams, PIConsensusParams
+from swarmlink.radio.codec import BUFFER_HEADER_BYTES, MESSAGE_LENGTH_BYTES, PACKET_HEADER_BYTES
 
 __all__ = [
     "CHANNEL_PRESET_NAMES",
@@ -41,6 +43,7 @@ __all__ = [
     "EstimatorConfig",
     "FailuresConfig",
     "LawConfig",
+    "LimitsConfig",
     "LoggingConfig",
     "NeighborsConfig",
     "OracleConfig",
@@ -50,15 +53,18 @@ __all__ = [
     "RobotsConfig",
     "Scenario",
     "ScenarioError",
+    "ScriptError",
     "StackConfig",
     "TrafficConfig",
     "TrajectoryConfig",
     "apply_overrides",
     "channel_preset_fields",
+    "estimate_memory",
     "grid_shape",
     "initial_positions",
     "list_presets",
     "load_scenario",
+    "max_frame_delay_s",
     "preset_path",
     "reference_path",
     "scenario_from_dict",
@@ -89,11 +95,71 @@ class ScenarioError(SwarmlinkError, ValueError):
     def __init__(
         self, message: str, problems: Sequence[str] = (), source: str | None = None
     ) -> None:
+        message = _one_line(message)
         super().__init__(message)
         #: Each problem found, one line each (the message joins them with "; ").
-        self.problems: tuple[str, ...] = tuple(problems) or (message,)
+        self.problems: tuple[str, ...] = tuple(_one_line(p) for p in problems) or (message,)
         #: Where the scenario came from (a file path, "preset <name>"), if known.
         self.source = source
+
+
+class ScriptError(SwarmlinkError, RuntimeError):
+    """A user script (``mode = "script"``) that failed while the run was going.
+
+    The message is one line naming the script, the robot, the simulated time and what
+    the script raised (the original exception is the ``__cause__``).
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(_one_line(message))
+
+
+def _one_line(text: str) -> str:
+    """``text`` with line breaks and other unprintable characters escaped (one line)."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch.isprintable():
+            out.append(ch)
+        elif ch in "\n\r\t":
+            out.append(" ")
+        else:
+            code = ord(ch)
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    return "".join(out)
+
+
+# Upper bounds shared by many fields, each with the reason an error message gives.
+_MAX_ROBOTS = 1_000_000
+_WHY_ROBOTS = "a million robots is beyond any swarm this simulator can hold"
+_MAX_LENGTH_M = 1e5
+_WHY_LENGTH = "100 km: farther than any swarm radio reaches"
+_MAX_POSITION_M = 1e6
+_WHY_POSITION = "positions are local metres around the geo origin, ±1000 km at most"
+_MAX_GAIN = 1e6
+_WHY_GAIN = "a gain above 10⁶ only saturates or destabilises the law"
+_MAX_SPEED_MPS = 1e3
+_WHY_SPEED = "1 km/s: faster than any robot flies"
+_MAX_TIME_S = 1e6
+_WHY_TIME = "10⁶ s ≈ 11.6 days: longer than any swarm mission"
+_MAX_STEPS = 1_000_000_000
+_WHY_STEPS = "10⁹ steps: duration_s ≤ 10⁶ s at loop_rate_hz ≤ 1000"
+_MAX_SEED = 2**63 - 1
+_WHY_SEED = "TOML integers are 64-bit"
+_MAX_BYTES = 65_535
+_WHY_BYTES = "lengths on the wire are 16-bit"
+_MAX_HEADER_BYTES = 1024
+_WHY_HEADER = "a header of more than 1 KiB is not a packet header"
+_MAX_DELAY_S = 10.0
+_WHY_DELAY = "a per-frame delay above 10 s is not a radio link"
+_WHY_PROBABILITY = "a probability"
+_MAX_ID = 2**31 - 1
+_M_PER_DEG_LAT = 111_320.0
+#: The law program keys 2-hop reports by (id, id) in 31 bits: id_span² ≤ 2³¹ (its
+#: compact payloads' 16-bit ids, ≤ 65535, are then never the limit).
+_LAW_MAX_ID = 46_339
 
 
 def _field(
@@ -102,16 +168,73 @@ def _field(
     unit: str | None = None,
     *,
     allowed: str | None = None,
+    why: str | None = None,
     **constraints: Any,
 ) -> Any:
-    """A pydantic Field whose description is ``meaning [unit]``."""
-    extra = {"allowed": allowed} if allowed is not None else None
+    """A pydantic Field whose description is ``meaning [unit]``.
+
+    ``why``: the reason for the upper bound, appended to its error message and shown
+    in SCENARIOS.md (``must be ≤ 1000 (a control loop faster than 1 kHz …)``).
+    """
+    extra = {}
+    if allowed is not None:
+        extra["allowed"] = allowed
+    if why is not None:
+        extra["why"] = why
     description = meaning if unit is None else f"{meaning} [{unit}]"
-    return Field(default, description=description, json_schema_extra=extra, **constraints)
+    return Field(default, description=description, json_schema_extra=extra or None, **constraints)
+
+
+def _accepts_bool(annotation: Any) -> bool:
+    if annotation is bool:
+        return True
+    return any(_accepts_bool(arg) for arg in get_args(annotation))
+
+
+def _is_number_type(annotation: Any) -> bool:
+    if annotation in (int, float):
+        return True
+    if get_origin(annotation) is Literal:
+        return any(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in get_args(annotation)
+        )
+    return any(_is_number_type(arg) for arg in get_args(annotation))
+
+
+def _no_negative_zero(value: Any) -> Any:
+    """-0.0 → 0.0 (``ge=0`` lets −0.0 through, and numpy treats it as negative)."""
+    if isinstance(value, float) and value == 0.0:
+        return 0.0
+    if isinstance(value, list | tuple):
+        return type(value)(_no_negative_zero(v) for v in value)
+    return value
+
+
+def _holds_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return True
+    if isinstance(value, list | tuple):
+        return any(_holds_bool(v) for v in value)
+    return False
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: every float, inside arrays too, must be finite.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: Any) -> Any:
+        # pydantic's lax mode reads true as 1: `robots.count = true` would run 1 robot.
+        field = cls.model_fields.get(info.field_name)
+        if (
+            field is not None
+            and not _accepts_bool(field.annotation)
+            and _is_number_type(field.annotation)
+            and _holds_bool(value)
+        ):
+            raise ValueError("must be a number, not true/false")
+        return _no_negative_zero(value)
 
 
 # --------------------------------------------------------------------------- robots
@@ -120,7 +243,7 @@ class _Section(BaseModel):
 class RobotsConfig(_Section):
     """The robots: how many, where they start, how fast, how their loops tick."""
 
-    count: int = _field(20, "Number of robots N", "robots", ge=1)
+    count: int = _field(20, "Number of robots N", "robots", ge=1, le=_MAX_ROBOTS, why=_WHY_ROBOTS)
     dimension: Literal[2, 3] = _field(2, "Space the robots move in: 2 (planar) or 3", "-")
     init: Literal["uniform", "grid", "ghedini", "explicit"] = _field(
         "uniform",
@@ -128,25 +251,41 @@ class RobotsConfig(_Section):
         "Ghedini's 20-robot layouts, or the explicit positions list",
     )
     init_seed: int | None = _field(
-        None, "Seed of the uniform layout; unset = derived from the scenario seed", "-", ge=0
+        None,
+        "Seed of the uniform layout; unset = derived from the scenario seed",
+        "-",
+        ge=0,
+        le=_MAX_SEED,
+        why=_WHY_SEED,
     )
     require_connected: bool = _field(
         False,
         "Uniform init only: redraw (up to 1000 times) until the disk graph at "
         "law.comm_range_m is connected",
     )
-    spacing_m: float = _field(5.0, "Grid init: distance between grid neighbours", "m", gt=0)
+    spacing_m: float = _field(
+        5.0,
+        "Grid init: distance between grid neighbours",
+        "m",
+        gt=0,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
+    )
     ghedini_network: int = _field(
         1, "Ghedini init: which reference layout (1–4, 50 × 50 m, R = 16 m)", "-", ge=1, le=4
     )
     positions: tuple[tuple[float, ...], ...] | None = _field(
-        None, "Explicit init: one [x, y(, z)] per robot (east, north, up)", "m"
+        None,
+        "Explicit init: one [x, y(, z)] per robot (east, north, up)",
+        "m",
+        allowed="array of [x, y(, z)], each coordinate in [−1e6, 1e6] m",
     )
     arena_m: tuple[float, ...] = _field(
         (50.0, 50.0),
         "Arena extent [width (east), height (north)(, depth (up))]; uniform and grid "
         "layouts fill [0, width] × [0, height]",
         "m",
+        allowed=f"array, 2–3 entries, each in (0, 1e5] ({_WHY_LENGTH})",
         min_length=2,
         max_length=3,
     )
@@ -156,13 +295,23 @@ class RobotsConfig(_Section):
         "the initial height in 3-D when arena_m has no depth",
         "m",
         ge=0,
+        le=_MAX_LENGTH_M,
+        why="100 km: the edge of space",
     )
-    v_max_mps: float = _field(2.0, "Saturation of each robot's speed command ‖u_i‖", "m/s", gt=0)
+    v_max_mps: float = _field(
+        2.0,
+        "Saturation of each robot's speed command ‖u_i‖",
+        "m/s",
+        gt=0,
+        le=_MAX_SPEED_MPS,
+        why=_WHY_SPEED,
+    )
     geo_origin: tuple[float, ...] = _field(
         (29.067899, -13.662235),
         "[latitude, longitude] of the local origin (x east, y north) for GPS-style "
         "positions; default: centre of the Lanzarote field-study geofence",
         "deg",
+        allowed="[latitude in [−89, 89], longitude in [−180, 180]]",
         min_length=2,
         max_length=2,
     )
@@ -173,14 +322,18 @@ class RobotsConfig(_Section):
     )
     period_jitter_s: float = _field(
         0.0,
-        "Standard deviation of each loop period around 1/loop_rate_hz (best-effort OS scheduling)",
+        "Standard deviation of each loop period around 1/loop_rate_hz (best-effort OS "
+        "scheduling; the engine clips each tick's offset to ±period/4)",
         "s",
         ge=0,
+        le=1.0,
+        why="a scheduler a second late is not a control loop",
     )
     ids: tuple[int, ...] | None = _field(
         None,
         "Explicit robot ids (what packets and logs carry), e.g. [24, 25, 26]; unset = 0..N−1",
         "-",
+        allowed="array of increasing, unique integers in [0, 2³¹ − 1] (logs store int32)",
     )
 
     @field_validator("arena_m")
@@ -188,6 +341,8 @@ class RobotsConfig(_Section):
     def _positive_arena(cls, value: tuple[float, ...]) -> tuple[float, ...]:
         if any(not (side > 0 and math.isfinite(side)) for side in value):
             raise ValueError("every arena side must be a finite number > 0")
+        if any(side > _MAX_LENGTH_M for side in value):
+            raise ValueError(f"every arena side must be ≤ 1e5 ({_WHY_LENGTH})")
         return value
 
     @field_validator("geo_origin")
@@ -205,6 +360,8 @@ class RobotsConfig(_Section):
             return value
         if any(i < 0 for i in value):
             raise ValueError("must all be ≥ 0")
+        if any(i > _MAX_ID for i in value):
+            raise ValueError(f"must all be ≤ {_MAX_ID} (logs store robot ids as int32)")
         if len(set(value)) != len(value):
             dup = sorted({i for i in value if value.count(i) > 1})
             raise ValueError(f"must be unique (repeated: {', '.join(map(str, dup))})")
@@ -232,8 +389,11 @@ class RobotsConfig(_Section):
                         f"positions[{k}] = {_show(list(row))}: must have {dim} coordinates "
                         f"(dimension = {dim})"
                     )
-                if not all(math.isfinite(c) for c in row):
-                    raise ValueError(f"positions[{k}] = {_show(list(row))}: must be finite")
+                if not all(abs(c) <= _MAX_POSITION_M for c in row):
+                    raise ValueError(
+                        f"positions[{k}] = {_show(list(row))}: every coordinate must lie in "
+                        f"[−1e6, 1e6] ({_WHY_POSITION})"
+                    )
         elif self.positions is not None:
             raise ValueError(
                 f"positions: given but init = {self.init!r} (set init = 'explicit' to use them)"
@@ -259,29 +419,80 @@ class RobotsConfig(_Section):
 class LawConfig(_Section):
     """The control law u = σ·u_c + ψ·u_r + ζ·u_LJ (SPEC §2–§7)."""
 
-    sigma: float = _field(2.0, "Connectivity gain σ (weight of u_c)", "-", ge=0)
-    psi: float = _field(1.0, "Robustness gain ψ (weight of u_r)", "-", ge=0)
-    zeta: float = _field(1.0, "Coverage gain ζ (weight of u_LJ)", "-", ge=0)
+    sigma: float = _field(
+        2.0, "Connectivity gain σ (weight of u_c)", "-", ge=0, le=_MAX_GAIN, why=_WHY_GAIN
+    )
+    psi: float = _field(
+        1.0, "Robustness gain ψ (weight of u_r)", "-", ge=0, le=_MAX_GAIN, why=_WHY_GAIN
+    )
+    zeta: float = _field(
+        1.0, "Coverage gain ζ (weight of u_LJ)", "-", ge=0, le=_MAX_GAIN, why=_WHY_GAIN
+    )
     comm_range_m: float = _field(
-        16.0, "Range R of the weight model a_ij (a_ij = 0 beyond R)", "m", gt=0
+        16.0,
+        "Range R of the weight model a_ij (a_ij = 0 beyond R)",
+        "m",
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
     edge_weight: float = _field(
         0.2,
         "Weight Δ at the range edge; sets the Gaussian width s² = R²/(2 ln(1/Δ))",
         "-",
-        gt=0,
+        ge=1e-9,
         lt=1,
     )
-    epsilon: float = _field(0.2, "Connectivity floor ε of V(λ2) = coth(λ2 − ε)", "-", ge=0)
-    below_epsilon_gain: float = _field(
-        100.0, "Used in place of csch²(λ̂2 − ε) when the estimate λ̂2 ≤ ε", "-", ge=0
+    epsilon: float = _field(
+        0.2,
+        "Connectivity floor ε of V(λ2) = coth(λ2 − ε)",
+        "-",
+        ge=0,
+        le=_MAX_ROBOTS,
+        why="λ2 ≤ N ≤ 10⁶ for weights ≤ 1",
     )
-    a: float = _field(4.0, "Lennard-Jones repulsive exponent a (a > b)", "-", gt=0)
-    b: float = _field(2.0, "Lennard-Jones attractive exponent b", "-", gt=0)
-    delta_m: float = _field(8.0, "Lennard-Jones target spacing δ (zero force at d = δ)", "m", gt=0)
-    iota: float = _field(30.0, "Lennard-Jones magnitude ι", "m²/s", ge=0)
+    below_epsilon_gain: float = _field(
+        100.0,
+        "Used in place of csch²(λ̂2 − ε) when the estimate λ̂2 ≤ ε",
+        "-",
+        gt=0,
+        le=_MAX_GAIN,
+        why=_WHY_GAIN,
+    )
+    a: float = _field(
+        4.0,
+        "Lennard-Jones repulsive exponent a (a > b)",
+        "-",
+        gt=0,
+        le=32,
+        why="a steeper wall overflows the close-range force; classic LJ is 12",
+    )
+    b: float = _field(
+        2.0,
+        "Lennard-Jones attractive exponent b",
+        "-",
+        gt=0,
+        le=32,
+        why="b < a ≤ 32",
+    )
+    delta_m: float = _field(
+        8.0,
+        "Lennard-Jones target spacing δ (zero force at d = δ)",
+        "m",
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
+    )
+    iota: float = _field(
+        30.0, "Lennard-Jones magnitude ι", "m²/s", ge=0, le=_MAX_GAIN, why=_WHY_GAIN
+    )
     beta: int = _field(
-        1, "Robustness β: a 2-hop robot reached by ≤ β relays is vulnerable", "relays", ge=1
+        1,
+        "Robustness β: a 2-hop robot reached by ≤ β relays is vulnerable",
+        "relays",
+        ge=1,
+        le=_MAX_ROBOTS,
+        why="no robot has more relays than robots.count ≤ 10⁶",
     )
     threshold: float | Literal["stochastic"] = _field(
         "stochastic",
@@ -291,7 +502,12 @@ class LawConfig(_Section):
         allowed="'stochastic' or a number in [0, 1]",
     )
     robustness_gain: float = _field(
-        1.0, "Scale of the unit vector toward q_i inside u_r (Ghedini's code: 0.1)", "-", ge=0
+        1.0,
+        "Scale of the unit vector toward q_i inside u_r (Ghedini's code: 0.1)",
+        "-",
+        ge=0,
+        le=_MAX_GAIN,
+        why=_WHY_GAIN,
     )
     single_neighbor_vulnerable: bool = _field(
         True, "Treat a robot with exactly one neighbour as vulnerable (Ghedini's code)"
@@ -302,12 +518,16 @@ class LawConfig(_Section):
         "neighbour-list chunk per step, so they change slowly)",
         "steps",
         ge=1,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
     dead_zone: float = _field(
         0.0,
         "u_c is off while |λ̂2 − ε| is below this (Ghedini's published law: 0.01)",
         "-",
         ge=0,
+        le=_MAX_ROBOTS,
+        why="λ2 ≤ N ≤ 10⁶ for weights ≤ 1",
     )
     cap_above_epsilon: bool = _field(
         True,
@@ -329,10 +549,16 @@ class LawConfig(_Section):
         "0 = off",
         "1/(m²·s)",
         ge=0,
-        le=1e6,
+        le=_MAX_GAIN,
+        why=_WHY_GAIN,
     )
     collision_radius_m: float = _field(
-        2.0, "Collision-avoidance radius R (Ghedini: 2 m)", "m", gt=0, le=1e3
+        2.0,
+        "Collision-avoidance radius R (Ghedini: 2 m)",
+        "m",
+        gt=0,
+        le=1e3,
+        why="a collision radius of kilometres is no collision avoidance",
     )
     obstacles: Literal["none", "ghedini"] = _field(
         "none",
@@ -376,15 +602,22 @@ class PowerIterationConfig(_Section):
     """
 
     mean_correction_period: int = _field(
-        _PI_DEFAULTS.correction_period_steps, "Steps between mean corrections T_mc", "steps", ge=1
+        _PI_DEFAULTS.correction_period_steps,
+        "Steps between mean corrections T_mc",
+        "steps",
+        ge=2,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
     flood_wait_steps: int = _field(
         _PI_DEFAULTS.flood_wait_steps,
         "Steps a robot collects flooded values after an epoch starts before it subtracts "
-        "the mean (≥ the graph diameter in hops, a few times it under loss; ≤ "
+        "the mean (≥ the graph diameter in hops, a few times it under loss; < "
         "mean_correction_period)",
         "steps",
-        ge=0,
+        ge=1,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
     resend_per_step: int = _field(
         _PI_DEFAULTS.resend_per_step,
@@ -392,13 +625,15 @@ class PowerIterationConfig(_Section):
         "record and one relay of each new one (0 = the pure field flood)",
         "records",
         ge=0,
+        le=4096,
+        why="a packet of ≤ 65535 bytes carries fewer records",
     )
     gamma: float | Literal["auto"] = _field(
         "auto",
         "Step scale γ ≥ λN of x ← (I − L/γ)x; 'auto' = 2 × the largest weighted degree "
-        "learned through the flood",
+        "learned through the flood (a fixed γ below λN diverges)",
         "-",
-        allowed="'auto' or a number > 0",
+        allowed="'auto' or a number in (0, 1e7] (λN ≤ 2 × the largest degree ≤ 2·10⁶)",
     )
     readout: Literal["local", "rayleigh"] = _field(
         str(_PI_DEFAULTS.readout.value),
@@ -413,16 +648,30 @@ class PowerIterationConfig(_Section):
             return value
         if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
             raise ValueError("must be 'auto' or a number > 0")
+        if not value <= 1e7:
+            raise ValueError("must be 'auto' or a number ≤ 1e7 (λN ≤ 2 × the largest degree)")
         return float(value)
 
     @model_validator(mode="after")
     def _wait_fits(self) -> PowerIterationConfig:
-        if self.flood_wait_steps > self.mean_correction_period:
+        if self.flood_wait_steps >= self.mean_correction_period:
             raise ValueError(
-                f"flood_wait_steps = {self.flood_wait_steps}: must be ≤ "
-                f"mean_correction_period = {self.mean_correction_period}"
+                f"flood_wait_steps = {self.flood_wait_steps}: must be < "
+                f"mean_correction_period = {self.mean_correction_period} (the mean is "
+                "subtracted within the epoch)"
             )
         return self
+
+
+def _pi_gain(default: float, meaning: str) -> Any:
+    return _field(
+        default,
+        meaning,
+        "1/s",
+        ge=1e-6,
+        le=_MAX_GAIN,
+        why="a gain above 10⁶ /s needs Euler steps of microseconds",
+    )
 
 
 class PIConsensusConfig(_Section):
@@ -432,15 +681,44 @@ class PIConsensusConfig(_Section):
     the Fiedler read-out is learned on board (extrema propagation), never taken from
     ``robots.count``."""
 
-    k1: float = _field(_PC_DEFAULTS.k1, "Gain k1 on the mean estimate y1 (k1 > k3)", "1/s", gt=0)
-    k2: float = _field(_PC_DEFAULTS.k2, "Gain k2 on the Laplacian term", "1/s", gt=0)
-    k3: float = _field(
-        _PC_DEFAULTS.k3, "Gain k3 on the norm estimate y2 (k3 > k2·λ2 of L/D)", "1/s", gt=0
+    k1: float = _pi_gain(_PC_DEFAULTS.k1, "Gain k1 on the mean estimate y1 (k1 > k3)")
+    k2: float = _pi_gain(_PC_DEFAULTS.k2, "Gain k2 on the Laplacian term")
+    k3: float = _pi_gain(_PC_DEFAULTS.k3, "Gain k3 on the norm estimate y2 (k3 > k2·λ2 of L/D)")
+    gamma: float = _pi_gain(_PC_DEFAULTS.gamma, "Consensus input gain γ")
+    kp: float = _pi_gain(_PC_DEFAULTS.kp, "Proportional consensus gain K_P")
+    ki: float = _pi_gain(_PC_DEFAULTS.ki, "Integral consensus gain K_I")
+    step_h: float = _field(
+        _PC_DEFAULTS.h,
+        "Euler integration step h (per loop step; the gains times h must keep the Euler "
+        "steps stable, checked at load)",
+        "s",
+        ge=1e-9,
+        le=1.0,
+        why="the Euler step of a 1/s-scale filter",
     )
-    gamma: float = _field(_PC_DEFAULTS.gamma, "Consensus input gain γ", "1/s", gt=0)
-    kp: float = _field(_PC_DEFAULTS.kp, "Proportional consensus gain K_P", "1/s", gt=0)
-    ki: float = _field(_PC_DEFAULTS.ki, "Integral consensus gain K_I", "1/s", gt=0)
-    step_h: float = _field(_PC_DEFAULTS.h, "Euler integration step h", "s", gt=0)
+
+    @model_validator(mode="after")
+    def _euler_stable(self) -> PIConsensusConfig:
+        # The estimator integrates with forward Euler on s·L, spectrum μ ∈ [0, 2] (L/D).
+        # A step that is not stable makes the estimates grow without bound to inf/NaN.
+        h, g, kp, ki = self.step_h, self.gamma, self.kp, self.ki
+        if h * (g + 2.0 * kp) >= 2.0:
+            raise ValueError(
+                f"step_h = {_show(h)}: h·(γ + 2·K_P) = {h * (g + 2.0 * kp):.4g} must be < 2 "
+                "(else the forward-Euler PI filter diverges)"
+            )
+        if 4.0 * h * ki * ki >= g + 2.0 * kp:
+            raise ValueError(
+                f"ki = {_show(ki)}: 4·h·K_I² = {4.0 * h * ki * ki:.4g} must be < γ + 2·K_P = "
+                f"{g + 2.0 * kp:.4g} (Euler stability of the PI filter at μ = 2)"
+            )
+        fastest = max(self.k1 + self.k3, 2.0 * self.k2 + self.k3)
+        if h * fastest >= 2.0:
+            raise ValueError(
+                f"step_h = {_show(h)}: h·max(k1 + k3, 2·k2 + k3) = {h * fastest:.4g} must be "
+                "< 2 (else the forward-Euler x update diverges)"
+            )
+        return self
 
 
 class OracleConfig(_Section):
@@ -473,12 +751,15 @@ class FloodedStateConfig(_Section):
         "steps",
         ge=1,
         le=30000,
+        why="record stamps travel mod 2¹⁶ and must stay < 32768 steps behind",
     )
     settle_steps: int = _field(
         _FS_DEFAULTS.settle_steps,
         "Steps the set of robots a robot holds must stay unchanged before its estimate is valid",
         "steps",
         ge=0,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
     cluster_rel_tol: float = _field(
         _FS_DEFAULTS.cluster_rel_tol,
@@ -507,7 +788,12 @@ class EstimatorConfig(_Section):
         "max_age_steps), or drop that neighbour's term",
     )
     max_age_steps: int = _field(
-        10, "Hold policy: a held value older than this is dropped", "steps", ge=0
+        10,
+        "Hold policy: a held value older than this is dropped",
+        "steps",
+        ge=0,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
     power_iteration: PowerIterationConfig = Field(
         default_factory=PowerIterationConfig, description="Power-iteration parameters"
@@ -543,22 +829,81 @@ class ChannelConfig(_Section):
         "Disk range of ideal, bernoulli and gilbert_elliott channels; unset = "
         "law.comm_range_m (log_distance ignores it: its range follows from the link budget)",
         "m",
-        gt=0,
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
     loss_prob: float = _field(
-        0.0, "Bernoulli: loss probability per link and packet", "-", ge=0, le=1
+        0.0,
+        "Bernoulli: loss probability per link and packet",
+        "-",
+        ge=0,
+        le=1,
+        why=_WHY_PROBABILITY,
     )
-    tx_power_dbm: float = _field(0.0, "Log-distance: transmit power at the antenna port", "dBm")
-    tx_antenna_gain_dbi: float = _field(0.0, "Log-distance: transmit antenna gain", "dBi")
-    rx_antenna_gain_dbi: float = _field(0.0, "Log-distance: receive antenna gain", "dBi")
-    sensitivity_dbm: float = _field(-95.0, "Log-distance: receiver sensitivity", "dBm")
-    path_loss_exponent: float = _field(3.0, "Log-distance: path-loss exponent n", "-", gt=0)
+    tx_power_dbm: float = _field(
+        0.0,
+        "Log-distance: transmit power at the antenna port",
+        "dBm",
+        ge=-50,
+        le=60,
+        why="1 kW; swarm radios transmit ≤ 1 W (30 dBm)",
+    )
+    tx_antenna_gain_dbi: float = _field(
+        0.0,
+        "Log-distance: transmit antenna gain",
+        "dBi",
+        ge=-50,
+        le=60,
+        why="a 60 dBi antenna is a radio-telescope dish",
+    )
+    rx_antenna_gain_dbi: float = _field(
+        0.0,
+        "Log-distance: receive antenna gain",
+        "dBi",
+        ge=-50,
+        le=60,
+        why="a 60 dBi antenna is a radio-telescope dish",
+    )
+    sensitivity_dbm: float = _field(
+        -95.0,
+        "Log-distance: receiver sensitivity",
+        "dBm",
+        ge=-174,
+        le=30,
+        why="−174 dBm/Hz is the thermal noise floor; above 30 dBm nothing is received",
+    )
+    path_loss_exponent: float = _field(
+        3.0,
+        "Log-distance: path-loss exponent n",
+        "-",
+        ge=1,
+        le=10,
+        why="free space is 2, cluttered indoor links ≈ 6",
+    )
     reference_loss_db: float = _field(
-        40.05, "Log-distance: mean path loss at the reference distance", "dB", ge=0
+        40.05,
+        "Log-distance: mean path loss at the reference distance",
+        "dB",
+        ge=0,
+        le=200,
+        why="200 dB is beyond any link budget",
     )
-    reference_distance_m: float = _field(1.0, "Log-distance: reference distance d0", "m", gt=0)
+    reference_distance_m: float = _field(
+        1.0,
+        "Log-distance: reference distance d0",
+        "m",
+        ge=1e-3,
+        le=1e3,
+        why="d0 is a near-field reference distance, ≤ 1 km",
+    )
     shadowing_sigma_db: float = _field(
-        0.0, "Log-distance: std of log-normal shadowing per frame", "dB", ge=0
+        0.0,
+        "Log-distance: std of log-normal shadowing per frame",
+        "dB",
+        ge=0,
+        le=30,
+        why="measured shadowing is 2–12 dB",
     )
     extra_loss_db: float = _field(
         0.0,
@@ -566,34 +911,72 @@ class ChannelConfig(_Section):
         "interference margin)",
         "dB",
         ge=0,
+        le=200,
+        why="200 dB is beyond any link budget",
     )
     max_range_m: float | None = _field(
-        None, "Log-distance: hard cutoff beyond which nothing arrives; unset = none", "m", gt=0
+        None,
+        "Log-distance: hard cutoff beyond which nothing arrives; unset = none",
+        "m",
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
-    bit_rate_bps: float = _field(250_000.0, "RF data rate (airtime = bits / rate)", "bit/s", gt=0)
+    bit_rate_bps: float = _field(
+        250_000.0,
+        "RF data rate (airtime = bits / rate)",
+        "bit/s",
+        ge=1e3,
+        le=1e10,
+        why="10 Gbit/s; slower than 1 kbit/s a frame is in the air for seconds",
+    )
     frame_overhead_s: float = _field(
         0.0,
         "Fixed airtime per frame besides the payload bits (preamble, MAC header, LBT)",
         "s",
         ge=0,
+        le=1.0,
+        why="a second of preamble is not a radio frame",
     )
     serial_baud: float | None = _field(
         None,
         "Host↔radio UART rate at each end (XbeeMav: 230400); unset = no serial delay",
         "bit/s",
-        gt=0,
+        ge=1200,
+        le=1e8,
+        why="UARTs run at 1200 baud to 100 Mbaud",
     )
     p_good_to_bad: float = _field(
-        0.01, "Gilbert–Elliott: P(good → bad) per link and packet slot", "-", ge=0, le=1
+        0.01,
+        "Gilbert–Elliott: P(good → bad) per link and packet slot",
+        "-",
+        ge=0,
+        le=1,
+        why=_WHY_PROBABILITY,
     )
     p_bad_to_good: float = _field(
-        0.1, "Gilbert–Elliott: P(bad → good) per link and packet slot", "-", ge=0, le=1
+        0.1,
+        "Gilbert–Elliott: P(bad → good) per link and packet slot",
+        "-",
+        ge=0,
+        le=1,
+        why=_WHY_PROBABILITY,
     )
     loss_good: float = _field(
-        0.0, "Gilbert–Elliott: loss probability in the good state", "-", ge=0, le=1
+        0.0,
+        "Gilbert–Elliott: loss probability in the good state",
+        "-",
+        ge=0,
+        le=1,
+        why=_WHY_PROBABILITY,
     )
     loss_bad: float = _field(
-        1.0, "Gilbert–Elliott: loss probability in the bad state", "-", ge=0, le=1
+        1.0,
+        "Gilbert–Elliott: loss probability in the bad state",
+        "-",
+        ge=0,
+        le=1,
+        why=_WHY_PROBABILITY,
     )
     gilbert_elliott_base: Literal["disk", "log_distance"] = _field(
         "disk",
@@ -646,32 +1029,77 @@ def channel_preset_fields(name: str) -> dict[str, Any]:
 
 
 class StackConfig(_Section):
-    """The Buzz/ROSBuzz/XbeeMav packet stack (SPEC §8)."""
+    """The Buzz/ROSBuzz/XbeeMav packet stack (SPEC §8).
+
+    The byte counts below are what the simulated stack charges (queue, packing, frame
+    size, airtime); the defaults are the codec's (:mod:`swarmlink.radio.codec`).
+    """
 
     payload_budget_bytes: int = _field(
-        190, "Buzz payload cap MAX_MSG_SIZE per packet, header included", "bytes", ge=1
+        190,
+        "Buzz payload cap MAX_MSG_SIZE per packet, header included",
+        "bytes",
+        ge=1,
+        le=_MAX_BYTES,
+        why="the Buzz buffer length is a 16-bit field",
     )
-    buffer_header_bytes: int = _field(4, "Header inside the Buzz payload", "bytes", ge=0)
-    per_message_overhead_bytes: int = _field(
-        2, "Added to each message's serialized size", "bytes", ge=0
-    )
-    frame_header_bytes: int = _field(
-        32,
-        "Frame fields besides the Buzz payload: send time, sender lat/lon/alt (4 doubles)",
+    buffer_header_bytes: int = _field(
+        BUFFER_HEADER_BYTES,
+        "Header inside the Buzz payload (buffer length + message count)",
         "bytes",
         ge=0,
+        le=_MAX_HEADER_BYTES,
+        why=_WHY_HEADER,
+    )
+    per_message_overhead_bytes: int = _field(
+        MESSAGE_LENGTH_BYTES,
+        "Added to each message's serialized size (its length prefix)",
+        "bytes",
+        ge=0,
+        le=_MAX_HEADER_BYTES,
+        why=_WHY_HEADER,
+    )
+    frame_header_bytes: int = _field(
+        PACKET_HEADER_BYTES,
+        "Frame fields besides the Buzz payload: sender id, packet number, CRC-32, send "
+        "time, sender lat/lon/alt (the codec's packet header)",
+        "bytes",
+        ge=0,
+        le=_MAX_HEADER_BYTES,
+        why=_WHY_HEADER,
     )
     max_frame_bytes: int = _field(
-        250, "Largest frame XbeeMav sends (larger ones are not sent)", "bytes", ge=1
+        250,
+        "Largest frame XbeeMav sends (larger ones are not sent: the usable payload is "
+        "clamped to max_frame_bytes − 1 − frame_header_bytes)",
+        "bytes",
+        ge=2,
+        le=_MAX_BYTES,
+        why=_WHY_BYTES,
     )
     min_frame_interval_s: float = _field(
-        0.1, "XbeeMav sleep after every frame (≤ 1/interval frames per second)", "s", ge=0
+        0.1,
+        "XbeeMav sleep after every frame (≤ 1/interval frames per second)",
+        "s",
+        ge=0,
+        le=_MAX_DELAY_S,
+        why="a radio idle 10 s after each frame is not a swarm link",
     )
     queue_limit: int = _field(
-        0, "Messages the outgoing FIFO holds; 0 = unbounded (Buzz never drops)", "messages", ge=0
+        0,
+        "Messages the outgoing FIFO holds; 0 = unbounded (Buzz never drops)",
+        "messages",
+        ge=0,
+        le=_MAX_ROBOTS,
+        why="10⁶ queued messages per robot is a memory leak, not a queue",
     )
     processing_delay_s: float = _field(
-        0.0, "Delay between a frame's reception and its delivery to the script", "s", ge=0
+        0.0,
+        "Delay between a frame's reception and its delivery to the script",
+        "s",
+        ge=0,
+        le=_MAX_DELAY_S,
+        why=_WHY_DELAY,
     )
 
     @model_validator(mode="after")
@@ -681,6 +1109,13 @@ class StackConfig(_Section):
             raise ValueError(
                 f"payload_budget_bytes = {self.payload_budget_bytes}: must exceed "
                 f"buffer_header_bytes + per_message_overhead_bytes = {least}"
+            )
+        room = self.max_frame_bytes - 1 - self.frame_header_bytes
+        if room <= least:
+            raise ValueError(
+                f"max_frame_bytes = {self.max_frame_bytes}: leaves {max(room, 0)} bytes after "
+                f"the 1-byte margin and frame_header_bytes = {self.frame_header_bytes}, not "
+                f"enough for buffer_header_bytes + per_message_overhead_bytes + 1 = {least + 1}"
             )
         return self
 
@@ -703,9 +1138,16 @@ class NeighborsConfig(_Section):
         "When entries are cleared: every purge_period_s (ROSBuzz; a silent robot stays a "
         "neighbour until then), or every tick from that tick's receptions (ARGoS)",
     )
-    purge_period_s: float = _field(20.0, "Periodic purge: period", "s", gt=0)
+    purge_period_s: float = _field(
+        20.0, "Periodic purge: period", "s", gt=0, le=_MAX_TIME_S, why=_WHY_TIME
+    )
     position_noise_m: float = _field(
-        0.0, "Std of the GPS error in each sender's header position, per axis", "m", ge=0
+        0.0,
+        "Std of the GPS error in each sender's header position, per axis",
+        "m",
+        ge=0,
+        le=1e3,
+        why="a GPS error of kilometres is no position",
     )
 
 
@@ -717,19 +1159,45 @@ class TrafficConfig(_Section):
     lej: bool = _field(False, "Log the neighbour table each step (u_LJ needs no messages)")
     tel: bool = _field(False, "Log id, counter and position each step")
     stigmergy_every_steps: int = _field(
-        5, "A virtual-stigmergy write every this many steps; 0 = none", "steps", ge=0
+        5,
+        "A virtual-stigmergy write every this many steps; 0 = none",
+        "steps",
+        ge=0,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
-    stigmergy_bytes: int = _field(20, "Size of one stigmergy message (estimate)", "bytes", ge=0)
+    stigmergy_bytes: int = _field(
+        20,
+        "Size of one stigmergy message (estimate; a Buzz message has at least its type byte)",
+        "bytes",
+        ge=1,
+        le=_MAX_BYTES,
+        why=_WHY_BYTES,
+    )
     membership_every_steps: int = _field(
-        10, "A swarm-membership message every this many steps; 0 = none", "steps", ge=0
+        10,
+        "A swarm-membership message every this many steps; 0 = none",
+        "steps",
+        ge=0,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
-    membership_bytes: int = _field(8, "Size of one membership message (estimate)", "bytes", ge=0)
+    membership_bytes: int = _field(
+        8,
+        "Size of one membership message (estimate; a Buzz message has at least its type byte)",
+        "bytes",
+        ge=1,
+        le=_MAX_BYTES,
+        why=_WHY_BYTES,
+    )
     start_skew_s: float = _field(
         0.0,
         "Each robot's counters start when it enters the experiment state, at a uniform "
         "random time in [0, start_skew_s] (not synchronised, SPEC §9)",
         "s",
         ge=0,
+        le=_MAX_TIME_S,
+        why=_WHY_TIME,
     )
 
 
@@ -745,30 +1213,47 @@ class FailuresConfig(_Section):
         "targeted_count most between-central robots fail at targeted_time_s)",
     )
     mean_time_s: float | None = _field(
-        None, "Exponential: mean time to failure (give this or target_fraction)", "s", gt=0
+        None,
+        "Exponential: mean time to failure (give this or target_fraction)",
+        "s",
+        gt=0,
+        le=1e9,
+        why="a mean time to failure of 30 years never fails in a run",
     )
     target_fraction: float | None = _field(
         None,
         "Exponential: expected fraction failed by the end of the run; mean = −T/ln(1 − f)",
         "-",
-        gt=0,
+        ge=1e-9,
         lt=1,
     )
     schedule: tuple[tuple[int, float], ...] = _field(
-        (), "Scheduled: [robot_index, time_s] pairs", "-, s"
+        (),
+        "Scheduled: [robot_index, time_s] pairs",
+        "-, s",
+        allowed="array of [index < robots.count, time_s in [0, 1e6]], each index once",
     )
-    targeted_count: int = _field(1, "Targeted: how many robots fail", "robots", ge=0)
-    targeted_time_s: float = _field(0.0, "Targeted: when they fail", "s", ge=0)
+    targeted_count: int = _field(
+        1,
+        "Targeted: how many robots fail",
+        "robots",
+        ge=0,
+        le=_MAX_ROBOTS,
+        why="≤ robots.count",
+    )
+    targeted_time_s: float = _field(
+        0.0, "Targeted: when they fail", "s", ge=0, le=_MAX_TIME_S, why=_WHY_TIME
+    )
 
     @field_validator("schedule")
     @classmethod
     def _valid_schedule(cls, value: tuple[tuple[int, float], ...]) -> tuple[tuple[int, float], ...]:
         seen: set[int] = set()
         for k, (index, time_s) in enumerate(value):
-            if index < 0 or not (time_s >= 0 and math.isfinite(time_s)):
+            if index < 0 or not (0 <= time_s <= _MAX_TIME_S):
                 raise ValueError(
                     f"entry {k} = [{index}, {time_s:g}]: needs robot_index ≥ 0 and a finite "
-                    "time_s ≥ 0"
+                    f"time_s in [0, 1e6] ({_WHY_TIME})"
                 )
             if index in seen:
                 raise ValueError(f"entry {k}: robot {index} is scheduled twice")
@@ -803,16 +1288,34 @@ class GoalsConfig(_Section):
         "none", "Goals: none, radial dispersal from the start centroid, or the explicit list"
     )
     speed_mps: float = _field(
-        0.5, "Speed of the goal term far from the goal (added before saturation)", "m/s", ge=0
+        0.5,
+        "Speed of the goal term far from the goal (added before saturation)",
+        "m/s",
+        ge=0,
+        le=_MAX_SPEED_MPS,
+        why=_WHY_SPEED,
     )
     spread_m: float = _field(
-        60.0, "Dispersal: distance of every goal from the initial centroid", "m", gt=0, le=1e6
+        60.0,
+        "Dispersal: distance of every goal from the initial centroid",
+        "m",
+        gt=0,
+        le=_MAX_POSITION_M,
+        why=_WHY_POSITION,
     )
     slowdown_m: float = _field(
-        2.0, "The goal term shrinks linearly to 0 inside this distance of the goal", "m", gt=0
+        2.0,
+        "The goal term shrinks linearly to 0 inside this distance of the goal",
+        "m",
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
     positions: tuple[tuple[float, ...], ...] | None = _field(
-        None, "Explicit goals: one [x, y(, z)] per robot", "m"
+        None,
+        "Explicit goals: one [x, y(, z)] per robot",
+        "m",
+        allowed="array of [x, y(, z)], each coordinate in [−1e6, 1e6] m",
     )
 
     @model_validator(mode="after")
@@ -821,8 +1324,11 @@ class GoalsConfig(_Section):
             raise ValueError("positions: given exactly when kind = 'explicit'")
         if self.positions is not None:
             for k, row in enumerate(self.positions):
-                if not all(math.isfinite(c) for c in row):
-                    raise ValueError(f"positions[{k}] = {_show(list(row))}: must be finite")
+                if not all(abs(c) <= _MAX_POSITION_M for c in row):
+                    raise ValueError(
+                        f"positions[{k}] = {_show(list(row))}: every coordinate must lie in "
+                        f"[−1e6, 1e6] ({_WHY_POSITION})"
+                    )
         return self
 
 
@@ -840,28 +1346,63 @@ class TrajectoryConfig(_Section):
         "Seed of the field-study choreography; unset = derived from the scenario seed",
         "-",
         ge=0,
+        le=_MAX_SEED,
+        why=_WHY_SEED,
     )
-    max_speed_mps: float = _field(3.0, "Field-study: peak ground speed", "m/s", gt=0)
+    max_speed_mps: float = _field(
+        3.0, "Field-study: peak ground speed", "m/s", ge=1e-3, le=_MAX_SPEED_MPS, why=_WHY_SPEED
+    )
     min_distance_m: float = _field(
-        10.0, "Field-study: horizontal spacing of regrouped robots", "m", gt=0
+        10.0,
+        "Field-study: horizontal spacing of regrouped robots",
+        "m",
+        ge=1e-3,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
     geofence_margin_m: float = _field(
-        10.0, "Field-study: how far inside the geofence every robot stays", "m", ge=0
+        10.0,
+        "Field-study: how far inside the geofence every robot stays",
+        "m",
+        ge=0,
+        le=_MAX_LENGTH_M,
+        why=_WHY_LENGTH,
     )
     altitude_step_m: float = _field(
-        3.0, "Field-study: robot k flies at robots.altitude_m + k × this", "m", ge=0
+        3.0,
+        "Field-study: robot k flies at robots.altitude_m + k × this",
+        "m",
+        ge=0,
+        le=1e4,
+        why="eight robots stacked 10 km apart leave the atmosphere",
     )
-    hover_s: float = _field(15.0, "Field-study: mean hover time at each formation", "s", ge=0)
+    hover_s: float = _field(
+        15.0,
+        "Field-study: mean hover time at each formation",
+        "s",
+        ge=0,
+        le=_MAX_TIME_S,
+        why=_WHY_TIME,
+    )
     wobble_m: float = _field(
-        1.0, "Field-study: amplitude of the smooth manual-flight drift per axis", "m", ge=0
+        1.0,
+        "Field-study: amplitude of the smooth manual-flight drift per axis",
+        "m",
+        ge=0,
+        le=1e3,
+        why="a hand-flown drift of kilometres is not a formation",
     )
     keyframe_times_s: tuple[float, ...] = _field(
-        (), "Waypoints: strictly increasing keyframe times (positions hold outside)", "s"
+        (),
+        "Waypoints: strictly increasing keyframe times (positions hold outside)",
+        "s",
+        allowed="array of strictly increasing times in [−1e6, 1e6] s",
     )
     keyframes_m: tuple[tuple[tuple[float, ...], ...], ...] = _field(
         (),
         "Waypoints: per keyframe, one [x, y(, z)] per robot (east, north, up)",
         "m",
+        allowed="array of keyframes, each robots.count × [x, y(, z)] in [−1e6, 1e6] m",
     )
     interpolation: Literal["linear", "min_jerk", "pchip"] = _field(
         "min_jerk",
@@ -872,8 +1413,8 @@ class TrajectoryConfig(_Section):
     @model_validator(mode="after")
     def _keyframes(self) -> TrajectoryConfig:
         times = self.keyframe_times_s
-        if any(not math.isfinite(t) for t in times):
-            raise ValueError("keyframe_times_s: must be finite")
+        if any(not abs(t) <= _MAX_TIME_S for t in times):
+            raise ValueError(f"keyframe_times_s: must lie in [−1e6, 1e6] ({_WHY_TIME})")
         if any(b <= a for a, b in itertools.pairwise(times)):
             raise ValueError(f"keyframe_times_s = {_show(list(times))}: must strictly increase")
         if len(self.keyframes_m) != len(times):
@@ -897,25 +1438,94 @@ class LoggingConfig(_Section):
     )
     rosbuzz_log: bool = _field(False, "Write ROSBuzz-style logger_<id>_<n>.log per robot")
     truth: bool = _field(True, "Record ground truth: positions, true graph, oracle λ2")
-    every_n_steps: int = _field(1, "Record every n-th step", "steps", ge=1)
+    every_n_steps: int = _field(
+        1, "Record every n-th step", "steps", ge=1, le=_MAX_STEPS, why=_WHY_STEPS
+    )
     stream_chunk_steps: int = _field(
-        100, "Steps buffered in memory before a chunk is flushed to disk", "steps", ge=1
+        100,
+        "Recorded steps buffered in memory before a chunk is flushed to disk (memory: "
+        "about robots.count × this × 0.5 KB, see limits.max_memory_gib)",
+        "steps",
+        ge=1,
+        le=_MAX_STEPS,
+        why=_WHY_STEPS,
     )
 
 
 # ------------------------------------------------------------------------- scenario
 
 
+class LimitsConfig(_Section):
+    """Guards, checked when the scenario loads, against runs that would not finish or not
+    fit in memory; 0 switches a guard off. A run over a limit is refused with the number
+    that would let it through (``--set limits.max_robot_steps=…``)."""
+
+    max_robot_steps: int = _field(
+        1_000_000_000,
+        "Largest robots.count × steps, the work of the loop (10⁹ ≈ a day at the ~10⁴ "
+        "robot-steps/s of a large PI-consensus swarm; a 1000-robot 60 s run is 6·10⁵); "
+        "0 = no limit",
+        "robot-steps",
+        ge=0,
+        le=_MAX_SEED,
+        why=_WHY_SEED,
+    )
+    max_memory_gib: float = _field(
+        8.0,
+        "Largest estimated memory of the run (estimate_memory: robots, radio links, 2-hop "
+        "tables, the estimator's N² or N³ tables, in-flight packets, log buffers); 0 = no "
+        "limit",
+        "GiB",
+        ge=0,
+        le=1e6,
+        why="a petabyte of memory",
+    )
+
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+_MODULE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
+_MAX_DESCRIPTION = 300
+_MAX_SCRIPT = 4096
+
+
+def _bad_text_char(text: str) -> str | None:
+    """The first character that does not belong in one line of text, if any."""
+    for ch in text:
+        if unicodedata.category(ch) in ("Cc", "Cs", "Zl", "Zp"):
+            return ch
+    return None
+
+
 class Scenario(_Section):
     """A complete, validated scenario; every field has a default."""
 
-    name: str = _field("custom", "Short name of the scenario")
-    description: str = _field("", "One-line description")
-    seed: int = _field(
-        0, "Master seed; every random stream derives from it (see stream_rng)", "-", ge=0
+    name: str = _field(
+        "custom",
+        "Short name of the scenario (it names the run directory)",
+        allowed="1–64 letters, digits, '.', '_', '-'; starts with a letter or digit",
     )
-    duration_s: float = _field(60.0, "Simulated time", "s", gt=0)
-    loop_rate_hz: float = _field(10.0, "Control-loop rate of every robot", "Hz", gt=0)
+    description: str = _field(
+        "",
+        "One-line description",
+        allowed=f"one line of at most {_MAX_DESCRIPTION} characters",
+    )
+    seed: int = _field(
+        0,
+        "Master seed; every random stream derives from it (see stream_rng)",
+        "-",
+        ge=0,
+        le=_MAX_SEED,
+        why=_WHY_SEED,
+    )
+    duration_s: float = _field(60.0, "Simulated time", "s", gt=0, le=_MAX_TIME_S, why=_WHY_TIME)
+    loop_rate_hz: float = _field(
+        10.0,
+        "Control-loop rate of every robot",
+        "Hz",
+        ge=1e-3,
+        le=1000,
+        why="a control loop faster than 1 kHz is below the radio's timescale",
+    )
     mode: Literal["law", "scripted", "script"] = _field(
         "law",
         "law: robots move under the control law; scripted: along the trajectory; script: "
@@ -923,7 +1533,9 @@ class Scenario(_Section):
     )
     script: str | None = _field(
         None,
-        "User script for mode = 'script': 'path/to/file.py:ClassName' or 'module:ClassName'",
+        "User script for mode = 'script': 'path/to/file.py:ClassName' or 'module:ClassName' "
+        "(a class, or factory, whose instances have step(robot) and optionally init(robot))",
+        allowed="'file.py:Name' or 'package.module:Name'",
     )
     robots: RobotsConfig = Field(default_factory=RobotsConfig, description="Robots")
     law: LawConfig = Field(default_factory=LawConfig, description="Control law")
@@ -937,6 +1549,47 @@ class Scenario(_Section):
         default_factory=TrajectoryConfig, description="Scripted trajectory"
     )
     logging: LoggingConfig = Field(default_factory=LoggingConfig, description="Logging")
+    limits: LimitsConfig = Field(default_factory=LimitsConfig, description="Run limits")
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, value: str) -> str:
+        if not _NAME.fullmatch(value):
+            raise ValueError(
+                "must be 1–64 letters, digits, '.', '_' or '-', starting with a letter or "
+                "digit (it names the run directory)"
+            )
+        return value
+
+    @field_validator("description")
+    @classmethod
+    def _one_line_description(cls, value: str) -> str:
+        bad = _bad_text_char(value)
+        if bad is not None:
+            raise ValueError(f"must be one line of text (it holds the character U+{ord(bad):04X})")
+        if len(value) > _MAX_DESCRIPTION:
+            raise ValueError(f"must be at most {_MAX_DESCRIPTION} characters (it has {len(value)})")
+        return value
+
+    @field_validator("script")
+    @classmethod
+    def _script_spec(cls, value: str | None) -> str | None:
+        if value is None:
+            return value
+        bad = _bad_text_char(value)
+        if bad is not None:
+            raise ValueError(f"must be one line of text (it holds the character U+{ord(bad):04X})")
+        if len(value) > _MAX_SCRIPT:
+            raise ValueError(f"must be at most {_MAX_SCRIPT} characters")
+        target, _, attr = value.rpartition(":")
+        if not target or not attr.isidentifier():
+            raise ValueError("must be 'path/to/file.py:ClassName' or 'package.module:ClassName'")
+        if not target.endswith(".py") and not _MODULE.fullmatch(target):
+            raise ValueError(
+                f"{target!r} is neither a .py file nor a module name (expected "
+                "'path/to/file.py:ClassName' or 'package.module:ClassName')"
+            )
+        return value
 
     @property
     def dt_s(self) -> float:
@@ -1013,17 +1666,224 @@ class Scenario(_Section):
                         f"robots.count = {n}"
                     )
                 for j, row in enumerate(frame):
-                    if len(row) != dim or not all(math.isfinite(c) for c in row):
+                    if len(row) != dim or not all(abs(c) <= _MAX_POSITION_M for c in row):
                         raise ValueError(
                             f"trajectory.keyframes_m[{k}][{j}] = {_show(list(row))}: must be "
-                            f"{dim} finite coordinates (robots.dimension = {dim})"
+                            f"{dim} coordinates in [−1e6, 1e6] (robots.dimension = {dim}; "
+                            f"{_WHY_POSITION})"
                         )
         if self.mode == "scripted" and traj.kind == "field-study" and n > FIELD_STUDY_MAX_ROBOTS:
             raise ValueError(
                 f"robots.count = {n}: the field-study trajectory choreographs at most "
                 f"{FIELD_STUDY_MAX_ROBOTS} robots"
             )
+        max_id = self.robots.ids[-1] if self.robots.ids else n - 1
+        what = "robots.ids" if self.robots.ids else "robots.count"
+        shown = _show(list(self.robots.ids)) if self.robots.ids else str(n)
+        if self.mode == "law" and max_id > _LAW_MAX_ID:
+            raise ValueError(
+                f"{what} = {shown}: the law program keys 2-hop reports by id pairs in 31 bits "
+                f"(robot ids ≤ {_LAW_MAX_ID}); law mode runs at most {_LAW_MAX_ID + 1} robots"
+            )
+        self._check_reach()
+        self._check_limits()
         return self
+
+    def _reach_m(self) -> float:
+        """How far from the geo origin a robot can get (m): the start layout (or the
+        keyframes) plus, when robots move on their own, v_max_mps × duration_s."""
+        robots, traj = self.robots, self.trajectory
+        if self.mode == "scripted" and traj.kind == "field-study":
+            return 0.0  # flown inside the geofence, whatever the origin
+        if self.mode == "scripted" and traj.kind == "waypoints":
+            return max((abs(c) for f in traj.keyframes_m for row in f for c in row), default=0.0)
+        if robots.init == "explicit":
+            start = max((abs(c) for row in robots.positions or () for c in row), default=0.0)
+        elif robots.init == "ghedini":
+            start = 50.0 * math.sqrt(2.0)
+        else:
+            start = math.hypot(*robots.arena_m)
+        if self.mode == "scripted":
+            return start
+        return start + robots.v_max_mps * self.duration_s
+
+    def _check_reach(self) -> None:
+        # Positions become GPS-style lat/lon in a local tangent plane (swarmlink.geo): a
+        # swarm that can travel past a pole gets latitudes beyond ±90° in its logs.
+        lat = self.robots.geo_origin[0]
+        reach = self._reach_m()
+        if abs(lat) + reach / _M_PER_DEG_LAT >= 90.0:
+            room_km = (90.0 - abs(lat)) * _M_PER_DEG_LAT / 1e3
+            reach_km = _num(float(f"{reach / 1e3:.4g}"))
+            raise ValueError(
+                f"robots.geo_origin = {_show(list(self.robots.geo_origin))}: the robots can get "
+                f"{reach_km} km from the origin (start layout + v_max_mps × duration_s), "
+                f"past the pole {room_km:.4g} km away (latitude beyond ±90°); move the origin, "
+                "lower robots.v_max_mps or shorten duration_s"
+            )
+
+    def _check_limits(self) -> None:
+        lim = self.limits
+        n, steps = self.robots.count, self.n_steps
+        work = n * steps
+        if lim.max_robot_steps and work > lim.max_robot_steps:
+            raise ValueError(
+                f"robots.count × steps = {n} × {steps} = {_num(float(work))} robot-steps: more "
+                f"than limits.max_robot_steps = {_num(float(lim.max_robot_steps))} (a day of "
+                "computing at ~10⁴ robot-steps/s); shorten duration_s, lower loop_rate_hz or "
+                f"robots.count, or --set limits.max_robot_steps={work} (0 = no limit)"
+            )
+        if lim.max_memory_gib:
+            parts = estimate_memory(self)
+            total = sum(parts.values()) / 2**30
+            if total > lim.max_memory_gib:
+                main, size = max(parts.items(), key=lambda kv: kv[1])
+                need = math.ceil(total)
+                raise ValueError(
+                    f"robots.count = {n}: the run needs an estimated {total:.3g} GiB of memory "
+                    f"(mostly {main}: {size / 2**30:.3g} GiB), more than limits.max_memory_gib "
+                    f"= {_num(lim.max_memory_gib)}; use fewer robots, a sparser swarm or a "
+                    f"lighter estimator, or --set limits.max_memory_gib={need} (0 = no limit)"
+                )
+
+
+# ---------------------------------------------------------------- memory estimate
+
+#: Bytes per item, measured with tracemalloc (peak) on the presets scaled up (issue 8):
+#: a robot's own state; a directed radio link (neighbour table, channel attempt,
+#: delivered messages); the law's 2-hop tables when ψ > 0 (per link and per 2-hop
+#: entry); a buffered log row (truth + radio Parquet rows, numpy int64/float64).
+_BYTES_PER_ROBOT = 4096
+_BYTES_PER_LINK = 768
+_BYTES_PER_LINK_2HOP = 3686
+_BYTES_PER_2HOP_ENTRY = 128
+_BYTES_PER_LOG_ROW = 224
+_BYTES_INTERPRETER = 256 * 2**20
+#: Above this many robots the exact eigensolvers (truth λ2, the oracle) go sparse.
+_DENSE_EIG_MAX_NODES = 600
+
+
+def _radio_reach_m(scenario: Scenario) -> float:
+    """Distance out to which packets may arrive (m): the disk range, or for a
+    log-distance link the distance where the mean budget is 3 σ of shadowing short."""
+    ch = scenario.radio.channel
+    log_distance = ch.kind == "log_distance" or (
+        ch.kind == "gilbert_elliott" and ch.gilbert_elliott_base == "log_distance"
+    )
+    if not log_distance:
+        return scenario.radio_range_m
+    budget = (
+        ch.tx_power_dbm
+        + ch.tx_antenna_gain_dbi
+        + ch.rx_antenna_gain_dbi
+        - ch.sensitivity_dbm
+        - ch.reference_loss_db
+        - ch.extra_loss_db
+        + 3.0 * ch.shadowing_sigma_db
+    )
+    reach = ch.reference_distance_m * 10.0 ** (budget / (10.0 * ch.path_loss_exponent))
+    return reach if ch.max_range_m is None else min(reach, ch.max_range_m)
+
+
+def _extent_m(scenario: Scenario) -> list[float]:
+    """Sides of the box the robots start in (m), one per dimension that matters."""
+    robots = scenario.robots
+    n = robots.count
+    if scenario.mode == "scripted" and scenario.trajectory.kind == "waypoints":
+        points = [row for frame in scenario.trajectory.keyframes_m for row in frame]
+    elif scenario.mode == "scripted" and scenario.trajectory.kind == "field-study":
+        return [0.0]  # at most 8 robots: count them all as neighbours
+    elif robots.init == "uniform":
+        return list(robots.arena_m[: robots.dimension])
+    elif robots.init == "grid":
+        cols, rows = grid_shape(n)
+        return [(cols - 1) * robots.spacing_m, (rows - 1) * robots.spacing_m]
+    elif robots.init == "ghedini":
+        return [50.0, 50.0]
+    else:
+        points = list(robots.positions or ())
+    if not points:
+        return [0.0]
+    return [max(p[d] for p in points) - min(p[d] for p in points) for d in range(len(points[0]))]
+
+
+def _expected_degree(scenario: Scenario) -> float:
+    """Robots within radio reach of a robot, estimated from the density of the start
+    layout (and, under u_LJ, of a swarm spaced δ apart, which it may contract to)."""
+    n = scenario.robots.count
+    if n < 2:
+        return 0.0
+    reach = _radio_reach_m(scenario)
+    sides = _extent_m(scenario)
+    if all(side >= 2.0 * reach for side in sides):
+        ball = math.pi * reach**2 if len(sides) == 2 else 4.0 / 3.0 * math.pi * reach**3
+        fraction = ball / math.prod(sides) if len(sides) in (2, 3) else 1.0
+    else:
+        fraction = math.prod(min(1.0, 2.0 * reach / side) if side > 0 else 1.0 for side in sides)
+    degree = (n - 1) * min(fraction, 1.0)
+    law = scenario.law
+    if scenario.mode == "law" and law.zeta > 0 and law.iota > 0:
+        dim = scenario.robots.dimension
+        packed = (reach / law.delta_m) ** dim * (math.pi if dim == 2 else 4.0 / 3.0 * math.pi)
+        degree = max(degree, min(float(n - 1), packed))
+    return degree
+
+
+def max_frame_delay_s(scenario: Scenario) -> float:
+    """Longest delay of one frame from send to delivery (airtime, overhead, serial), s."""
+    ch, st = scenario.radio.channel, scenario.radio.stack
+    frame = min(st.max_frame_bytes - 1, st.frame_header_bytes + st.payload_budget_bytes)
+    delay = 8.0 * frame / ch.bit_rate_bps + ch.frame_overhead_s + st.processing_delay_s
+    if ch.serial_baud is not None:
+        delay += 2.0 * 10.0 * frame / ch.serial_baud
+    return delay
+
+
+def estimate_memory(scenario: Scenario) -> dict[str, float]:
+    """Estimated peak memory of running ``scenario``, in bytes, by what needs it.
+
+    An estimate for ``limits.max_memory_gib``, not a measurement: per robot, per
+    directed radio link (robots × the expected degree of the start layout), the law's
+    2-hop tables (ψ > 0: per link and per 2-hop entry, N·d²), the estimator's tables
+    (flooded_state: N records and an N × N believed graph decomposed per robot, N² + N³;
+    power_iteration: N flood records per robot, N²), dense eigensolvers (N ≤ 600),
+    packets in flight (the frame delay in loop steps) and the Parquet log buffers
+    (logging.stream_chunk_steps recorded steps of every robot).
+    """
+    n = scenario.robots.count
+    dim = scenario.robots.dimension
+    degree = _expected_degree(scenario)
+    links = n * degree
+    shown = _num(float(f"{degree:.3g}"))
+    parts: dict[str, float] = {
+        "the interpreter": float(_BYTES_INTERPRETER),
+        "robot state": float(n * _BYTES_PER_ROBOT),
+        f"radio links (≈ {shown} neighbours per robot)": links * _BYTES_PER_LINK,
+    }
+    law_mode = scenario.mode == "law"
+    if law_mode and scenario.law.psi > 0:
+        parts["2-hop tables of u_r (law.psi > 0)"] = (
+            links * _BYTES_PER_LINK_2HOP + n * degree * degree * _BYTES_PER_2HOP_ENTRY
+        )
+    kind = scenario.estimator.kind
+    if law_mode and kind == "flooded_state":
+        per_robot = n * (24 + 8 * dim + 24)  # stamps, positions, eigenvectors per origin
+        believed = float(n) ** 2 * (8 * dim + 40)  # one N × N graph decomposed per robot
+        parts["flooded_state (N records and an N × N graph per robot)"] = n * (per_robot + believed)
+    elif law_mode and kind == "power_iteration":
+        parts["power_iteration flood tables (N records per robot)"] = float(n) ** 2 * 256
+    dense = 1 + int(law_mode and kind == "oracle")
+    if n <= _DENSE_EIG_MAX_NODES:
+        parts["dense eigensolvers"] = dense * float(n) ** 2 * 32
+    in_flight = math.ceil(max_frame_delay_s(scenario) * scenario.loop_rate_hz) + 2
+    parts["packets in flight"] = in_flight * (n * 256 + links * 48)
+    recorded = scenario.n_steps // scenario.logging.every_n_steps + 1
+    buffered = min(scenario.logging.stream_chunk_steps, recorded)
+    logs = 2.0 * buffered * n * _BYTES_PER_LOG_ROW
+    if n <= 200:  # links.parquet
+        logs += 2.0 * buffered * links * 40
+    parts["log buffers (logging.stream_chunk_steps)"] = logs
+    return parts
 
 
 # ------------------------------------------------------------------- random streams
@@ -1055,6 +1915,12 @@ def _uniform_layout(robots: RobotsConfig, rng: np.random.Generator) -> NDArray[n
     return np.stack(cols, axis=1)
 
 
+def _connected_draws(n: int) -> int:
+    """Layouts require_connected tries: 1000, fewer for huge swarms (≤ ~2·10⁷ robots
+    drawn in all, so a hopeless layout fails in seconds rather than hours)."""
+    return max(10, min(1000, 20_000_000 // max(n, 1)))
+
+
 def initial_positions(scenario: Scenario) -> NDArray[np.float64]:
     """(N, dimension) initial positions in local metres (x east, y north, z up).
 
@@ -1077,7 +1943,8 @@ def initial_positions(scenario: Scenario) -> NDArray[np.float64]:
         rng = stream_rng(seed, "init")
         pos = _uniform_layout(robots, rng)
         if robots.require_connected:
-            for _ in range(1000):
+            draws = _connected_draws(n)
+            for _ in range(draws):
                 edges = range_edges(pos, scenario.law.comm_range_m)
                 if n == 1 or connected_components(edges)[0] == 1:
                     break
@@ -1086,7 +1953,8 @@ def initial_positions(scenario: Scenario) -> NDArray[np.float64]:
                 raise ScenarioError(
                     f"robots.require_connected = true: no connected uniform layout of {n} "
                     f"robots in arena_m = {_show(list(robots.arena_m))} at law.comm_range_m = "
-                    f"{scenario.law.comm_range_m:g} in 1000 draws (shrink the arena or raise R)"
+                    f"{scenario.law.comm_range_m:g} in {draws} draws (shrink the arena or "
+                    "raise R)"
                 )
     elif robots.init == "grid":
         cols, rows = grid_shape(n)
@@ -1116,8 +1984,8 @@ def _show(value: Any) -> str:
         return f"'{value}'"  # a TOML literal string, and how Python users read strings
     try:
         text = _toml_value(value)
-    except TypeError:
-        text = repr(value)
+    except (TypeError, RecursionError):
+        text = repr(value)[:60]
     text = text.replace("\n", " ")
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -1198,15 +2066,35 @@ def _problem(err: Mapping[str, Any]) -> str:
         if msg is None:
             msg = err["msg"][0].lower() + err["msg"][1:]
         else:
-            msg = msg.format(**{k: _bound(v) for k, v in ctx.items()})
+            msg = msg.format(**{k: _num(v) for k, v in ctx.items()})
+        why = _why(info)
+        if why and kind in ("less_than_equal", "less_than"):
+            msg = f"{msg} ({why})"
     return f"{path} = {_show(err.get('input'))}: {msg}"
 
 
-def _bound(value: Any) -> Any:
-    """Constraint values as written in the schema: ``0`` rather than pydantic's ``0.0``."""
-    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
-        return int(value)
-    return value
+def _why(info: Any) -> str | None:
+    extra = getattr(info, "json_schema_extra", None)
+    return extra.get("why") if isinstance(extra, dict) else None
+
+
+def _num(value: Any) -> Any:
+    """A bound as a person writes it: ``0`` (not ``0.0``), ``1000``, ``1e6``, ``1e-3``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return value
+    if isinstance(value, int) and abs(value) < 10**6:
+        return str(value)
+    v = float(value)
+    if v.is_integer() and abs(v) < 1e5:
+        return str(int(v))
+    if isinstance(value, int) and abs(value) >= 2**53:
+        return str(value)
+    short = f"{v:.0e}"
+    text = short if float(short) == v and not 1e-3 < abs(v) < 1e5 else f"{v:.6g}"
+    if "e" in text:
+        mant, exp = text.split("e")
+        text = f"{mant}e{int(exp)}"
+    return text
 
 
 _MESSAGES = {
@@ -1217,6 +2105,7 @@ _MESSAGES = {
     "int_type": "must be an integer",
     "int_parsing": "must be an integer",
     "int_from_float": "must be an integer",
+    "int_parsing_size": "must be an integer of at most 19 digits",
     "float_type": "must be a number",
     "float_parsing": "must be a number",
     "finite_number": "must be finite",
@@ -1235,7 +2124,13 @@ _MESSAGES = {
 
 
 def _errors_to_scenario_error(exc: ValidationError, source: str | None) -> ScenarioError:
-    problems = [_problem(err) for err in exc.errors()]
+    errors = exc.errors()
+    inner = {tuple(e["loc"][:-1]) for e in errors if e["loc"] and isinstance(e["loc"][-1], int)}
+    # pydantic adds "too short" to an array whose entry failed (it counts valid entries).
+    errors = [
+        err for err in errors if not (err["type"] == "too_short" and tuple(err["loc"]) in inner)
+    ]
+    problems = list(dict.fromkeys(_problem(err) for err in errors))
     return ScenarioError("; ".join(problems), problems, source)
 
 
@@ -1253,6 +2148,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str | None = None) -> Sc
         return Scenario.model_validate(dict(data))
     except ValidationError as exc:
         raise _errors_to_scenario_error(exc, source) from None
+    except RecursionError:
+        raise ScenarioError("arrays nested too deeply", source=source) from None
 
 
 _KEY = re.compile(r"^[A-Za-z_][\w-]*(\.[A-Za-z_][\w-]*)*$")
@@ -1266,10 +2163,16 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
             f"--set {item!r}: expected key=value with a dotted key, e.g. robots.count=10"
         )
     raw = raw.strip()
+    if any(ch in raw for ch in "\n\r"):
+        raise ScenarioError(f"--set {key}=…: the value must be on one line")
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        parsed = tomllib.loads(f"v = {raw}")
     except tomllib.TOMLDecodeError:
-        value = raw
+        value: Any = raw
+    except RecursionError:
+        raise ScenarioError(f"--set {key}=…: the value is nested too deeply") from None
+    else:
+        value = parsed["v"] if list(parsed) == ["v"] else raw
     return key.split("."), value
 
 
@@ -1308,15 +2211,31 @@ def list_presets() -> list[tuple[str, str]]:
     return sorted(found)
 
 
+#: Scenario files are small; a larger file is not a scenario (and would be read whole).
+_MAX_TOML_BYTES = 16 * 2**20
+
+
 def _read_toml(path: Path, label: str) -> dict[str, Any]:
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as fh:
+            raw = fh.read(_MAX_TOML_BYTES + 1)
     except OSError as exc:
-        raise ScenarioError(f"{label}: cannot read ({exc.strerror})") from None
+        raise ScenarioError(f"{label}: cannot read ({exc.strerror or exc})") from None
+    if len(raw) > _MAX_TOML_BYTES:
+        raise ScenarioError(f"{label}: larger than 16 MiB, not a scenario file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            f"{label}: not a UTF-8 text file (byte {exc.start}: {raw[exc.start]:#04x}); "
+            "a scenario is a TOML file"
+        ) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{label}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{label}: invalid TOML: arrays or tables nested too deeply") from None
 
 
 def load_scenario(source: str | Path | None = None, overrides: Iterable[str] = ()) -> Scenario:
@@ -1335,8 +2254,16 @@ def load_scenario(source: str | Path | None = None, overrides: Iterable[str] = (
     label = None
     data: dict[str, Any] = {}
     if source is not None:
-        path = Path(source)
-        if path.is_file():
+        try:
+            path = Path(source)
+            is_file, is_dir, exists = path.is_file(), path.is_dir(), path.exists()
+        except (OSError, ValueError) as exc:  # e.g. a NUL byte, a name too long
+            raise ScenarioError(f"{_show(str(source))}: not a usable path ({exc})") from None
+        if is_dir:
+            raise ScenarioError(f"{source}: is a directory, not a scenario file")
+        if exists and not is_file:
+            raise ScenarioError(f"{source}: not a regular file (a scenario is a TOML file)")
+        if is_file:
             label = str(path)
             data = _read_toml(path, label)
         elif isinstance(source, str) and re.fullmatch(r"[A-Za-z0-9_-]+", source):
@@ -1451,13 +2378,13 @@ def _allowed(info: Any) -> str:
     bounds = []
     for meta in info.metadata:
         if isinstance(meta, annotated_types.Ge):
-            bounds.append(f"≥ {meta.ge}")
+            bounds.append(f"≥ {_num(meta.ge)}")
         elif isinstance(meta, annotated_types.Gt):
-            bounds.append(f"> {meta.gt}")
+            bounds.append(f"> {_num(meta.gt)}")
         elif isinstance(meta, annotated_types.Le):
-            bounds.append(f"≤ {meta.le}")
+            bounds.append(f"≤ {_num(meta.le)}")
         elif isinstance(meta, annotated_types.Lt):
-            bounds.append(f"< {meta.lt}")
+            bounds.append(f"< {_num(meta.lt)}")
         elif isinstance(meta, annotated_types.MinLen | annotated_types.MaxLen):
             lo = next(
                 (m.min_length for m in info.metadata if isinstance(m, annotated_types.MinLen)), None
@@ -1473,7 +2400,9 @@ def _allowed(info: Any) -> str:
             if text not in bounds:
                 bounds.append(text)
     kind = _type_name(info.annotation)
-    return " ".join([kind, ", ".join(bounds)]).strip()
+    text = " ".join([kind, ", ".join(bounds)]).strip()
+    why = _why(info)
+    return f"{text} ({why})" if why else text
 
 
 def _type_name(annotation: Any) -> str:
