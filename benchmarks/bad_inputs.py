@@ -83,6 +83,10 @@ def run_case(args: list[str], cwd: Path, timeout_s: float = TIMEOUT_S) -> dict:
 _NONFINITE = re.compile(r"(?<![A-Za-z])(-?inf|nan|Infinity|NaN)(?![A-Za-z])", re.IGNORECASE)
 
 
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"holds {name}")
+
+
 def _finite_outputs(folder: Path) -> str | None:
     """Why a run/report folder holds a silently wrong number, or None if it does not."""
     import numpy as np
@@ -106,8 +110,12 @@ def _finite_outputs(folder: Path) -> str | None:
             return f"{csv.name} holds a non-finite number"
     for name in ("summary.json", "analysis/metrics.json", "report/metrics.json"):
         path = folder / name
-        if path.is_file() and _NONFINITE.search(path.read_text()):
-            return f"{name} holds a non-finite number"
+        if not path.is_file():
+            continue
+        try:  # strict JSON: NaN/Infinity are not numbers a report may hold
+            json.loads(path.read_text(), parse_constant=_refuse_constant)
+        except ValueError as exc:
+            return f"{name}: {exc}"
     return None
 
 
@@ -536,6 +544,7 @@ def main() -> None:
                 "detail": detail,
                 "wall_s": result["wall_s"],
                 "code": result["code"],
+                "peak_rss_mb": result["peak_rss_mb"],
             }
         )
         if args.json:

@@ -45,6 +45,45 @@ def test_file_names_have_double_minus_for_negative_longitude():
     assert field.field_log_name(45.5, 73.6, "tel", 3) == "45.500000-73.600000-tel-3.csv"
     with pytest.raises(ValueError, match="kind"):
         field.field_log_name(0, 0, "xyz", 1)
+    # What the readers refuse (an id above 32 bits, no latitude) is not written either.
+    with pytest.raises(ValueError, match="32-bit"):
+        field.field_log_name(0, 0, "tel", 2**31)
+    with pytest.raises(ValueError, match="latitude"):
+        field.field_log_name(91, 0, "tel", 1)
+
+
+def test_extreme_valid_values_read_back_without_a_warning(tmp_path):
+    """Ids up to 2**31 − 1, counters up to 2**24, poles and the date line round-trip."""
+    import warnings
+
+    from swarmlink.logs.readers import MAX_COUNTER, MAX_ROBOT_ID, load_field_logs
+
+    big, small = MAX_ROBOT_ID, 0
+    counters = [MAX_COUNTER - 2, MAX_COUNTER - 1, MAX_COUNTER]
+    with field.FieldLogWriter(tmp_path) as writer:
+        writer.start(big, 90.0, -180.0)
+        writer.start(small, -90.0, 180.0)
+        for c in counters:
+            writer.write("tel", big, field.tel_line(big, c, 90.0, -180.0))
+            writer.write("tel", small, field.tel_line(small, c, -90.0, 180.0))
+            writer.write("alg", big, field.alg_line(big, small, c))
+            writer.write("rob", big, field.rob_line(big, small, c, field.secondhop_value([big])))
+            writer.write("lej", big, field.lej_line(big, [small], [2.0e7], [-np.pi]))
+            writer.write("lej", small, field.lej_line(small, [], [], []))
+            writer.write("alg", small, field.alg_line(small, big, c))
+            writer.write("rob", small, field.rob_line(small, big, c, field.secondhop_value([])))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        logs = load_field_logs(tmp_path)
+    # The only remark: counters this high mean the logs started late.
+    assert {str(w.message).split(": ", 1)[1] for w in caught} == {
+        f"counter starts at {MAX_COUNTER - 2}, not 0 (log started late or lines are missing)"
+    }
+    assert logs.robots == (small, big)
+    assert logs.tel[logs.tel["robot"] == big]["counter"].tolist() == counters
+    assert logs.rob["neighbors"].tolist() == [()] * 3 + [(big,)] * 3
+    assert logs.lej["distance_m"].tolist() == pytest.approx([2.0e7] * 3)
+    assert logs.alg["value"].tolist() == [float(c) for c in counters] * 2
 
 
 @pytest.fixture(scope="module")

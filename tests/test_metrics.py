@@ -124,6 +124,104 @@ def test_table1_matches_the_contingency_table(tmp_path_factory, arrivals):
         assert row["corr_ab"] == pytest.approx(phi)
 
 
+# -- Table I after bad lines (issue 8): the skipped line, and only it, is missing ---------------
+
+
+def _tri_edited(tmp_path: Path, kind: str, edit) -> Path:
+    import shutil
+
+    folder = tmp_path / "tri"
+    shutil.copytree(DATA / "tri", folder)
+    path = next(folder.glob(f"*-{kind}-1.csv"))
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(edit(lines)) + "\n")
+    return folder
+
+
+CLEAN_ROBOT1 = [2 / 6, 2 / 6, 0.25, 1 / 6]
+
+
+@pytest.mark.parametrize(
+    ("kind", "edit", "expected"),
+    [
+        # An exact repeat of a rob line: a duplicate, skipped; nothing changes.
+        ("rob", lambda ls: [*ls[:3], ls[2], *ls[3:]], CLEAN_ROBOT1),
+        # t2's message from 2 with a counter out of order: lost, so t2 lacks 2.
+        ("rob", lambda ls: [ls[0], "1,2,6.000000,,,1,3", *ls[2:]], [3 / 6, 2 / 6, 0.0, 1 / 6]),
+        # t7's message from 3 with a corrupted late counter: lost, the window stays t2..7.
+        ("rob", lambda ls: [*ls[:8], "1,3,500.000000,,,1,2"], [2 / 6, 3 / 6, 0.0, 1 / 6]),
+        # t3's message from 3 names a stray sender: lost (as in bad/).
+        ("rob", lambda ls: [*ls[:3], "1,9,3.000000,,,1,2", *ls[4:]], [2 / 6, 3 / 6, 0.7071, 2 / 6]),
+        # A tel counter jumping at the last line: skipped, the iterations still end at 7.
+        ("tel", lambda ls: [*ls[:7], "1,900.000000,0.000000,-10.000000"], CLEAN_ROBOT1),
+        # 20 digits, 1e308 and nan: bad lines, nothing else changes.
+        ("tel", lambda ls: [*ls[:3], "1,12345678901234567890.0,0.0,-10.0", *ls[4:]], CLEAN_ROBOT1),
+        ("alg", lambda ls: [*ls[:3], "1,3,1e308", *ls[4:]], CLEAN_ROBOT1),
+        ("lej", lambda ls: [*ls[:3], "neighof,1,2,nan,1.570796", *ls[4:]], CLEAN_ROBOT1),
+    ],
+)
+def test_table1_after_skipping_a_bad_line(tmp_path, kind, edit, expected):
+    folder = _tri_edited(tmp_path, kind, edit)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        logs = load(folder).field
+    assert any(issubclass(w.category, LogWarning) for w in caught)
+    t = m.table1(logs)
+    assert t[["robot", "neighbor_a", "neighbor_b"]].values.tolist() == [
+        [1, 2, 3],
+        [2, 1, 3],
+        [3, 1, 2],
+    ]
+    got = t.set_index("robot").loc[1, ["lacking_a", "lacking_b", "corr_ab", "lacking_all"]]
+    np.testing.assert_allclose(got.to_numpy(dtype=float), expected, atol=1e-4)
+    # The other receivers are untouched.
+    clean = m.table1(_quiet(load, DATA / "tri").field).set_index("robot").loc[[2, 3]]
+    pd.testing.assert_frame_equal(t.set_index("robot").loc[[2, 3]], clean)
+    assert logs.iterations.set_index("robot").at[1, "last"] == 7
+
+
+def test_duplicated_rob_line_keeps_the_alg_placement(tmp_path):
+    folder = _tri_edited(tmp_path, "rob", lambda ls: [*ls[:3], ls[2], *ls[3:]])
+    logs = _quiet(load, folder).field
+    clean = _quiet(load, DATA / "tri").field
+    pd.testing.assert_series_equal(logs.alg["iteration"], clean.alg["iteration"])
+    pd.testing.assert_series_equal(logs.start_step, clean.start_step)
+    counts = m.neighbor_counts(logs)
+    pd.testing.assert_frame_equal(counts, m.neighbor_counts(clean))
+
+
+def test_metrics_of_degenerate_logs_raise_no_runtime_warning(tmp_path):
+    """One robot with one tel line; robots never heard; no rob: no numpy RuntimeWarning."""
+    folder = tmp_path / "one"
+    folder.mkdir()
+    (folder / "0.000000-0.000000-tel-1.csv").write_text("1,0.000000,0.000000,0.000000\n")
+    (folder / "0.000000-0.000000-lej-1.csv").write_text("neighof,1\n")
+    (folder / "0.000000-0.000000-alg-1.csv").write_text("1,2,0.000000\n")
+    (folder / "0.000000-0.000000-tel-2.csv").write_text("")
+    logs = _quiet(load, folder).field
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        warnings.simplefilter("error", RuntimeWarning)
+        data = RunData(directory=folder, kind="field", field=logs)
+        for fn in (m.table1, m.rob_summary, m.alg_summary, m.neighbor_counts, m.rob_arrivals):
+            fn(logs)
+        m.lej_error_summary(m.lej_distances(data))
+        m.table_coverage(data)
+        m.table_entries(data)
+        m.loop_timing(data)
+        m.pair_distances(data)
+        summary = m.alg_summary(logs)
+    assert summary["robot"].tolist() == [1, 2] and summary["alg_lines"].tolist() == [1, 0]
+
+
+def test_loop_timing_skips_a_truth_clock_that_stands_still(tri):
+    data = _tri_with_truth(tri, period=0.0)  # every step at t = 0: no rate to give
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        timing = m.loop_timing(data)
+    assert timing[timing["source"] == "tel-truth"].empty
+
+
 # -- alg --------------------------------------------------------------------------------------
 
 

@@ -5,6 +5,7 @@ The fixtures and every expected number are described in tests/data/fieldlogs/REA
 
 from __future__ import annotations
 
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -13,7 +14,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from swarmlink.errors import LogError
 from swarmlink.logs.readers import (
+    COUNTER_SLACK,
+    MAX_LINE_BYTES,
     LogWarning,
     discover_field_logs,
     load,
@@ -186,7 +190,8 @@ def test_tel_counter_start_and_jumps(tmp_path):
     path = tmp_path / "0.000000--10.000000-tel-1.csv"
     path.write_text(
         "1,2.000000,0.000000,-10.000000\n1,3.000000,0.000000,-10.000000\n"
-        "1,7.000000,0.000000,-10.000000\n"
+        "1,7.000000,0.000000,-10.000000\n1,8.000000,0.000000,-10.000000\n"
+        "1,40.000000,0.000000,-10.000000\n"
     )
     for kind in ("alg", "rob", "lej"):
         (tmp_path / f"0.000000--10.000000-{kind}-1.csv").write_text("")
@@ -194,7 +199,10 @@ def test_tel_counter_start_and_jumps(tmp_path):
     where = {(m.line, str(m).split(": ", 1)[1].split(" (")[0]) for m in msgs if m.line}
     assert (1, "counter starts at 2, not 0") in where
     assert (3, "counter jumps from 3 to 7") in where
-    assert logs.field.iterations.iloc[0][["first", "last"]].tolist() == [2, 7]
+    # A jump at the last line has nothing after it to confirm it: a corrupted counter.
+    assert (5, "counter 40 jumps 32 ahead of line 4's at the last line") in where
+    assert logs.field.tel["counter"].tolist() == [2, 3, 7, 8]
+    assert logs.field.iterations.iloc[0][["first", "last"]].tolist() == [2, 8]
 
 
 # -- the whole directory ------------------------------------------------------------------
@@ -281,10 +289,28 @@ def test_rosbuzz_reader():
 
 
 def test_missing_and_unrecognised_directories(tmp_path):
-    with pytest.raises(FileNotFoundError, match="not a directory"):
-        load(tmp_path / "nope")
-    with pytest.raises(FileNotFoundError, match="no run directory"):
-        load(tmp_path)
+    (tmp_path / "afile.csv").write_text("1,2,3.000000\n")
+    cases = {
+        tmp_path / "nope": "No such file or directory",
+        tmp_path / "afile.csv": "not a folder",
+        Path("/dev/null"): "not a folder",
+        tmp_path: "no field logs",
+    }
+    for path, reason in cases.items():
+        with pytest.raises(LogError, match=reason) as err:
+            load(path)
+        text = str(err.value)
+        assert text.startswith(f"{path}: ") and "\n" not in text
+        assert isinstance(err.value, ValueError)
+    # Log names, but no log: every file empty, a folder or unreadable.
+    (tmp_path / f"{P1}-tel-1.csv").write_text("")
+    (tmp_path / f"{P1}-alg-1.csv").mkdir()
+    (tmp_path / f"{P1}-rob-1.csv").write_bytes(b"\x00\xff\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(LogError, match="no valid line in 2 field log files"):
+            load(tmp_path)
+    assert (f"{P1}-alg-1.csv", None) in _where(w.message for w in caught)
 
 
 # -- round trip through the simulator -------------------------------------------------------
@@ -347,3 +373,325 @@ def test_sim_lej_is_the_rosbuzz_neighbour_table(sim_run):
         assert a[["step", "neighbor"]].values.tolist() == b[["step", "neighbor"]].values.tolist()
         # %f of a float32 vs %.7f of the float64: a few 1e-6 m apart.
         np.testing.assert_allclose(a["distance_m"], b["range_m"], atol=2e-5, rtol=1e-6)
+
+
+# -- bad input, by category (issue 8): each problem a warning at its file and line, -------
+# -- the rest read exactly as in the clean logs -------------------------------------------
+
+
+def _tri_copy(tmp_path: Path) -> Path:
+    folder = tmp_path / "tri"
+    shutil.copytree(TRI, folder)
+    return folder
+
+
+def _set_line(path: Path, number: int, text: str) -> None:
+    lines = path.read_text().splitlines()
+    lines[number - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+_KEYS = {
+    "tel": ("tel", ["robot", "counter", "lat", "lon", "line"]),
+    "alg": ("alg", ["robot", "origin", "value", "line"]),
+    "rob": ("rob", ["robot", "sender", "counter", "n_listed", "line"]),
+    "lej": ("lej_lines", ["robot", "n_entries", "line"]),
+}
+
+
+@pytest.mark.parametrize(
+    ("kind", "number", "text", "reason"),
+    [
+        ("tel", 4, "1,12345678901234567890.000000,0.000000,-10.000000", "Buzz counts in 32-bit"),
+        ("tel", 4, "1,1000000000000.000000,0.000000,-10.000000", "at most 16777216"),
+        ("tel", 4, "1,300000000.000000,0.000000,-10.000000", "at most 16777216"),
+        ("tel", 4, f"1,{COUNTER_SLACK + 100:f},0.000000,-10.000000", "out of range for this robot"),
+        ("tel", 4, "1,3.000000,12345678901234567890,-10.000000", "not a latitude/longitude"),
+        ("tel", 4, "1,3.000000,nan,-10.000000", "'nan' is not a number"),
+        ("tel", 4, "1,3.000000,0.000000,1e309", "'1e309' is not finite"),
+        ("tel", 4, "1,3.000000,0.000000,-inf", "is not a number"),
+        ("tel", 4, "12345678901234567890,3.000000,0.000000,-10.000000", "robot id"),
+        ("tel", 4, "1,-3.000000,0.000000,-10.000000", "not a non-negative whole number"),
+        ("alg", 4, "1,12345678901234567890,2.000000", "origin id '12345678901234567890' is out"),
+        ("alg", 4, "1,3,1e308", "'1e308' is out of range"),
+        ("alg", 4, "1,3,-1.000000", "not a non-negative whole number"),
+        ("alg", 4, "1,3,5000.000000", "out of range for robot 3's counters"),
+        ("alg", 4, "1,-1,2.000000", "not a non-negative integer"),
+        ("rob", 4, "1,3,3.000000,,,1,12345678901234567890", "neighbour id in the secondhop"),
+        ("rob", 4, "1,12345678901234567890,3.000000,,,1,2", "sender id"),
+        ("rob", 4, "1,3,1000000000000.000000,,,1,2", "at most 16777216"),
+        ("rob", 4, "1,3,9.000000,,,1,2", "outside the iterations of the robot's tel and lej"),
+        ("rob", 2, "1,2,6.000000,,,1,3", "out of order"),
+        ("rob", 4, "1,3,2.000000,,,1,2", "repeats line 3"),
+        ("lej", 3, "neighof,1,12345678901234567890,22.000000,1.570796", "neighbour id"),
+        ("lej", 3, "neighof,1,2,1e308,1.570796,3,11.200000,0.000000", "farther than anywhere"),
+        ("lej", 3, "neighof,1,2,nan,1.570796,3,11.200000,0.000000", "not a number"),
+        ("lej", 3, "neighof,1,2,1e309,1.570796,3,11.200000,0.000000", "not finite"),
+        ("lej", 3, "neighof,1,2,22.000000,10.000000,3,11.200000,0.000000", "azimuth"),
+    ],
+)
+def test_out_of_range_value_is_a_bad_line(tmp_path, kind, number, text, reason):
+    folder = _tri_copy(tmp_path)
+    path = folder / f"{P1}-{kind}-1.csv"
+    _set_line(path, number, text)
+    data, msgs = _load(folder)
+    text_of = {(m.path.name, m.line): str(m) for m in msgs if m.path is not None}
+    assert reason in text_of.get((path.name, number), ""), sorted(text_of.items())
+    assert text_of[path.name, number].startswith(f"{path}:{number}: ")
+    # Everything else is read exactly as in the clean logs.
+    clean, _ = _load(TRI)
+    table, cols = _KEYS[kind]
+    got = getattr(data.field, table)
+    want = getattr(clean.field, table)
+    got = got[got["robot"] == 1][cols].reset_index(drop=True)
+    want = want[(want["robot"] == 1) & (want["line"] != number)][cols].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got, want)
+
+
+def test_duplicated_tel_line_is_skipped_and_lej_stays_aligned(tmp_path):
+    folder = _tri_copy(tmp_path)
+    tel = folder / f"{P1}-tel-1.csv"
+    lines = tel.read_text().splitlines(keepends=True)
+    tel.write_text("".join([*lines[:3], lines[2], *lines[3:]]))  # line 3 twice
+    data, msgs = _load(folder)
+    assert (tel.name, 4) in _where(msgs)
+    assert "counter 2 repeats line 3's (a duplicated line)" in next(
+        str(m) for m in msgs if m.path == tel and m.line == 4
+    )
+    clean, _ = _load(TRI)
+    for table in ("tel", "lej", "lej_lines"):
+        got = getattr(data.field, table)
+        want = getattr(clean.field, table)
+        cols = [c for c in want.columns if c != "line"]
+        pd.testing.assert_frame_equal(
+            got[got["robot"] == 1][cols].reset_index(drop=True),
+            want[want["robot"] == 1][cols].reset_index(drop=True),
+        )
+    # tel has one line more than lej (the duplicate): not reported as a misalignment.
+    assert not any("lej has" in str(m) for m in msgs)
+
+
+def test_duplicated_lej_line_is_reported(tmp_path):
+    folder = _tri_copy(tmp_path)
+    lej = folder / f"{P1}-lej-1.csv"
+    lines = lej.read_text().splitlines(keepends=True)
+    lej.write_text("".join([*lines[:4], lines[3], *lines[4:]]))
+    _, msgs = _load(folder)
+    text = {(m.path.name, m.line): str(m) for m in msgs if m.path}
+    assert "lej has 9 lines but tel has 8" in text[lej.name, 9]
+
+
+def test_rob_counter_spike_at_the_end_does_not_stretch_the_iterations(tmp_path):
+    folder = _tri_copy(tmp_path)
+    rob = folder / f"{P1}-rob-1.csv"
+    _set_line(rob, 9, "1,3,500.000000,,,1,2")  # t7 from 3, corrupted late counter
+    data, msgs = _load(folder)
+    assert "outside the iterations" in next(str(m) for m in msgs if m.path == rob)
+    assert data.field.iterations.set_index("robot").at[1, "last"] == 7
+    assert data.field.rob[data.field.rob["robot"] == 1]["line"].tolist() == list(range(1, 9))
+
+
+def test_ids_without_log_files(tmp_path):
+    folder = _tri_copy(tmp_path)
+    # A stray id named once: a corrupted field; its line is skipped.
+    rob = folder / f"{P1}-rob-1.csv"
+    _set_line(rob, 4, "1,9,3.000000,,,1,2")
+    data, msgs = _load(folder)
+    text = next(str(m) for m in msgs if m.path == rob and m.line == 4)
+    assert "robot id 9 has no log files here and is named in only 1 line" in text
+    assert 9 not in set(data.field.rob["sender"])
+    # A robot whose logs were lost is named in many lines: it stays a robot.
+    for path in folder.glob("*-3.csv"):
+        path.unlink()
+    data, msgs = _load(folder)
+    assert data.field.robots == (1, 2)
+    assert 3 in set(data.field.rob["sender"]) and 3 in set(data.field.alg["origin"])
+    assert not any("robot id 3" in str(m) for m in msgs)
+
+
+def test_folders_symlinks_and_odd_names(tmp_path):
+    folder = _tri_copy(tmp_path)
+    (folder / "29.067806--13.662908-alg-24.csv").mkdir()  # a folder named like a log
+    os.symlink("loop.csv", folder / "loop.csv")
+    os.symlink(folder / "0.0-0.0-rob-5.csv", folder / "0.0-0.0-rob-5.csv")  # a symlink loop
+    os.symlink(folder / "gone", folder / "0.0-0.0-tel-6.csv")  # dangling
+    (folder / "0.0-0.0-tel-12345678901234567890.csv").write_text("x\n")
+    (folder / "95.0-0.0-tel-7.csv").write_text("7,0.000000,95.000000,0.000000\n")
+    data, msgs = _load(folder)
+    text = {m.path.name: str(m) for m in msgs if m.path is not None and m.line is None}
+    assert "a folder, not a file" in text["29.067806--13.662908-alg-24.csv"]
+    assert "Too many levels of symbolic links" in text["0.0-0.0-rob-5.csv"]
+    assert "No such file" in text["0.0-0.0-tel-6.csv"]
+    assert (
+        "robot id '12345678901234567890' is out of range"
+        in text["0.0-0.0-tel-12345678901234567890.csv"]
+    )
+    assert "not a latitude/longitude" in text["95.0-0.0-tel-7.csv"]
+    assert data.field.robots == (1, 2, 3)
+    clean, _ = _load(TRI)
+    pd.testing.assert_frame_equal(data.field.rob, clean.field.rob)
+
+
+def test_long_lines_crlf_headers_nul_and_non_ascii(tmp_path):
+    folder = _tri_copy(tmp_path)
+    alg = folder / f"{P1}-alg-1.csv"
+    lines = alg.read_bytes().splitlines(keepends=True)
+    long = b"1,3," + b"9" * (MAX_LINE_BYTES + 10) + b"\n"
+    body = [b"id,origin,value\n", *lines[:3], long, b"1,3,\x001.0\n", b"1,\xe9,2.0\n", *lines[3:]]
+    alg.write_bytes(b"".join(body).replace(b"\n", b"\r\n"))
+    data, msgs = _load(folder)
+    text = {m.line: str(m) for m in msgs if m.path == alg}
+    assert "'id' is not a non-negative integer" in text[1]
+    assert f"longer than {MAX_LINE_BYTES} bytes" in text[5]
+    assert "NUL" in text[6] and "non-ASCII" in text[7]
+    clean, _ = _load(TRI)
+    cols = ["robot", "origin", "value", "iteration", "direct"]
+    got = data.field.alg[data.field.alg["robot"] == 1]
+    want = clean.field.alg[clean.field.alg["robot"] == 1]
+    pd.testing.assert_frame_equal(
+        got[cols].reset_index(drop=True), want[cols].reset_index(drop=True)
+    )
+
+
+def test_a_long_last_line_without_newline_is_skipped_unread(tmp_path):
+    path = tmp_path / f"{P1}-alg-1.csv"
+    path.write_bytes(b"1,3,1.000000\n" + b"1,3,1.000000," * (3 * MAX_LINE_BYTES // 13))
+    with pytest.warns(LogWarning, match="longer than") as rec:
+        alg = read_alg(path)
+    assert rec[0].message.line == 2 and alg["line"].tolist() == [1]
+
+
+def test_unreadable_file_is_a_warning(tmp_path, monkeypatch):
+    from swarmlink.logs import readers
+
+    folder = _tri_copy(tmp_path)
+    locked = folder / f"{P2}-rob-2.csv"
+    real_open = open
+
+    def fake_open(path, *args, **kw):
+        if Path(path) == locked:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *args, **kw)
+
+    monkeypatch.setattr(readers, "open", fake_open, raising=False)
+    data, msgs = _load(folder)
+    assert "cannot read the file (Permission denied); ignored" in next(
+        str(m) for m in msgs if m.path == locked
+    )
+    assert data.field.rob[data.field.rob["robot"] == 2].empty
+    assert len(data.field.rob[data.field.rob["robot"] == 1]) == 9
+    # Nothing readable at all: LogError.
+    monkeypatch.setattr(
+        readers, "open", lambda p, *a, **k: (_ for _ in ()).throw(PermissionError(13, "no")), False
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        with pytest.raises(LogError, match="no valid line in 12 field log files \\(12 unreadable"):
+            load(folder)
+
+
+def test_rosbuzz_out_of_range_numbers(tmp_path):
+    folder = tmp_path / "rb"
+    folder.mkdir()
+    good = (TRI / "rosbuzz" / "logger_1_0.log").read_text().splitlines()
+    fields = good[1].split(",")
+    huge = ",".join(["99999999999999999999999", *fields[1:]])
+    (folder / "logger_1_0.log").write_text("\n".join([good[0], huge, *good[2:]]) + "\n")
+    (folder / "logger_12345678901234567890_0.log").write_text(good[0] + "\n")
+    (folder / "logger_2_0.log").mkdir()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        from swarmlink.logs.readers import load_rosbuzz_dir
+
+        log = load_rosbuzz_dir(folder)
+    where = {(w.message.path.name, w.message.line): str(w.message) for w in caught}
+    assert "time_ns" in where["logger_1_0.log", 2] and "64-bit" in where["logger_1_0.log", 2]
+    assert "out of range" in where["logger_12345678901234567890_0.log", None]
+    assert "a folder" in where["logger_2_0.log", None]
+    assert log.steps["step"].tolist() == [0, 2, 3, 4]
+
+
+# -- run directories with corrupt tables ------------------------------------------------------
+
+
+def _run_copy(sim_run, tmp_path: Path) -> Path:
+    out = tmp_path / "run"
+    shutil.copytree(sim_run.directory, out, ignore=shutil.ignore_patterns("analysis"))
+    return out
+
+
+def test_corrupt_truth_parquet_is_a_log_error(sim_run, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    run = _run_copy(sim_run, tmp_path)
+    truth = run / "truth.parquet"
+    table = pq.read_table(truth)
+    data = truth.read_bytes()
+    cases = {
+        "not parquet": lambda: truth.write_text("not a parquet file"),
+        "truncated": lambda: truth.write_bytes(data[: len(data) // 2]),
+        "a folder": lambda: (truth.unlink(), truth.mkdir()),
+        "wrong columns": lambda: pq.write_table(table.drop(["lat"]), truth),
+        "duplicated rows": lambda: pq.write_table(
+            pa.concat_tables([table, table.slice(0, 1)]), truth
+        ),
+        "inf position": lambda: pq.write_table(
+            table.set_column(
+                table.schema.get_field_index("x_m"),
+                "x_m",
+                pa.array(np.r_[np.inf, table["x_m"].to_numpy()[1:]]),
+            ),
+            truth,
+        ),
+    }
+    for name, corrupt in cases.items():
+        if truth.is_dir():
+            truth.rmdir()
+        corrupt()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", LogWarning)
+            with pytest.raises(LogError) as err:
+                load(run)
+        text = str(err.value)
+        assert text.startswith(f"{truth}: not a readable swarmlink truth table"), name
+        assert "\n" not in text and f"swarmlink analyze {run / 'field'}" in text, name
+
+
+def test_unreadable_run_side_files_are_warnings(sim_run, tmp_path):
+    run = _run_copy(sim_run, tmp_path)
+    (run / "summary.json").write_text("{broken")
+    (run / "links.parquet").write_bytes(b"PAR1 nope")
+    scenario = (run / "scenario.toml").read_text()
+    assert "loop_rate_hz = 10.0\n" in scenario
+    (run / "scenario.toml").write_text(
+        scenario.replace("loop_rate_hz = 10.0\n", 'loop_rate_hz = "fast"\n')
+    )
+    data, msgs = _load(run)
+    where = {m.path.name: str(m) for m in msgs if m.path is not None and m.line is None}
+    assert "unreadable summary" in where["summary.json"]
+    assert "unreadable Parquet file" in where["links.parquet"]
+    assert "not a loop rate; 10 Hz assumed" in where["scenario.toml"]
+    assert data.summary is None and data.links is None and data.nominal_rate_hz == 10.0
+    assert data.truth is not None and data.field.start_source == "truth"
+
+
+def test_truth_step_far_away_does_not_allocate(sim_run, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    run = _run_copy(sim_run, tmp_path)
+    table = pq.read_table(run / "truth.parquet")
+    step = table["step"].to_numpy().copy()
+    robot = table["robot"].to_numpy()
+    last = np.flatnonzero(robot == robot[0])[-1]
+    step[last] = 2**31 - 1  # one row of the first robot, far away
+    pq.write_table(
+        table.set_column(table.schema.get_field_index("step"), "step", pa.array(step)),
+        run / "truth.parquet",
+    )
+    data, msgs = _load(run)
+    assert any("candidate start steps" in str(m) for m in msgs)
+    # That robot's start comes from the alg estimate, the others from the truth.
+    assert data.field.start_source == "truth+alg"
+    assert data.field.start_step.to_dict() == sim_run.field.start_step.to_dict()

@@ -24,6 +24,7 @@ from PIL import Image
 
 from swarmlink.analysis import analyze, print_summary
 from swarmlink.analysis import figures as F
+from swarmlink.errors import LogError, SwarmlinkError
 from swarmlink.logs.readers import LogWarning, load
 
 DATA = Path(__file__).parent / "data" / "fieldlogs"
@@ -236,3 +237,62 @@ def test_report_opens_in_headless_chromium(sim_result, tmp_path):
     total, loaded = _chromium_counts(probe)
     n = len(sim_result.figures)
     assert (total, loaded) == (n + 1, n)
+
+
+# -- bad sources (issue 8): a one-line LogError, nothing written --------------------------------
+
+
+def test_analyze_bad_sources_raise_one_line_log_errors(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for source, reason in (
+        (empty, "no field logs"),
+        (afile, "not a folder"),
+        (Path("/dev/null"), "not a folder"),
+        (tmp_path / "missing", "No such file or directory"),
+    ):
+        with pytest.raises(LogError, match=reason) as err:
+            analyze(source, make_figures=False)
+        assert isinstance(err.value, SwarmlinkError) and "\n" not in str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "empty"]
+    assert list(empty.iterdir()) == []  # no analysis/ folder left behind
+
+
+def test_analyze_reissues_the_warnings_before_a_log_error(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "0.000000-0.000000-tel-1.csv").write_bytes(b"\xff\xfe\n")
+    (logs / "0.000000-0.000000-alg-1.csv").mkdir()
+    with pytest.warns(LogWarning) as rec, pytest.raises(LogError, match="no valid line"):
+        analyze(logs, tmp_path / "out", make_figures=False)
+    where = {(w.message.path.name, w.message.line) for w in rec}
+    assert ("0.000000-0.000000-tel-1.csv", 1) in where
+    assert ("0.000000-0.000000-alg-1.csv", None) in where
+    assert not (tmp_path / "out").exists()
+
+
+def test_analyze_out_that_cannot_be_created(tmp_path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file where the report folder should go")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LogWarning)
+        with pytest.raises(LogError, match="cannot create the report folder"):
+            analyze(DATA / "tri", blocker, make_figures=False)
+
+
+def test_duplicated_tel_line_analyses_like_the_clean_logs(tmp_path):
+    logs = tmp_path / "tri"
+    shutil.copytree(DATA / "tri", logs, ignore=shutil.ignore_patterns("analysis"))
+    tel = next(logs.glob("*-tel-2.csv"))
+    lines = tel.read_text().splitlines(keepends=True)
+    tel.write_text("".join([*lines[:4], lines[3], *lines[4:]]))
+    result, caught = _analyze(logs, tmp_path / "out", make_figures=False)
+    clean, _ = _analyze(DATA / "tri", tmp_path / "clean", make_figures=False)
+    assert any("repeats line 4's (a duplicated line)" in str(w.message) for w in caught)
+    assert result.table1.equals(clean.table1)
+    for name in ("alg_summary", "rob_summary", "lej_error", "table_coverage"):
+        assert result.metrics[name].equals(clean.metrics[name]), name
+    doc = json.loads(result.paths["metrics_json"].read_text())
+    assert any("duplicated line" in w for w in doc["warnings"])

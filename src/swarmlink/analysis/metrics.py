@@ -15,6 +15,14 @@ Vocabulary:
   field logs alone, see :mod:`swarmlink.logs.readers`).
 * **neighbours** of *r* (for ``rob``/Table I): every other robot of the experiment — a
   robot that is never heard shows up as lacking in every iteration, not as absent.
+
+Size. The per-iteration tables (Table I's arrival matrix, :func:`alg_iterations`,
+:func:`neighbor_counts`, :func:`rob_arrivals`) have a row per iteration of each robot,
+from its first to its last counter. The readers bound that span by the robot's longest
+log file plus 2 × :data:`~swarmlink.logs.readers.COUNTER_SLACK` lines (a counter beyond
+is a bad line), so these tables follow the size of the input, never a counter's value;
+everything else is indexed by the observed rows (merges and groupbys, no array sized by
+a step or an id). Empty selections give NaN (shown as "—"), never a numpy warning.
 """
 
 from __future__ import annotations
@@ -151,7 +159,10 @@ def loop_timing(data: RunData) -> pd.DataFrame:
             t = t[ok]
             if t.size < 2:
                 continue
-            periods = np.diff(t) / np.diff(counter)
+            steps_between = np.diff(counter)
+            if np.any(steps_between <= 0) or not t[-1] > t[0]:
+                continue  # not a log of increasing counters over increasing time
+            periods = np.diff(t) / steps_between
             rate = (counter[-1] - counter[0]) / (t[-1] - t[0])
             rows.append(_timing_row(rid, "tel-truth", periods, rate, nominal))
     return pd.DataFrame(rows, columns=_TIMING_COLUMNS)
@@ -306,28 +317,42 @@ def alg_summary(logs: FieldLogs) -> pd.DataFrame:
     of lines with age > 0; ages only where both robots' start steps are known.
     """
     it = alg_iterations(logs)
-    rec = alg_recentness(logs)
+    it = it[it["in_window"]]
+    per_it = it.groupby("robot")
+    n_it = per_it.size()
+    full = (it["n_origins"] >= it["expected_origins"]).groupby(it["robot"]).mean()
+    rec = alg_recentness(logs)[["robot", "iteration", "age_steps", "out_of_order"]]
+    per_line = rec.groupby("robot")
+    n_lines, placed = per_line.size(), per_line["iteration"].count()
+    ooo = per_line["out_of_order"].mean()
+    aged = rec.dropna(subset=["age_steps"])
+    age = aged.groupby("robot")["age_steps"]
+    stale = (aged["age_steps"] > 0).groupby(aged["robot"]).mean()
+    del rec, aged
+
+    def get(series: pd.Series, rid: int, default=np.nan):
+        return series.get(rid, default) if len(series) else default
+
+    age_stats = {
+        "median": age.median(),
+        "mean": age.mean(),
+        "p95": age.quantile(0.95),
+        "max": age.max(),
+    }
     rows = []
     for rid in logs.robots:
-        a = it[(it["robot"] == rid) & it["in_window"]]
-        r = rec[rec["robot"] == rid]
-        age = r["age_steps"].dropna()
-        n_it = len(a)
         rows.append(
             (
                 int(rid),
-                n_it,
-                len(r),
-                int(r["iteration"].notna().sum()),
-                float(a["n_origins"].mean()) if n_it else np.nan,
-                float(a["no_message"].mean()) if n_it else np.nan,
-                float((a["n_origins"] >= a["expected_origins"]).mean()) if n_it else np.nan,
-                float(age.median()) if len(age) else np.nan,
-                float(age.mean()) if len(age) else np.nan,
-                float(age.quantile(0.95)) if len(age) else np.nan,
-                float(age.max()) if len(age) else np.nan,
-                float((age > 0).mean()) if len(age) else np.nan,
-                float(r["out_of_order"].mean()) if len(r) else np.nan,
+                int(get(n_it, rid, 0)),
+                int(get(n_lines, rid, 0)),
+                int(get(placed, rid, 0)),
+                float(get(per_it["n_origins"].mean(), rid)),
+                float(get(per_it["no_message"].mean(), rid)),
+                float(get(full, rid)),
+                *(float(get(age_stats[k], rid)) for k in ("median", "mean", "p95", "max")),
+                float(get(stale, rid)),
+                float(get(ooo, rid)),
             )
         )
     return pd.DataFrame(
@@ -584,18 +609,20 @@ def neighbor_counts(logs: FieldLogs) -> pd.DataFrame:
     if rob.empty:
         out = grid.assign(one_hop=0, two_hop=1, two_hop_entries=0)
         return out[["robot", "iteration", "step", "one_hop", "two_hop", "two_hop_entries"]]
-    known = {}
+    rows = []
     for (rid, c), g in rob.groupby(["robot", "counter"], sort=False):
         ids = {int(rid)} | {int(s) for s in g["sender"]}
         for listed in g["neighbors"]:
             ids.update(listed)
-        known[int(rid), int(c)] = (g["sender"].nunique(), len(ids), int(g["n_listed"].sum()))
-    keys = list(zip(grid["robot"].to_numpy(), grid["iteration"].to_numpy(), strict=True))
-    vals = np.array([known.get((int(r), int(c)), (0, 1, 0)) for r, c in keys], dtype=np.int64)
-    vals = vals.reshape(-1, 3)
-    return grid.assign(one_hop=vals[:, 0], two_hop=vals[:, 1], two_hop_entries=vals[:, 2])[
-        ["robot", "iteration", "step", "one_hop", "two_hop", "two_hop_entries"]
-    ]
+        rows.append((int(rid), int(c), g["sender"].nunique(), len(ids), int(g["n_listed"].sum())))
+    known = pd.DataFrame(
+        rows, columns=["robot", "iteration", "one_hop", "two_hop", "two_hop_entries"]
+    ).astype("int64")
+    out = grid.merge(known, on=["robot", "iteration"], how="left")
+    out = out.fillna({"one_hop": 0, "two_hop": 1, "two_hop_entries": 0})
+    for col in ("one_hop", "two_hop", "two_hop_entries"):
+        out[col] = out[col].astype(np.int64)
+    return out[["robot", "iteration", "step", "one_hop", "two_hop", "two_hop_entries"]]
 
 
 # -- lej: the coverage information (neighbour table) ----------------------------------
@@ -744,10 +771,17 @@ def comm_range_m(data: RunData) -> float | None:
         from swarmlink.sim.build import true_graph_range_m
         from swarmlink.sim.scenario import scenario_from_dict
 
-        return float(true_graph_range_m(scenario_from_dict(data.scenario)))
+        value = float(true_graph_range_m(scenario_from_dict(data.scenario)))
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"range {value!r} m")
+        return value
     except Exception as exc:
-        if data.scenario.get("mode") == "law" and "law" in data.scenario:
-            return float(data.scenario["law"]["comm_range_m"])
+        law = data.scenario.get("law")
+        if data.scenario.get("mode") == "law" and isinstance(law, dict):
+            value = law.get("comm_range_m")
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                if np.isfinite(value) and value > 0:
+                    return float(value)
         warnings.warn(
             LogWarning(
                 f"{data.directory / 'scenario.toml'}: cannot derive the true graph's range "

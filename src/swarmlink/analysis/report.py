@@ -30,7 +30,8 @@ import numpy as np
 import pandas as pd
 
 from swarmlink.analysis import figures, metrics
-from swarmlink.logs.readers import RunData, load
+from swarmlink.errors import LogError, SwarmlinkError
+from swarmlink.logs.readers import RunData, _check_source, load
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -178,16 +179,36 @@ def analyze(
         make_figures: draw the figures (the slow part); False writes the tables only.
 
     Warnings raised while reading (bad log lines, missing files, …) are collected into
-    the report and re-issued to the caller once the report is written.
+    the report and re-issued to the caller once the report is written (or, when the
+    logs cannot be analysed, before the error).
+
+    Raises:
+        LogError: ``run_dir`` is not a readable folder, holds nothing to analyse, its
+            ``truth.parquet`` is corrupt, or the report cannot be written (one line).
     """
     run_dir = Path(run_dir)
+    _check_source(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir / "analysis"
-    out.mkdir(parents=True, exist_ok=True)
+    failure: SwarmlinkError | None = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        data = load(run_dir)
-        tables, t1, summary = _compute(data)
-        figs = _plot_all(data, out) if make_figures else {}
+        try:
+            data = load(run_dir)
+            try:  # only once there is something to report
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise LogError(
+                    f"{out}: cannot create the report folder ({exc.strerror or exc}); choose "
+                    "another --out"
+                ) from None
+            tables, t1, summary = _compute(data)
+            figs = _plot_all(data, out) if make_figures else {}
+        except SwarmlinkError as exc:
+            failure = exc
+    if failure is not None:
+        for w in caught:
+            warnings.warn(w.message, stacklevel=2)
+        raise failure
     texts = [str(w.message) for w in caught]
     result = AnalysisResult(
         source=run_dir,
@@ -201,7 +222,12 @@ def analyze(
         warnings=texts,
         data=data,
     )
-    result.paths = _write_outputs(result)
+    try:
+        result.paths = _write_outputs(result)
+    except OSError as exc:
+        raise LogError(
+            f"{exc.filename or out}: cannot write the report ({exc.strerror or exc})"
+        ) from None
     for w in caught:
         warnings.warn(w.message, stacklevel=2)
     return result

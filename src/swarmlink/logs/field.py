@@ -17,6 +17,7 @@ import numpy as np
 
 __all__ = [
     "FIELD_LOG_KINDS",
+    "MAX_ROBOT_ID",
     "FieldLogWriter",
     "RosbuzzLogWriter",
     "alg_line",
@@ -29,6 +30,8 @@ __all__ = [
 ]
 
 FIELD_LOG_KINDS = ("alg", "rob", "lej", "tel")
+#: Largest robot id a log name may carry (Buzz ids are 32-bit; the readers refuse more).
+MAX_ROBOT_ID = 2**31 - 1
 
 
 def buzz_float(value: float) -> str:
@@ -40,7 +43,11 @@ def field_log_name(start_lat_deg: float, start_lon_deg: float, kind: str, robot_
     """``<lat>-<lon>-<kind>-<id>.csv`` with ``%f`` lat/lon (negative lon → ``--``)."""
     if kind not in FIELD_LOG_KINDS:
         raise ValueError(f"kind must be one of {FIELD_LOG_KINDS}, got {kind!r}")
-    return f"{start_lat_deg:f}-{start_lon_deg:f}-{kind}-{robot_id}.csv"
+    if not 0 <= int(robot_id) <= MAX_ROBOT_ID:
+        raise ValueError(f"robot id must be 0 to {MAX_ROBOT_ID} (32-bit), got {robot_id}")
+    if not (-90 <= start_lat_deg <= 90 and -180 <= start_lon_deg <= 180):
+        raise ValueError(f"({start_lat_deg}, {start_lon_deg}) is not a latitude/longitude")
+    return f"{start_lat_deg:f}-{start_lon_deg:f}-{kind}-{int(robot_id)}.csv"
 
 
 def tel_line(robot_id: int, counter: float, lat_deg: float, lon_deg: float) -> str:

@@ -18,9 +18,46 @@ Bad input is reported, never guessed at. Every problem raises a :class:`LogWarni
 ``line`` attributes name the place; the offending line is skipped and everything else is
 still read. Problems handled: a truncated last line (a line without its newline is kept
 only when its last field is a complete ``%f`` float), garbage lines (wrong field count, a
-non-integer id or counter, a non-numeric value, a line for another robot), missing and
-empty files, a counter that jumps or goes backwards, and robots whose counters started
-at different moments (one warning per robot that started after the earliest one).
+non-integer id or counter, a non-numeric, non-finite or out-of-range value, a line for
+another robot, non-ASCII or NUL bytes, a line longer than :data:`MAX_LINE_BYTES`),
+missing, empty, unreadable and non-regular files (a folder named like a log), a counter
+that jumps, goes backwards or repeats (a duplicated line), robots whose counters started
+at different moments (one warning per robot that started after the earliest one), and
+ids that name no robot of the folder. A folder with nothing to analyse, an unreadable or
+corrupt ``truth.parquet``: :class:`~swarmlink.errors.LogError` (one line).
+
+Limits. Memory and time stay proportional to the size of the input, whatever the values
+in it (a counter of 10¹² must not become an array of 10¹² entries):
+
+* a line is at most :data:`MAX_LINE_BYTES` long (longer ones are skipped unread);
+* ids are at most :data:`MAX_ROBOT_ID` (32-bit, as in Buzz/ROSBuzz); counters and
+  ``alg`` values are whole numbers at most :data:`MAX_COUNTER` (Buzz counts in 32-bit
+  floats, exact up to 2²⁴: 19 days at 10 Hz);
+* a robot's counters must lie within :data:`COUNTER_SLACK` iterations of what its files
+  can cover: from its ``tel`` start (the median of ``counter − line + 1``; 0 without
+  ``tel``) to that plus the line count of its longest file. A robot's iteration span —
+  the size of every per-iteration table of :mod:`swarmlink.analysis.metrics` — is thus
+  at most its longest file's line count + 2 × ``COUNTER_SLACK``;
+* ``tel`` counters must increase line by line: the longest increasing run of lines is
+  kept, a repeated counter (a duplicated line) or one out of order is a bad line, and so
+  is a jump ahead at the very last line (nothing after it confirms it). ``lej`` line *n*
+  is mapped through the first valid ``tel`` line, so a line lost or duplicated later in
+  ``tel`` does not shift it; ``lej`` and ``tel`` line counts that differ by more than
+  the one line ``tel`` may be ahead are reported;
+* ``rob`` counters (the receiver's own) never decrease: the longest non-decreasing run
+  is kept; a counter outside the iterations its ``tel`` and ``lej`` logs cover (plus
+  one) is a bad line — a corrupted late counter would otherwise stretch the robot's
+  iterations and count every one in between as lacking in Table I; an exact repeat of
+  a ``rob`` line (same sender, counter and neighbour list) is a duplicate and skipped
+  (Table I only asks whether a message arrived; a second packet of one sender in one
+  iteration with the same list cannot be told from a duplicate);
+* ``alg`` values (the origin's counter) must lie in the origin's counter range;
+* an id (``alg`` origin, ``rob`` sender or listed neighbour, ``lej`` neighbour) of a
+  robot without log files must appear in at least :data:`MIN_UNLOGGED_REFERENCES`
+  lines to count as a robot of the experiment (whose logs were lost); otherwise it is a
+  corrupted id and its lines are bad lines — a stray id would add a never-heard
+  neighbour to Table I;
+* distances are at most :data:`MAX_DISTANCE_M`, angles at most 2π in magnitude.
 
 Iterations. The robot's counter is its clock (SPEC §9): ``tel`` line *n* is written at
 the iteration whose counter (before its increment) it logs, and ``rob`` lines carry the
@@ -48,16 +85,22 @@ median per pair, least squares over pairs, earliest robot at 0).
 from __future__ import annotations
 
 import json
+import math
+import os
 import re
+import stat
 import tomllib
 import warnings
-from bisect import bisect_left
+from array import array
+from bisect import bisect_left, bisect_right
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from swarmlink.errors import LogError, SwarmlinkWarning
 
 __all__ = [
     "FIELD_KINDS",
@@ -86,6 +129,23 @@ FIELD_KINDS = ("alg", "rob", "lej", "tel")
 
 #: Bad lines reported one by one per file; the rest are counted in one last warning.
 MAX_LINE_WARNINGS = 10
+#: Longest line read, in bytes without its line end (1 MiB: ~30 000 neighbour-table
+#: entries). A longer line is a bad line, skipped without being held in memory.
+MAX_LINE_BYTES = 1 << 20
+#: Largest robot id: ids are 32-bit integers in Buzz and ROSBuzz.
+MAX_ROBOT_ID = 2**31 - 1
+#: Largest counter (and ``alg`` value): Buzz counts in 32-bit floats, exact up to 2**24.
+MAX_COUNTER = 2**24
+#: Iterations a robot's counters may reach beyond what its files can cover (100 s at
+#: 10 Hz: lines lost at the start, files flushed at different moments).
+COUNTER_SLACK = 1000
+#: Lines that must name an id without log files for it to count as a robot.
+MIN_UNLOGGED_REFERENCES = 10
+#: Largest distance in a neighbour table or ROSBuzz log (half the Earth's circumference).
+MAX_DISTANCE_M = 2.1e7
+_MAX_ANGLE = 2 * np.pi + 1e-3
+_MAX_INT64 = 2**63 - 1
+_MAX_NUMBER_CHARS = 64
 
 _NUM = r"[-+]?\d+(?:\.\d*)?"
 _FIELD_NAME = re.compile(
@@ -98,7 +158,7 @@ _SIGNED_INT = re.compile(r"^-?\d+$")
 _FLOAT = re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$")
 
 
-class LogWarning(UserWarning):
+class LogWarning(SwarmlinkWarning):
     """A problem in a log file: ``path`` and ``line`` (1-based, or None) say where."""
 
     def __init__(self, message: str, path: Path | str | None = None, line: int | None = None):
@@ -117,20 +177,50 @@ class _BadLine(ValueError):
 
 
 class _Issues:
-    """Reports a file's bad lines: the first few one by one, then a count."""
+    """Reports a file's bad lines: the first few one by one, then a count.
+
+    Also remembers the file's physical line count (``lines``, bad lines included) and
+    whether it could be read at all (``readable``).
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.count = 0
+        self.lines = 0
+        self.readable = True
+        self.closed = False
 
-    def bad(self, line: int, reason: str) -> None:
+    def bad(self, line: int, reason, *args) -> None:
+        """Report a bad line; ``reason``: the text, or a function of ``args`` giving it
+        (only called for the lines shown)."""
         self.count += 1
         if self.count <= MAX_LINE_WARNINGS:
-            _warn(reason, self.path, line)
+            _warn(reason(*args) if callable(reason) else reason, self.path, line)
+
+    def unreadable(self, exc: OSError | str) -> None:
+        self.readable = False
+        reason = exc if isinstance(exc, str) else (exc.strerror or str(exc))
+        _warn(f"cannot read the file ({reason}); ignored", self.path)
 
     def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
         if self.count > MAX_LINE_WARNINGS:
             _warn(f"{self.count - MAX_LINE_WARNINGS} more bad lines not shown", self.path)
+
+
+def _regular_file(path: Path) -> str | None:
+    """Why ``path`` cannot be read as a log (None: a regular file, symlinks followed)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:  # missing, a dangling symlink, a symlink loop, no permission
+        return exc.strerror or str(exc)
+    if stat.S_ISDIR(mode):
+        return "a folder, not a file"
+    if not stat.S_ISREG(mode):
+        return "not a regular file (a device, FIFO or socket)"
+    return None
 
 
 def _lines(path: Path, issues: _Issues, complete_tail: re.Pattern[str] | None):
@@ -138,56 +228,110 @@ def _lines(path: Path, issues: _Issues, complete_tail: re.Pattern[str] | None):
 
     The unterminated last line is kept only when ``complete_tail`` matches its last
     field (e.g. a ``%f`` float with all six decimals): otherwise the write may have been
-    cut, and a cut number still parses — it is dropped with a warning.
+    cut, and a cut number still parses — it is dropped with a warning. The file is read
+    line by line and a line longer than :data:`MAX_LINE_BYTES` is skipped unread, so
+    memory stays bounded by the valid lines. An unreadable or non-regular file gives
+    no lines (``issues.readable`` is False, with a warning). A generator: lines are
+    parsed as they are read, so a file of bad lines costs no memory; ``issues.lines``
+    is the line count once it is exhausted.
     """
-    data = Path(path).read_bytes()
-    if not data:
-        return []
-    raw = data.split(b"\n")
-    terminated = raw[-1] == b""
-    if terminated:
-        raw.pop()
-    out = []
-    last = len(raw)
-    for number, chunk in enumerate(raw, start=1):
-        if chunk.endswith(b"\r"):
-            chunk = chunk[:-1]
-        try:
-            text = chunk.decode("ascii")
-        except UnicodeDecodeError:
-            issues.bad(number, "non-ASCII bytes (corrupted line)")
-            continue
-        if "\x00" in text:
-            issues.bad(number, "NUL bytes (corrupted line)")
-            continue
-        if number == last and not terminated:
-            tail = text.rsplit(",", 1)[-1]
-            if complete_tail is None or not complete_tail.match(tail):
-                issues.bad(number, "last line has no newline: truncated write, ignored")
+    path = Path(path)
+    reason = _regular_file(path)
+    if reason is not None:
+        issues.unreadable(reason)
+        return
+    limit = MAX_LINE_BYTES + 2  # room for the CR LF of a line of the maximum length
+    try:
+        handle = open(path, "rb")
+    except OSError as exc:
+        issues.unreadable(exc)
+        return
+    with handle:
+        number = 0
+        while True:
+            try:
+                chunk = handle.readline(limit)
+            except OSError as exc:
+                _warn(f"read error after line {number} ({exc.strerror or exc}); rest ignored", path)
+                break
+            if not chunk:
+                break
+            number += 1
+            terminated = chunk.endswith(b"\n")
+            if not terminated and len(chunk) == limit:
+                # Longer than the limit: skip the rest of the line without keeping it.
+                while True:
+                    rest = handle.readline(limit)
+                    if not rest or rest.endswith(b"\n"):
+                        break
+                issues.bad(number, f"line longer than {MAX_LINE_BYTES} bytes; skipped")
                 continue
-        out.append((number, text))
-    return out
+            if terminated:
+                chunk = chunk[:-1]
+            if chunk.endswith(b"\r"):
+                chunk = chunk[:-1]
+            if len(chunk) > MAX_LINE_BYTES:
+                issues.bad(number, f"line longer than {MAX_LINE_BYTES} bytes; skipped")
+                continue
+            try:
+                text = chunk.decode("ascii")
+            except UnicodeDecodeError:
+                issues.bad(number, "non-ASCII bytes (corrupted line)")
+                continue
+            if "\x00" in text:
+                issues.bad(number, "NUL bytes (corrupted line)")
+                continue
+            if not terminated:
+                tail = text.rsplit(",", 1)[-1]
+                if complete_tail is None or not complete_tail.match(tail):
+                    issues.bad(number, "last line has no newline: truncated write, ignored")
+                    continue
+            issues.lines = number
+            yield number, text
+        issues.lines = number
 
 
-def _int(text: str, what: str) -> int:
+def _int(text: str, what: str, limit: int = MAX_ROBOT_ID) -> int:
     if not _INT.match(text):
-        raise _BadLine(f"{what} {text!r} is not a non-negative integer")
+        raise _BadLine(f"{what} {_show(text)} is not a non-negative integer")
+    if len(text) > 20 or int(text) > limit:
+        raise _BadLine(f"{what} {_show(text)} is out of range (at most {limit})")
     return int(text)
 
 
-def _float(text: str, what: str) -> float:
-    if not _FLOAT.match(text):
-        raise _BadLine(f"{what} {text!r} is not a number")
+def _signed_int64(text: str, what: str) -> int:
+    if not _SIGNED_INT.match(text):
+        raise _BadLine(f"{what} {_show(text)} is not an integer")
+    if len(text) > 21 or abs(int(text)) > _MAX_INT64:
+        raise _BadLine(f"{what} {_show(text)} is out of range (64-bit)")
+    return int(text)
+
+
+def _show(text: str) -> str:
+    """A field for a message: quoted, long ones shortened."""
+    return repr(text) if len(text) <= 40 else repr(text[:30] + "…") + f" ({len(text)} chars)"
+
+
+def _float(text: str, what: str, lo: float = -np.inf, hi: float = np.inf) -> float:
+    if len(text) > _MAX_NUMBER_CHARS or not _FLOAT.match(text):
+        raise _BadLine(f"{what} {_show(text)} is not a number")
     value = float(text)
     if not np.isfinite(value):
-        raise _BadLine(f"{what} {text!r} is not finite")
+        raise _BadLine(f"{what} {_show(text)} is not finite")
+    if not lo <= value <= hi:
+        raise _BadLine(f"{what} {_show(text)} is out of range ({lo:g} to {hi:g})")
     return value
 
 
-def _counter(text: str) -> int:
-    value = _float(text, "counter")
+def _counter(text: str, what: str = "counter") -> int:
+    value = _float(text, what)
     if value < 0 or not value.is_integer():
-        raise _BadLine(f"counter {text!r} is not a non-negative whole number")
+        raise _BadLine(f"{what} {_show(text)} is not a non-negative whole number")
+    if value > MAX_COUNTER:
+        raise _BadLine(
+            f"{what} {_show(text)} is out of range (Buzz counts in 32-bit floats: at most "
+            f"{MAX_COUNTER})"
+        )
     return int(value)
 
 
@@ -208,11 +352,13 @@ _TAIL_F7 = re.compile(r"^-?\d+\.\d{7}$")
 def _parse_tel(fields: list[str], robot: int | None):
     if len(fields) != 4:
         raise _BadLine(f"tel line needs 4 fields (id,counter,lat,lon), has {len(fields)}")
+    rid = _own_id(fields[0], robot)
+    counter = _counter(fields[1])
     lat = _float(fields[2], "latitude")
     lon = _float(fields[3], "longitude")
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise _BadLine(f"position ({lat}, {lon}) is not a latitude/longitude")
-    return _own_id(fields[0], robot), _counter(fields[1]), lat, lon
+        raise _BadLine(f"position ({lat:g}, {lon:g}) is not a latitude/longitude")
+    return rid, counter, lat, lon
 
 
 def _parse_alg(fields: list[str], robot: int | None):
@@ -222,7 +368,7 @@ def _parse_alg(fields: list[str], robot: int | None):
     origin = _int(fields[1], "origin id")
     if origin == rid:
         raise _BadLine("origin is the receiver itself (robots do not log their own value)")
-    return rid, origin, _float(fields[2], "value")
+    return rid, origin, float(_counter(fields[2], "value (the origin's counter)"))
 
 
 def _parse_rob(fields: list[str], robot: int | None):
@@ -252,8 +398,10 @@ def _parse_lej(fields: list[str], robot: int | None):
         nid = _int(rest[k], "neighbour id")
         dist = _float(rest[k + 1], "distance")
         if dist < 0:
-            raise _BadLine(f"distance {dist} is negative")
-        entries.append((nid, dist, _float(rest[k + 2], "azimuth")))
+            raise _BadLine(f"distance {dist:g} is negative")
+        if dist > MAX_DISTANCE_M:
+            raise _BadLine(f"distance {dist:g} m is farther than anywhere on Earth")
+        entries.append((nid, dist, _float(rest[k + 2], "azimuth", -_MAX_ANGLE, _MAX_ANGLE)))
     if len({e[0] for e in entries}) != len(entries):
         raise _BadLine("neighbour table lists an id twice")
     return rid, entries
@@ -261,53 +409,198 @@ def _parse_lej(fields: list[str], robot: int | None):
 
 _PARSERS = {"tel": _parse_tel, "alg": _parse_alg, "rob": _parse_rob, "lej": _parse_lej}
 
+# Fast paths for the two most numerous kinds, as the field scripts write them; a line
+# they do not accept goes through the full parser (which says what is wrong).
+_ALG_FAST = re.compile(r"^(\d{1,10}),(\d{1,10}),(\d{1,8})\.0*$")
+_TEL_FAST = re.compile(r"^(\d{1,10}),(\d{1,8})\.0*,(-?\d{1,2}\.\d{1,12}),(-?\d{1,3}\.\d{1,12})$")
 
-def _read_kind(kind: str, path: Path, robot: int | None):
-    """Parsed rows of one field CSV file plus its issue counter (empty file: warning)."""
+
+def _fast_alg(m: re.Match, robot: int | None):
+    rid, origin, value = int(m[1]), int(m[2]), int(m[3])
+    if (robot is None or rid == robot) and origin != rid and origin <= MAX_ROBOT_ID:
+        if rid <= MAX_ROBOT_ID and value <= MAX_COUNTER:
+            return rid, origin, float(value)
+    return None
+
+
+def _fast_tel(m: re.Match, robot: int | None):
+    rid, counter, lat, lon = int(m[1]), int(m[2]), float(m[3]), float(m[4])
+    if (robot is None or rid == robot) and rid <= MAX_ROBOT_ID and counter <= MAX_COUNTER:
+        if -90 <= lat <= 90 and -180 <= lon <= 180:
+            return rid, counter, lat, lon
+    return None
+
+
+_ROB_FAST = re.compile(r"^(\d{1,10}),(\d{1,10}),(\d{1,8})\.0*,,((?:,\d{1,10})*)$")
+
+
+def _fast_rob(m: re.Match, robot: int | None):
+    rid, sender, counter = int(m[1]), int(m[2]), int(m[3])
+    listed = tuple(int(x) for x in m[4][1:].split(",")) if m[4] else ()
+    if (robot is None or rid == robot) and sender != rid and counter <= MAX_COUNTER:
+        if max((rid, sender, *listed)) <= MAX_ROBOT_ID and len(set(listed)) == len(listed):
+            return rid, sender, counter, listed
+    return None
+
+
+_FAST = {
+    "alg": (_ALG_FAST, _fast_alg),
+    "tel": (_TEL_FAST, _fast_tel),
+    "rob": (_ROB_FAST, _fast_rob),
+}
+
+
+#: Columns each kind's valid lines are read into (``array`` typecodes; ``listed`` and
+#: the ``lej`` entries are special). Compact: 8 bytes a number, not a Python object.
+_COLUMNS = {
+    "tel": {"line": "q", "robot": "q", "counter": "q", "lat": "d", "lon": "d"},
+    "alg": {"line": "q", "robot": "q", "origin": "q", "value": "d"},
+    "rob": {"line": "q", "robot": "q", "sender": "q", "counter": "q"},
+    "lej": {"line": "q", "robot": "q", "n_entries": "q"},
+}
+_LEJ_ENTRY_COLUMNS = {"line": "q", "neighbor": "q", "distance_m": "d", "azimuth_rad": "d"}
+
+
+class _Cols(dict):
+    """One file's valid lines as numpy columns (``rob``: ``listed``, a list of tuples;
+    ``lej``: ``entries``, a :class:`_Cols` of the table entries with their ``line``)."""
+
+    def __len__(self) -> int:
+        return len(self["line"])
+
+    def take(self, keep: np.ndarray) -> _Cols:
+        """The rows where the bool mask ``keep`` is True."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.all():
+            return self
+        out = _Cols()
+        for name, col in self.items():
+            if name == "entries":
+                out[name] = col.take(np.isin(col["line"], self["line"][keep]))
+            elif isinstance(col, list):
+                out[name] = [x for x, k in zip(col, keep, strict=True) if k]
+            else:
+                out[name] = col[keep]
+        return out
+
+
+def _read_kind(kind: str, path: Path, robot: int | None) -> tuple[_Cols, _Issues]:
+    """Valid lines of one field CSV file, as columns, and its (still open) issue reporter.
+
+    An empty file gives a warning; the caller closes ``issues`` once every check of the
+    file's lines is done (the count of unreported bad lines comes last).
+    """
     path = Path(path)
     issues = _Issues(path)
     if robot is None:
         parsed = parse_field_log_name(path.name)
         robot = None if parsed is None else parsed[3]
-    lines = _lines(path, issues, _TAIL_F6)
-    if not lines and issues.count == 0:
-        _warn("empty file (the robot never entered the experiment state?)", path)
-    rows = []
+    arrays = {name: array(code) for name, code in _COLUMNS[kind].items()}
+    names = list(arrays)[1:]  # every column but the line number, in parse order
+    listed: list[tuple[int, ...]] = []
+    entries = {name: array(code) for name, code in _LEJ_ENTRY_COLUMNS.items()}
     parse = _PARSERS[kind]
-    for number, text in lines:
-        try:
-            rows.append((number, parse(text.split(","), robot)))
-        except _BadLine as exc:
-            issues.bad(number, str(exc))
+    fast, convert = _FAST.get(kind, (None, None))
+    for number, text in _lines(path, issues, _TAIL_F6):
+        row = None
+        if fast is not None and (m := fast.match(text)) is not None:
+            row = convert(m, robot)
+        if row is None:
+            try:
+                row = parse(text.split(","), robot)
+            except _BadLine as exc:
+                issues.bad(number, str(exc))
+                continue
+        arrays["line"].append(number)
+        if kind == "rob":
+            listed.append(row[3])
+            row = row[:3]
+        elif kind == "lej":
+            for nid, dist, azi in row[1]:
+                entries["line"].append(number)
+                entries["neighbor"].append(nid)
+                entries["distance_m"].append(dist)
+                entries["azimuth_rad"].append(azi)
+            row = (row[0], len(row[1]))
+        for name, value in zip(names, row, strict=True):
+            arrays[name].append(value)
+    if issues.readable and issues.lines == 0:
+        _warn("empty file (the robot never entered the experiment state?)", path)
+    cols = _Cols(_numpy(arrays))
+    if kind == "rob":
+        cols["listed"] = listed
+    if kind == "lej":
+        cols["entries"] = _Cols(_numpy(entries))
+    return cols, issues
+
+
+def _numpy(arrays: dict[str, array]) -> dict[str, np.ndarray]:
+    return {
+        name: np.frombuffer(arr, dtype=np.int64 if arr.typecode == "q" else np.float64)
+        for name, arr in arrays.items()
+    }
+
+
+def _read_closed(kind: str, path: Path | str, robot: int | None) -> _Cols:
+    cols, issues = _read_kind(kind, Path(path), robot)
     issues.close()
-    return rows
+    return cols
+
+
+def _tel_frame(c: _Cols) -> pd.DataFrame:
+    return pd.DataFrame({k: c[k] for k in ("robot", "counter", "lat", "lon", "line")})
+
+
+def _alg_frame(c: _Cols) -> pd.DataFrame:
+    return pd.DataFrame({k: c[k] for k in ("robot", "origin", "value", "line")})
+
+
+def _rob_frame(c: _Cols) -> pd.DataFrame:
+    neighbors = np.empty(len(c), dtype=object)
+    for k, ids in enumerate(c["listed"]):
+        neighbors[k] = ids
+    return pd.DataFrame(
+        {
+            "robot": c["robot"],
+            "sender": c["sender"],
+            "counter": c["counter"],
+            "neighbors": pd.Series(neighbors, dtype=object),
+            "n_listed": np.fromiter((len(x) for x in c["listed"]), np.int64, len(c)),
+            "line": c["line"],
+        }
+    )
+
+
+def _lej_frames(c: _Cols) -> tuple[pd.DataFrame, pd.DataFrame]:
+    e = c["entries"]
+    robot = c["robot"][0] if len(c) else 0
+    ent = pd.DataFrame(
+        {
+            "robot": np.full(len(e), robot, dtype=np.int64),
+            "line": e["line"],
+            "neighbor": e["neighbor"],
+            "distance_m": e["distance_m"],
+            "azimuth_rad": e["azimuth_rad"],
+        }
+    )
+    if len(c) and np.any(c["robot"] != robot):  # a file read without its robot id
+        ent["robot"] = pd.Series(c["robot"], index=c["line"]).reindex(e["line"]).to_numpy()
+    lines = pd.DataFrame({k: c[k] for k in ("robot", "line", "n_entries")})
+    return ent, lines
 
 
 def read_tel(path: Path | str, robot: int | None = None) -> pd.DataFrame:
-    """``tel`` log → columns ``robot, counter, lat, lon, line`` (counter before increment)."""
-    rows = _read_kind("tel", Path(path), robot)
-    return pd.DataFrame(
-        {
-            "robot": np.array([r[1][0] for r in rows], dtype=np.int64),
-            "counter": np.array([r[1][1] for r in rows], dtype=np.int64),
-            "lat": np.array([r[1][2] for r in rows], dtype=np.float64),
-            "lon": np.array([r[1][3] for r in rows], dtype=np.float64),
-            "line": np.array([r[0] for r in rows], dtype=np.int64),
-        }
-    )
+    """``tel`` log → columns ``robot, counter, lat, lon, line`` (counter before increment).
+
+    One file alone: the checks that need the robot's other files (counter range, order,
+    duplicates) are made by :func:`load_field_logs`.
+    """
+    return _tel_frame(_read_closed("tel", path, robot))
 
 
 def read_alg(path: Path | str, robot: int | None = None) -> pd.DataFrame:
     """``alg`` log → ``robot, origin, value, line``: receiver, originator, its counter."""
-    rows = _read_kind("alg", Path(path), robot)
-    return pd.DataFrame(
-        {
-            "robot": np.array([r[1][0] for r in rows], dtype=np.int64),
-            "origin": np.array([r[1][1] for r in rows], dtype=np.int64),
-            "value": np.array([r[1][2] for r in rows], dtype=np.float64),
-            "line": np.array([r[0] for r in rows], dtype=np.int64),
-        }
-    )
+    return _alg_frame(_read_closed("alg", path, robot))
 
 
 def read_rob(path: Path | str, robot: int | None = None) -> pd.DataFrame:
@@ -316,17 +609,7 @@ def read_rob(path: Path | str, robot: int | None = None) -> pd.DataFrame:
     ``counter`` is the receiver's own counter; ``neighbors`` the tuple of ids in the
     sender's ``secondhop`` list (its neighbour table), ``n_listed`` its length.
     """
-    rows = _read_kind("rob", Path(path), robot)
-    return pd.DataFrame(
-        {
-            "robot": np.array([r[1][0] for r in rows], dtype=np.int64),
-            "sender": np.array([r[1][1] for r in rows], dtype=np.int64),
-            "counter": np.array([r[1][2] for r in rows], dtype=np.int64),
-            "neighbors": pd.Series([r[1][3] for r in rows], dtype=object),
-            "n_listed": np.array([len(r[1][3]) for r in rows], dtype=np.int64),
-            "line": np.array([r[0] for r in rows], dtype=np.int64),
-        }
-    )
+    return _rob_frame(_read_closed("rob", path, robot))
 
 
 def read_lej(path: Path | str, robot: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -336,39 +619,42 @@ def read_lej(path: Path | str, robot: int | None = None) -> tuple[pd.DataFrame, 
     azimuth_rad``. ``lines``: one row per valid line, ``robot, line, n_entries`` (lines
     with an empty table appear here only).
     """
-    rows = _read_kind("lej", Path(path), robot)
-    entries = [(r[1][0], r[0], *e) for r in rows for e in r[1][1]]
-    ent = pd.DataFrame(
-        {
-            "robot": np.array([e[0] for e in entries], dtype=np.int64),
-            "line": np.array([e[1] for e in entries], dtype=np.int64),
-            "neighbor": np.array([e[2] for e in entries], dtype=np.int64),
-            "distance_m": np.array([e[3] for e in entries], dtype=np.float64),
-            "azimuth_rad": np.array([e[4] for e in entries], dtype=np.float64),
-        }
-    )
-    lines = pd.DataFrame(
-        {
-            "robot": np.array([r[1][0] for r in rows], dtype=np.int64),
-            "line": np.array([r[0] for r in rows], dtype=np.int64),
-            "n_entries": np.array([len(r[1][1]) for r in rows], dtype=np.int64),
-        }
-    )
-    return ent, lines
+    return _lej_frames(_read_closed("lej", path, robot))
 
 
 # -- discovery -------------------------------------------------------------------------
 
 
+def _parse_name(name: str) -> tuple[tuple[float, float, str, int] | None, str | None]:
+    """(parsed name or None, why a name of the right shape is still refused)."""
+    match = _FIELD_NAME.match(name)
+    if match is None:
+        return None, None
+    if len(match["id"]) > 10 or int(match["id"]) > MAX_ROBOT_ID:
+        return None, f"robot id {_show(match['id'])} is out of range (at most {MAX_ROBOT_ID})"
+    lat, lon = float(match["lat"]), float(match["lon"])
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        return None, f"start position ({lat:g}, {lon:g}) is not a latitude/longitude"
+    return (lat, lon, match["kind"], int(match["id"])), None
+
+
 def parse_field_log_name(name: str) -> tuple[float, float, str, int] | None:
     """``(start_lat, start_lon, kind, robot)`` of a field log file name, or None.
 
-    ``29.067806--13.662908-alg-24.csv`` → ``(29.067806, -13.662908, "alg", 24)``.
+    ``29.067806--13.662908-alg-24.csv`` → ``(29.067806, -13.662908, "alg", 24)``. None
+    also for a robot id above :data:`MAX_ROBOT_ID` or a start position that is not a
+    latitude/longitude.
     """
-    match = _FIELD_NAME.match(name)
-    if match is None:
-        return None
-    return float(match["lat"]), float(match["lon"]), match["kind"], int(match["id"])
+    return _parse_name(name)[0]
+
+
+def _list_dir(directory: Path) -> list[str]:
+    """Sorted entry names of a folder (LogError when it cannot be listed)."""
+    try:
+        with os.scandir(directory) as entries:
+            return sorted(e.name for e in entries)
+    except OSError as exc:
+        raise LogError(f"{directory}: cannot list the folder ({exc.strerror or exc})") from None
 
 
 def discover_field_logs(directory: Path | str) -> pd.DataFrame:
@@ -376,19 +662,35 @@ def discover_field_logs(directory: Path | str) -> pd.DataFrame:
 
     A robot whose files carry several ``<lat>-<lon>`` prefixes (several starts in one
     folder) keeps the prefix with the most bytes; the others are reported and ignored. A
-    missing kind is reported (one warning per robot and kind).
+    missing kind is reported (one warning per robot and kind). A name with an
+    out-of-range id or position, and anything that is not a readable regular file (a
+    folder named like a log, a dangling symlink or a symlink loop) are reported and
+    ignored.
     """
     directory = Path(directory)
     rows = []
-    for path in sorted(directory.glob("*.csv")):
-        parsed = parse_field_log_name(path.name)
+    for name in _list_dir(directory):
+        if not name.endswith(".csv"):
+            continue
+        path = directory / name
+        parsed, refused = _parse_name(name)
         if parsed is None:
-            if _LOOKS_FIELD.search(path.name):
+            if refused is not None:
+                _warn(f"{refused}; ignored", path)
+            elif _LOOKS_FIELD.search(name):
                 _warn("not a <lat>-<lon>-<kind>-<id>.csv field log name; ignored", path)
             continue
+        problem = _regular_file(path)
+        if problem is not None:
+            _warn(f"{problem}; ignored", path)
+            continue
         lat, lon, kind, rid = parsed
-        prefix = path.name[: -len(f"-{kind}-{rid}.csv")]
-        rows.append((rid, kind, path, lat, lon, prefix, path.stat().st_size))
+        prefix = name[: -len(f"-{kind}-{rid}.csv")]
+        try:
+            size = path.stat().st_size
+        except OSError:
+            size = 0
+        rows.append((rid, kind, path, lat, lon, prefix, size))
     table = pd.DataFrame(
         rows, columns=["robot", "kind", "path", "start_lat", "start_lon", "prefix", "bytes"]
     )
@@ -609,20 +911,338 @@ def _check_tel(tel: pd.DataFrame, path: Path) -> None:
             path,
             int(line[0]),
         )
-    jumps = np.flatnonzero(np.diff(counter) != np.diff(line))
+    # Counters ahead of the line count: iterations without a tel line. (Behind it: the
+    # lines in between were bad lines or duplicates, reported as such.)
+    jumps = np.flatnonzero(np.diff(counter) > np.diff(line))
     for k in jumps[:MAX_LINE_WARNINGS]:
         _warn(
             f"counter jumps from {counter[k]} to {counter[k + 1]}",
             path,
             int(line[k + 1]),
         )
+    if jumps.size > MAX_LINE_WARNINGS:
+        _warn(f"{jumps.size - MAX_LINE_WARNINGS} more counter jumps not shown", path)
 
 
 def _counter_base(tel: pd.DataFrame) -> int:
-    """Counter of line 1 implied by the ``tel`` lines (0 for a complete log)."""
+    """Counter of line 1 implied by the ``tel`` lines (0 for a complete log).
+
+    Anchored on the first valid line (its counter minus the lines before it): a line
+    lost or duplicated later in ``tel`` does not move the ``lej`` lines written from
+    the same start.
+    """
     if tel.empty:
         return 0
-    return int(np.median(tel["counter"].to_numpy() - (tel["line"].to_numpy() - 1)))
+    return int(tel["counter"].iat[0] - (tel["line"].iat[0] - 1))
+
+
+def _increasing_run(values: list[int], strict: bool = True) -> list[int]:
+    """Indices of a longest increasing subsequence (earliest line on a tie).
+
+    ``strict``: strictly increasing (``tel``: one line per counter); else non-decreasing
+    (``rob``: several lines per counter).
+    """
+    tails: list[int] = []  # tails[k]: smallest last value of a run of length k + 1
+    tail_at: list[int] = []
+    previous = [-1] * len(values)
+    find = bisect_left if strict else bisect_right
+    for i, v in enumerate(values):
+        k = find(tails, v)
+        if strict and k < len(tails) and tails[k] == v:
+            continue  # a repeat: the earlier line keeps the place
+        previous[i] = tail_at[k - 1] if k else -1
+        if k == len(tails):
+            tails.append(v)
+            tail_at.append(i)
+        else:
+            tails[k], tail_at[k] = v, i
+    out = []
+    i = tail_at[-1] if tail_at else -1
+    while i >= 0:
+        out.append(i)
+        i = previous[i]
+    return out[::-1]
+
+
+@dataclass
+class _FieldParts:
+    """A field folder read and cleaned line by line, before placement and the clock."""
+
+    directory: Path
+    files: pd.DataFrame
+    robots: tuple[int, ...]
+    path_of: dict[tuple[int, str], Path]
+    lines_of: dict[tuple[int, str], int]
+    tel: dict[int, pd.DataFrame]
+    alg: dict[int, pd.DataFrame]
+    rob: dict[int, pd.DataFrame]
+    lej: dict[int, _Cols]
+    unreadable: int = 0
+
+    def all_tel(self) -> pd.DataFrame:
+        return _concat(list(self.tel.values()), "tel")
+
+    @property
+    def valid_lines(self) -> int:
+        return sum(
+            len(t) for part in (self.tel, self.alg, self.rob, self.lej) for t in part.values()
+        )
+
+
+def _window_reason(value: int, lo: int, hi: int, what: str = "counter") -> str:
+    return (
+        f"{what} {value} is out of range for this robot (its logs cover counters {lo}–{hi}: "
+        f"its longest file's lines ± {COUNTER_SLACK}); skipped"
+    )
+
+
+def _report(issues: _Issues, c: _Cols, keep: np.ndarray, reason) -> np.ndarray:
+    """Report the rows of ``c`` where ``keep`` is False (``reason(k)`` says why; only
+    called for the lines that are shown)."""
+    for k in np.flatnonzero(~keep):
+        issues.bad(int(c["line"][k]), reason, int(k))
+    return keep
+
+
+def _clean_tel(c: _Cols, issues: _Issues, window: tuple[int, int]) -> _Cols:
+    """``tel`` rows inside the counter window whose counters increase line by line.
+
+    The longest strictly increasing run of lines is kept; the last line may not jump
+    ahead (nothing after it confirms the jump: a corrupted counter).
+    """
+    lo, hi = window
+    counter, line = c["counter"], c["line"]
+    inside = (counter >= lo) & (counter <= hi)
+    _report(issues, c, inside, lambda k: _window_reason(int(counter[k]), lo, hi))
+    idx = np.flatnonzero(inside)
+    keep_idx = idx[_increasing_run(counter[idx].tolist())]
+    keep = np.zeros(len(c), dtype=bool)
+    keep[keep_idx] = True
+    if keep_idx.size >= 2:
+        k0, k1 = keep_idx[-2], keep_idx[-1]
+        if counter[k1] - counter[k0] > line[k1] - line[k0]:
+            issues.bad(
+                int(line[k1]),
+                f"counter {counter[k1]} jumps {counter[k1] - counter[k0]} ahead of line "
+                f"{line[k0]}'s at the last line (a corrupted counter?); skipped",
+            )
+            keep[k1] = False
+            inside[k1] = False
+            keep_idx = keep_idx[:-1]
+    line_of = dict(zip(counter[keep_idx].tolist(), line[keep_idx].tolist(), strict=True))
+
+    def why(k: int) -> str:
+        if int(counter[k]) in line_of:
+            return (
+                f"counter {counter[k]} repeats line {line_of[int(counter[k])]}'s (a "
+                "duplicated line); skipped"
+            )
+        return f"counter {counter[k]} is out of order (the lines around it count past it); skipped"
+
+    _report(issues, c, keep | ~inside, why)
+    return c.take(keep)
+
+
+def _covered(tel: _Cols | None, lej: _Cols | None) -> tuple[int, int] | None:
+    """Iterations the robot's ``tel`` and ``lej`` lines cover (None without either).
+
+    ``tel`` lines carry their counter, ``lej`` line *n* is the iteration of ``tel`` line
+    *n* (:func:`_counter_base`); one more is allowed at the end: ``tel`` and ``lej`` are
+    written first and last in a step, ``rob`` in between.
+    """
+    its = []
+    base = 0
+    if tel is not None and len(tel):
+        its += [int(tel["counter"][0]), int(tel["counter"][-1])]
+        base = int(tel["counter"][0] - (tel["line"][0] - 1))
+    if lej is not None and len(lej):
+        its += [base + int(lej["line"][0]) - 1, base + int(lej["line"][-1]) - 1]
+    return (min(its), max(its) + 1) if its else None
+
+
+def _clean_rob(
+    c: _Cols,
+    issues: _Issues,
+    window: tuple[int, int],
+    covered: tuple[int, int] | None = None,
+) -> _Cols:
+    """``rob`` rows inside the counter window, in counter order, without exact repeats.
+
+    The receiver's counter never decreases: the longest non-decreasing run of lines is
+    kept (a corrupted counter, too large or too small, breaks it). With ``covered``
+    (the iterations of the robot's ``tel`` and ``lej`` logs) a counter outside it is a
+    bad line too: the robot's iterations would otherwise be stretched to a corrupted
+    last counter, and every iteration in between count as lacking in Table I.
+    """
+    lo, hi = window
+    counter = c["counter"]
+    inside = (counter >= lo) & (counter <= hi)
+    _report(issues, c, inside, lambda k: _window_reason(int(counter[k]), lo, hi))
+    if covered is not None:
+        ok = (counter >= covered[0]) & (counter <= covered[1])
+        _report(
+            issues,
+            c,
+            ok | ~inside,
+            lambda k: (
+                f"counter {counter[k]} is outside the iterations of the robot's tel and lej "
+                f"logs ({covered[0]}–{covered[1]}); skipped"
+            ),
+        )
+        inside &= ok
+    idx = np.flatnonzero(inside)
+    keep = np.zeros(len(c), dtype=bool)
+    keep[idx[_increasing_run(counter[idx].tolist(), strict=False)]] = True
+    _report(
+        issues,
+        c,
+        keep | ~inside,
+        lambda k: (
+            f"counter {counter[k]} is out of order (the receiver's counter never goes back; "
+            "the lines around it count past it); skipped"
+        ),
+    )
+    seen: dict[tuple, int] = {}
+    sender, line, listed = c["sender"], c["line"], c["listed"]
+    for k in np.flatnonzero(keep):
+        key = (int(sender[k]), int(counter[k]), listed[k])
+        if key in seen:
+            issues.bad(
+                int(line[k]),
+                f"repeats line {seen[key]} (same sender, counter and neighbour list: a "
+                "duplicated line); skipped",
+            )
+            keep[k] = False
+        else:
+            seen[key] = int(line[k])
+    return c.take(keep)
+
+
+def _named_ids(kind: str, c: _Cols) -> tuple[np.ndarray, np.ndarray]:
+    """(row index, id) of every robot id the rows of ``c`` name besides their own."""
+    if kind == "alg":
+        return np.arange(len(c)), c["origin"]
+    if kind == "rob":
+        n = np.fromiter((len(x) for x in c["listed"]), np.int64, len(c))
+        flat = np.fromiter((i for x in c["listed"] for i in x), np.int64, int(n.sum()))
+        rows = np.concatenate([np.arange(len(c)), np.repeat(np.arange(len(c)), n)])
+        return rows, np.concatenate([c["sender"], flat])
+    if kind == "lej":
+        e = c["entries"]
+        return np.searchsorted(c["line"], e["line"]), e["neighbor"]
+    return np.zeros(0, np.int64), np.zeros(0, np.int64)
+
+
+def _read_field_dir(directory: Path) -> _FieldParts:
+    """Discover, read and clean every field log of a folder (see the module docstring)."""
+    files = discover_field_logs(directory)
+    robots = tuple(sorted(int(r) for r in files["robot"].unique()))
+    path_of = {
+        (int(r), k): Path(p) for r, k, p in zip(files.robot, files.kind, files.path, strict=True)
+    }
+    cols: dict[tuple[int, str], _Cols] = {}
+    issues_of: dict[tuple[int, str], _Issues] = {}
+    for key, path in path_of.items():
+        cols[key], issues_of[key] = _read_kind(key[1], path, key[0])
+    lines_of = {key: issues.lines for key, issues in issues_of.items()}
+    unreadable = sum(not issues.readable for issues in issues_of.values())
+
+    # Counter windows, tel order, rob order and repeats.
+    windows: dict[int, tuple[int, int]] = {}
+    for rid in robots:
+        longest = max((n for (r, _), n in lines_of.items() if r == rid), default=0)
+        tel = cols.get((rid, "tel"))
+        ref = (
+            int(np.median(tel["counter"] - (tel["line"] - 1)))
+            if tel is not None and len(tel)
+            else 0
+        )
+        windows[rid] = (max(0, ref - COUNTER_SLACK), max(0, ref) + longest + COUNTER_SLACK)
+        if tel is not None:
+            cols[rid, "tel"] = _clean_tel(tel, issues_of[rid, "tel"], windows[rid])
+        if (rid, "rob") in cols:
+            cols[rid, "rob"] = _clean_rob(
+                cols[rid, "rob"],
+                issues_of[rid, "rob"],
+                windows[rid],
+                _covered(cols.get((rid, "tel")), cols.get((rid, "lej"))),
+            )
+
+    # Ids without log files: a robot whose logs were lost, or a corrupted field.
+    known = np.asarray(robots, dtype=np.int64)
+    named = {key: _named_ids(key[1], c) for key, c in cols.items()}
+    counts: dict[int, int] = {}
+    for rows, ids in named.values():
+        unknown = ~np.isin(ids, known)
+        if unknown.any():
+            # Lines naming the id, not entries: one count per (row, id).
+            pairs = np.unique(np.stack([rows[unknown], ids[unknown]]), axis=1)
+            for x, n in zip(*np.unique(pairs[1], return_counts=True), strict=True):
+                counts[int(x)] = counts.get(int(x), 0) + int(n)
+    stray = np.asarray(
+        sorted(x for x, n in counts.items() if n < MIN_UNLOGGED_REFERENCES), dtype=np.int64
+    )
+    if stray.size:
+        for key, c in cols.items():
+            rows, ids = named[key]
+            hit = np.isin(ids, stray)
+            if not hit.any():
+                continue
+            first_id = {}
+            for r, x in zip(rows[hit][::-1], ids[hit][::-1], strict=True):
+                first_id[int(r)] = int(x)
+            keep = np.ones(len(c), dtype=bool)
+            keep[list(first_id)] = False
+
+            def why(k: int, first_id=first_id) -> str:
+                x = first_id[k]
+                n = counts[x]
+                return (
+                    f"robot id {x} has no log files here and is named in only {n} "
+                    f"line{'s' if n > 1 else ''} (a corrupted id?); skipped"
+                )
+
+            _report(issues_of[key], c, keep, why)
+            cols[key] = c.take(keep)
+
+    del named
+    # alg values are their origin's counter: inside the origin's window (+1: sent before
+    # the increment is logged).
+    for rid in robots:
+        c = cols.get((rid, "alg"))
+        if c is None or not len(c):
+            continue
+        value, origin = c["value"], c["origin"]
+        uniq, inverse = np.unique(origin, return_inverse=True)
+        bounds = [windows.get(int(o), (0, MAX_COUNTER - 1)) for o in uniq]
+        lo = np.array([b[0] for b in bounds], dtype=np.int64)[inverse]
+        hi = np.array([b[1] + 1 for b in bounds], dtype=np.int64)[inverse]
+        keep = (value >= lo) & (value <= hi)
+        _report(
+            issues_of[rid, "alg"],
+            c,
+            keep,
+            lambda k, value=value, origin=origin, lo=lo, hi=hi: (
+                f"value {value[k]:g} is out of range for robot {origin[k]}'s counters "
+                f"({lo[k]}–{hi[k]}); skipped"
+            ),
+        )
+        cols[rid, "alg"] = c.take(keep)
+
+    for issues in issues_of.values():
+        issues.close()
+    return _FieldParts(
+        directory=Path(directory),
+        files=files,
+        robots=robots,
+        path_of=path_of,
+        lines_of=lines_of,
+        tel={r: _tel_frame(cols[r, "tel"]) for r in robots if (r, "tel") in cols},
+        alg={r: _alg_frame(cols[r, "alg"]) for r in robots if (r, "alg") in cols},
+        rob={r: _rob_frame(cols[r, "rob"]) for r in robots if (r, "rob") in cols},
+        lej={r: cols[r, "lej"] for r in robots if (r, "lej") in cols},
+        unreadable=unreadable,
+    )
 
 
 def load_field_logs(
@@ -639,20 +1259,25 @@ def load_field_logs(
     """
     directory = Path(directory)
     if not directory.is_dir():
-        raise FileNotFoundError(f"{directory}: not a directory")
-    files = discover_field_logs(directory)
-    robots = tuple(sorted(int(r) for r in files["robot"].unique()))
-    path_of = {
-        (int(r), k): Path(p) for r, k, p in zip(files.robot, files.kind, files.path, strict=True)
-    }
+        raise LogError(f"{directory}: not a folder")
+    return _assemble(_read_field_dir(directory), start_steps, start_source)
+
+
+def _assemble(
+    parts: _FieldParts,
+    start_steps: Mapping[int, float] | pd.Series | None,
+    start_source: str,
+) -> FieldLogs:
+    """Place the ``alg`` lines, map ``lej`` lines to iterations, set the common clock."""
+    robots, path_of = parts.robots, parts.path_of
     tels, algs, robs, lejs, lej_lines, iters, place = [], [], [], [], [], [], []
     for rid in robots:
-        tel = read_tel(path_of[rid, "tel"], rid) if (rid, "tel") in path_of else None
+        tel = parts.tel.get(rid)
         if tel is not None:
             _check_tel(tel, path_of[rid, "tel"])
             tels.append(tel)
         base = _counter_base(tel) if tel is not None else 0
-        rob = read_rob(path_of[rid, "rob"], rid) if (rid, "rob") in path_of else None
+        rob = parts.rob.get(rid)
         if rob is not None:
             back = np.flatnonzero(np.diff(rob["counter"].to_numpy()) < 0)
             for k in back[:MAX_LINE_WARNINGS]:
@@ -663,7 +1288,7 @@ def load_field_logs(
                     int(rob["line"].iat[k + 1]),
                 )
             robs.append(rob)
-        alg = read_alg(path_of[rid, "alg"], rid) if (rid, "alg") in path_of else None
+        alg = parts.alg.get(rid)
         if alg is not None:
             if rob is not None:
                 it, direct, skipped = place_alg_lines(
@@ -693,21 +1318,35 @@ def load_field_logs(
                 )
             place.append((rid, len(alg), len(alg) - unplaced, skipped))
             algs.append(alg)
-        if (rid, "lej") in path_of:
-            ent, lines = read_lej(path_of[rid, "lej"], rid)
+        lines = None
+        if rid in parts.lej:
+            lej_path = path_of[rid, "lej"]
+            lej_cols = parts.lej[rid]
+            early = base + lej_cols["line"] - 1 < 0
+            if early.any():
+                _warn(
+                    f"{int(early.sum())} lej lines come before the robot's first iteration "
+                    f"(tel line 1 is counter {base}); skipped",
+                    lej_path,
+                    int(lej_cols["line"][early][0]),
+                )
+                lej_cols = lej_cols.take(~early)
+            ent, lines = _lej_frames(lej_cols)
             lejs.append(ent.assign(iteration=base + ent["line"] - 1))
-            lej_lines.append(lines.assign(iteration=base + lines["line"] - 1))
-            if tel is not None and len(lines) and len(tel):
-                n_tel = int(tel["line"].max())
-                n_lej = int(lines["line"].max())
-                if abs(n_tel - n_lej) > 1:
-                    _warn(
-                        f"lej has {n_lej} lines but tel has {n_tel}: one of them is "
-                        "incomplete; lej line n is taken as tel line n",
-                        path_of[rid, "lej"],
-                        min(n_tel, n_lej) + 1,
-                    )
-        iters.append((rid, tel, rob, lej_lines[-1] if (rid, "lej") in path_of else None, base))
+            lines = lines.assign(iteration=base + lines["line"] - 1)
+            lej_lines.append(lines)
+            n_tel = parts.lines_of.get((rid, "tel"), 0)
+            n_lej = parts.lines_of[rid, "lej"]
+            # tel is written first in a step, lej last: lej may lack tel's last line.
+            if n_tel and n_lej and not n_tel - 1 <= n_lej <= n_tel:
+                _warn(
+                    f"lej has {n_lej} lines but tel has {n_tel} (one line per iteration in "
+                    "both: lines were lost or duplicated); lej line n is taken as tel line n",
+                    lej_path,
+                    min(n_tel, n_lej) + 1,
+                )
+        _warn_past_tel(rid, tel, rob, lines, path_of)
+        iters.append((rid, tel, rob, lines, base))
 
     tel_df = _concat(tels, "tel")
     alg_df = _concat(algs, "alg")
@@ -726,9 +1365,9 @@ def load_field_logs(
         start = estimate_start_steps(alg_df, robots)
         source = "alg" if start.notna().any() else "none"
     logs = FieldLogs(
-        directory=directory,
+        directory=parts.directory,
         robots=robots,
-        files=files,
+        files=parts.files,
         tel=tel_df,
         alg=alg_df,
         rob=rob_df,
@@ -741,6 +1380,30 @@ def load_field_logs(
     )
     _warn_unsynchronised(logs, path_of)
     return logs
+
+
+def _warn_past_tel(rid, tel, rob, lej_lines, path_of) -> None:
+    """A rob or lej log reaching well past the tel log's last iteration is reported.
+
+    The robot's iterations run to the last of them (Table I counts every iteration in
+    between as lacking), so a corrupted late counter must not pass unnoticed.
+    """
+    if tel is None or tel.empty:
+        return
+    last = int(tel["counter"].iat[-1])
+    for kind, frame, column in (("rob", rob, "counter"), ("lej", lej_lines, "iteration")):
+        if frame is None or frame.empty:
+            continue
+        k = int(np.argmax(frame[column].to_numpy()))
+        reach = int(frame[column].iat[k])
+        if reach > last + 1:
+            _warn(
+                f"the {kind} log reaches iteration {reach}, {reach - last} after the tel "
+                f"log's last ({last}): the robot's iterations are taken to run to {reach} "
+                "(lines lost from tel, or a corrupted counter here)",
+                path_of[rid, kind],
+                int(frame["line"].iat[k]),
+            )
 
 
 _EMPTY_COLUMNS = {
@@ -854,18 +1517,18 @@ def _parse_rosbuzz(fields: list[str]):
     head = fields[:_ROSBUZZ_HEAD]
     ints = {}
     for k, what in ((0, "time_ns"), (8, "send_time_ns")):
-        if not _SIGNED_INT.match(head[k]):
-            raise _BadLine(f"{what} {head[k]!r} is not an integer")
-        ints[k] = int(head[k])
-    for k, what in (
-        (4, "robot count"),
-        (5, "neighbour count"),
-        (6, "incoming count"),
-        (7, "message number"),
-        (9, "outgoing size"),
+        ints[k] = _signed_int64(head[k], what)
+    for k, what, limit in (
+        (4, "robot count", MAX_ROBOT_ID),
+        (5, "neighbour count", MAX_ROBOT_ID),
+        (6, "incoming count", MAX_ROBOT_ID),
+        (7, "message number", _MAX_INT64),
+        (9, "outgoing size", _MAX_INT64),
     ):
-        ints[k] = _int(head[k], what)
-    lat, lon, alt = (_float(head[k], w) for k, w in ((1, "lat"), (2, "lon"), (3, "alt")))
+        ints[k] = _int(head[k], what, limit)
+    lat = _float(head[1], "lat", -90, 90)
+    lon = _float(head[2], "lon", -180, 180)
+    alt = _float(head[3], "alt", -MAX_DISTANCE_M, MAX_DISTANCE_M)
     n_nb, n_in = ints[5], ints[6]
     expected = _ROSBUZZ_HEAD + 4 * n_nb + 5 * n_in
     if len(fields) != expected:
@@ -878,25 +1541,22 @@ def _parse_rosbuzz(fields: list[str]):
         nbs.append(
             (
                 _int(f[0], "neighbour id"),
-                _float(f[1], "range"),
-                _float(f[2], "bearing"),
-                _float(f[3], "elevation"),
+                _float(f[1], "range", 0, MAX_DISTANCE_M),
+                _float(f[2], "bearing", -_MAX_ANGLE, _MAX_ANGLE),
+                _float(f[3], "elevation", -_MAX_ANGLE, _MAX_ANGLE),
             )
         )
     pks = []
     base = _ROSBUZZ_HEAD + 4 * n_nb
     for k in range(n_in):
         f = fields[base + 5 * k : base + 5 * k + 5]
-        for x, what in ((3, "sent_ns"), (4, "received_ns")):
-            if not _SIGNED_INT.match(f[x]):
-                raise _BadLine(f"packet {what} {f[x]!r} is not an integer")
         pks.append(
             (
                 _int(f[0], "sender id"),
-                _int(f[1], "message number"),
-                _int(f[2], "size"),
-                int(f[3]),
-                int(f[4]),
+                _int(f[1], "message number", _MAX_INT64),
+                _int(f[2], "size", _MAX_INT64),
+                _signed_int64(f[3], "packet sent_ns"),
+                _signed_int64(f[4], "packet received_ns"),
             )
         )
     head_row = (ints[0], lat, lon, alt, ints[4], n_nb, n_in, ints[7], ints[8], ints[9], head[10])
@@ -918,21 +1578,27 @@ _ROSBUZZ_STEP_COLUMNS = [
 ]
 
 
+def _rosbuzz_name(name: str) -> tuple[int, int] | None:
+    """(robot, log number) of a ``logger_<id>_<n>.log`` name with in-range numbers."""
+    match = _ROSBUZZ_NAME.match(name)
+    if match is None or len(match["id"]) > 10 or len(match["n"]) > 10:
+        return None
+    rid, n = int(match["id"]), int(match["n"])
+    return (rid, n) if rid <= MAX_ROBOT_ID and n <= MAX_ROBOT_ID else None
+
+
 def read_rosbuzz_log(path: Path | str, robot: int | None = None) -> RosbuzzLog:
     """One ``logger_<id>_<n>.log`` (see :class:`RosbuzzLog`; id and n from the name)."""
     path = Path(path)
-    match = _ROSBUZZ_NAME.match(path.name)
-    log_number = int(match["n"]) if match else 0
+    named = _rosbuzz_name(path.name)
+    log_number = named[1] if named else 0
     if robot is None:
-        if match is None:
-            raise ValueError(f"{path}: not a logger_<id>_<n>.log name; pass robot=")
-        robot = int(match["id"])
+        if named is None:
+            raise LogError(f"{path}: not a logger_<id>_<n>.log name; pass robot=")
+        robot = named[0]
     issues = _Issues(path)
-    lines = _lines(path, issues, _TAIL_F7)
-    if not lines and issues.count == 0:
-        _warn("empty file", path)
     steps, nbs, pks = [], [], []
-    for number, text in lines:
+    for number, text in _lines(path, issues, _TAIL_F7):
         try:
             head, nb, pk = _parse_rosbuzz(text.split(","))
         except _BadLine as exc:
@@ -942,6 +1608,8 @@ def read_rosbuzz_log(path: Path | str, robot: int | None = None) -> RosbuzzLog:
         steps.append((step, *head, number))
         nbs.extend((step, *e) for e in nb)
         pks.extend((step, *p) for p in pk)
+    if issues.readable and issues.lines == 0:
+        _warn("empty file", path)
     issues.close()
     step_df = pd.DataFrame(steps, columns=["step", *_ROSBUZZ_STEP_COLUMNS, "line"])
     nb_df = pd.DataFrame(
@@ -961,14 +1629,27 @@ def read_rosbuzz_log(path: Path | str, robot: int | None = None) -> RosbuzzLog:
 
 
 def load_rosbuzz_dir(directory: Path | str) -> RosbuzzLog | None:
-    """Every ``logger_<id>_<n>.log`` of a directory, concatenated (None if there is none)."""
-    paths = sorted(
-        Path(directory).glob("logger_*_*.log"),
-        key=lambda p: (
-            (int(m["id"]), int(m["n"])) if (m := _ROSBUZZ_NAME.match(p.name)) else (-1, -1)
-        ),
-    )
-    logs = [read_rosbuzz_log(p) for p in paths if _ROSBUZZ_NAME.match(p.name)]
+    """Every ``logger_<id>_<n>.log`` of a directory, concatenated (None if there is none).
+
+    Names with out-of-range numbers and anything that is not a regular file are
+    reported and skipped.
+    """
+    directory = Path(directory)
+    found = []
+    for name in _list_dir(directory):
+        if not _ROSBUZZ_NAME.match(name):
+            continue
+        path = directory / name
+        named = _rosbuzz_name(name)
+        if named is None:
+            _warn(f"robot id or log number out of range (at most {MAX_ROBOT_ID}); ignored", path)
+            continue
+        problem = _regular_file(path)
+        if problem is not None:
+            _warn(f"{problem}; ignored", path)
+            continue
+        found.append((named, path))
+    logs = [read_rosbuzz_log(path) for _, path in sorted(found)]
     if not logs:
         return None
     return RosbuzzLog(
@@ -1010,9 +1691,8 @@ class RunData:
     @property
     def nominal_rate_hz(self) -> float:
         """The loop rate the robots aim at (scenario ``loop_rate_hz``; 10 Hz for the field)."""
-        if self.scenario and "loop_rate_hz" in self.scenario:
-            return float(self.scenario["loop_rate_hz"])
-        return 10.0
+        rate = _loop_rate(self.scenario)
+        return 10.0 if rate is None else rate
 
     @property
     def period_s(self) -> float:
@@ -1030,20 +1710,185 @@ class RunData:
         return tuple(sorted(ids))
 
 
+def _loop_rate(scenario) -> float | None:
+    """The scenario's ``loop_rate_hz`` when it is a usable rate (0 < rate ≤ 10 kHz)."""
+    if not isinstance(scenario, dict):
+        return None
+    rate = scenario.get("loop_rate_hz")
+    if isinstance(rate, bool) or not isinstance(rate, int | float):
+        return None
+    rate = float(rate)
+    return rate if math.isfinite(rate) and 0 < rate <= 1e4 else None
+
+
 def is_run_dir(path: Path | str) -> bool:
     """Whether ``path`` looks like a ``swarmlink run`` directory."""
     path = Path(path)
-    return any((path / name).exists() for name in ("summary.json", "truth.parquet"))
+    return any(os.path.lexists(path / name) for name in ("summary.json", "truth.parquet"))
 
 
-def _read_parquet(path: Path) -> pd.DataFrame | None:
-    if not path.exists():
+#: Columns of truth.parquet the analysis uses, by kind (see swarmlink.logs.rundir).
+_TRUTH_COLUMNS = {
+    "step": "int",
+    "robot": "int",
+    "time_s": "float",
+    "x_m": "float",
+    "y_m": "float",
+    "z_m": "float",
+    "lat": "float",
+    "lon": "float",
+    "alive": "bool",
+    "lambda2_est": "float",
+    "lambda2_true": "float",
+    "components": "int",
+}
+_LINKS_COLUMNS = {
+    "step": "int",
+    "sender": "int",
+    "receiver": "int",
+    "distance_m": "float",
+    "delivered": "bool",
+}
+#: A Parquet file may not declare more than this many times its size in data (corrupt
+#: metadata must not become a huge allocation); compressed run tables stay far below.
+_PARQUET_MAX_EXPANSION = 256
+
+
+def _parquet_table(path: Path) -> pd.DataFrame:
+    """A Parquet file as a DataFrame; any problem → ``ValueError`` with a one-line reason."""
+    import pyarrow.parquet as pq
+
+    problem = _regular_file(path)
+    if problem is not None:
+        raise ValueError(problem)
+    try:
+        handle = pq.ParquetFile(path)
+        meta = handle.metadata
+        declared = sum(meta.row_group(k).total_byte_size for k in range(meta.num_row_groups))
+        size = path.stat().st_size
+        if declared > _PARQUET_MAX_EXPANSION * size + (64 << 20):
+            raise ValueError(f"declares {declared} bytes of data in {size} bytes (corrupt)")
+        return handle.read().to_pandas()
+    except ValueError:
+        raise
+    except Exception as exc:  # pyarrow raises many kinds: a truncated file, not Parquet …
+        text = " ".join(str(exc).split())[:200]
+        raise ValueError(f"{exc.__class__.__name__}: {text}") from None
+
+
+def _check_columns(df: pd.DataFrame, columns: Mapping[str, str]) -> None:
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise ValueError(f"missing columns {', '.join(missing)}")
+    for name, kind in columns.items():
+        col = df[name]
+        ok = {
+            "int": pd.api.types.is_integer_dtype(col),
+            "float": pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col),
+            "bool": pd.api.types.is_bool_dtype(col),
+        }[kind]
+        if not ok:
+            raise ValueError(f"column {name} has type {col.dtype}, not {kind}")
+
+
+def _check_truth(df: pd.DataFrame) -> None:
+    """Values a simulator run can hold (ValueError naming the first that is not)."""
+    _check_columns(df, _TRUTH_COLUMNS)
+
+    def bad(name: str, ok: np.ndarray, what: str) -> None:
+        if not np.all(ok):
+            k = int(np.flatnonzero(~ok)[0])
+            raise ValueError(f"row {k}: {name} = {df[name].iat[k]!r} is not {what}")
+
+    step, robot = df["step"].to_numpy(), df["robot"].to_numpy()
+    bad("step", (step >= 0) & (step <= 2**31 - 1), "a step (0 to 2**31 − 1)")
+    bad("robot", (robot >= 0) & (robot <= MAX_ROBOT_ID), f"a robot id (0 to {MAX_ROBOT_ID})")
+    limits = {
+        "time_s": (0, 1e10),
+        "x_m": (-MAX_DISTANCE_M, MAX_DISTANCE_M),
+        "y_m": (-MAX_DISTANCE_M, MAX_DISTANCE_M),
+        "z_m": (-MAX_DISTANCE_M, MAX_DISTANCE_M),
+        "lat": (-90, 90),
+        "lon": (-180, 180),
+    }
+    for name, (lo, hi) in limits.items():
+        v = df[name].to_numpy(dtype=np.float64)
+        bad(name, np.isfinite(v) & (v >= lo) & (v <= hi), f"a finite value in [{lo:g}, {hi:g}]")
+    lam = df["lambda2_true"].to_numpy(dtype=np.float64)
+    bad("lambda2_true", ~np.isinf(lam), "finite (or NaN)")
+    bad("components", df["components"].to_numpy() >= -1, "a component count (or −1)")
+    if df.duplicated(["robot", "step"]).any():
+        k = int(np.flatnonzero(df.duplicated(["robot", "step"]).to_numpy())[0])
+        raise ValueError(
+            f"row {k}: robot {df['robot'].iat[k]} has two rows for step {df['step'].iat[k]}"
+        )
+
+
+def _read_truth(path: Path) -> pd.DataFrame | None:
+    """``truth.parquet`` checked (LogError naming the file: unreadable, not a truth table)."""
+    if not os.path.lexists(path):
         return None
     try:
-        return pd.read_parquet(path)
-    except Exception as exc:  # a run killed mid-write leaves a file without its footer
-        _warn(f"unreadable Parquet file ({exc.__class__.__name__}: {exc}); ignored", path)
+        df = _parquet_table(path)
+        _check_truth(df)
+    except ValueError as exc:
+        raise LogError(
+            f"{path}: not a readable swarmlink truth table ({exc}); to analyse the field logs "
+            f"alone: swarmlink analyze {path.parent / 'field'}"
+        ) from None
+    return df
+
+
+def _read_parquet(path: Path, columns: Mapping[str, str] | None = None) -> pd.DataFrame | None:
+    """A secondary run table (radio, links): any problem is a warning and None."""
+    if not os.path.lexists(path):
         return None
+    try:
+        df = _parquet_table(path)
+        if columns is not None:
+            _check_columns(df, columns)
+    except ValueError as exc:  # a run killed mid-write leaves a file without its footer
+        _warn(f"unreadable Parquet file ({exc}); ignored", path)
+        return None
+    return df
+
+
+def _clean_links(links: pd.DataFrame | None, path: Path) -> pd.DataFrame | None:
+    if links is None:
+        return None
+    dist = links["distance_m"].to_numpy(dtype=np.float64)
+    ok = np.isfinite(dist) & (dist >= 0) & (dist <= MAX_DISTANCE_M)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        _warn(
+            f"{int((~ok).sum())} rows with a distance that is not a distance (first: row {k}, "
+            f"{dist[k]!r}); ignored",
+            path,
+        )
+        links = links[ok].reset_index(drop=True)
+    return links
+
+
+def _read_text(path: Path) -> str | None:
+    """A small text file of a run directory (None with a warning when unreadable)."""
+    if not os.path.lexists(path):
+        return None
+    problem = _regular_file(path)
+    if problem is None and path.stat().st_size > 16 << 20:
+        problem = "larger than 16 MiB"
+    if problem is not None:
+        _warn(f"{problem}; ignored", path)
+        return None
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+        _warn(f"unreadable ({reason}); ignored", path)
+        return None
+
+
+#: Start steps tried when aligning one robot's tel log on the truth (beyond: not aligned).
+MAX_ALIGN_CANDIDATES = 200_000
 
 
 def align_tel_to_truth(tel: pd.DataFrame, truth: pd.DataFrame) -> pd.Series:
@@ -1053,36 +1898,51 @@ def align_tel_to_truth(tel: pd.DataFrame, truth: pd.DataFrame) -> pd.Series:
     mean squared horizontal gap between ``tel`` (lat, lon) at counter *c* and the truth
     position at step *s + c* is computed; the minimum wins. Positions are compared in
     metres (equirectangular). Robots without ``tel`` rows or truth get NaN; a robot that
-    never moves (no unique best start) gets NaN and a warning.
+    never moves (no unique best start) gets NaN and a warning. Truth steps are looked up
+    among the recorded ones (memory follows the rows, not the step values); more than
+    :data:`MAX_ALIGN_CANDIDATES` candidate starts: NaN and a warning.
     """
     out = {}
+    metres = np.pi / 180 * 6_371_000.0
     for rid, t in tel.groupby("robot"):
         tr = truth[truth["robot"] == rid].sort_values("step")
-        if tr.empty:
+        if tr.empty or t.empty:
             out[rid] = np.nan
             continue
-        steps = tr["step"].to_numpy()
-        lat_t = np.full(steps.max() + 1, np.nan)
-        lon_t = np.full(steps.max() + 1, np.nan)
-        lat_t[steps], lon_t[steps] = tr["lat"].to_numpy(), tr["lon"].to_numpy()
-        counter = t["counter"].to_numpy()
-        n_cand = lat_t.size - int(counter.max())
+        steps = tr["step"].to_numpy(dtype=np.int64)
+        lat_s = tr["lat"].to_numpy(dtype=np.float64)
+        lon_s = tr["lon"].to_numpy(dtype=np.float64)
+        counter = t["counter"].to_numpy(dtype=np.int64)
+        n_cand = int(steps[-1]) + 1 - int(counter.max())
         if n_cand <= 0:
+            out[rid] = np.nan
+            continue
+        if n_cand > MAX_ALIGN_CANDIDATES:
+            _warn(
+                f"robot {rid}: {n_cand} candidate start steps to align its tel log on the "
+                f"truth (more than {MAX_ALIGN_CANDIDATES}); not aligned"
+            )
             out[rid] = np.nan
             continue
         pick = np.linspace(0, counter.size - 1, min(counter.size, 600)).astype(np.int64)
         c = counter[pick]
         lat, lon = t["lat"].to_numpy()[pick], t["lon"].to_numpy()[pick]
-        cand = np.arange(n_cand)
-        cos = np.cos(np.radians(np.nanmean(lat_t)))
-        err = np.empty(n_cand)
+        cos = np.cos(np.radians(float(lat_s.mean())))
+        err = np.full(n_cand, np.inf)
         for lo in range(0, n_cand, 256):
-            idx = cand[lo : lo + 256, None] + c[None, :]
-            dn = (lat_t[idx] - lat) * (np.pi / 180 * 6_371_000.0)
-            de = (lon_t[idx] - lon) * (np.pi / 180 * 6_371_000.0 * cos)
-            err[lo : lo + 256] = np.nanmean(dn**2 + de**2, axis=1)
-        best = int(np.nanargmin(err))
-        if np.sum(err <= err[best] + 1e-9) > 1:
+            idx = np.arange(lo, min(lo + 256, n_cand))[:, None] + c[None, :]
+            pos = np.minimum(np.searchsorted(steps, idx), steps.size - 1)
+            hit = steps[pos] == idx
+            dn = (lat_s[pos] - lat) * metres
+            de = (lon_s[pos] - lon) * (metres * cos)
+            sq = np.where(hit, dn**2 + de**2, 0.0).sum(axis=1)
+            n_hit = hit.sum(axis=1)
+            err[lo : lo + 256] = np.where(n_hit > 0, sq / np.maximum(n_hit, 1), np.inf)
+        best = int(np.argmin(err))
+        if not np.isfinite(err[best]):
+            _warn(f"robot {rid}: no truth step matches its tel log; not aligned")
+            out[rid] = np.nan
+        elif np.sum(err <= err[best] + 1e-9) > 1:
             _warn(f"robot {rid} never moves: its tel log cannot be aligned on the truth")
             out[rid] = np.nan
         else:
@@ -1093,43 +1953,52 @@ def align_tel_to_truth(tel: pd.DataFrame, truth: pd.DataFrame) -> pd.Series:
 
 
 def load_run(run_dir: Path | str) -> RunData:
-    """Read a ``swarmlink run`` directory (missing parts are None; see :class:`RunData`)."""
+    """Read a ``swarmlink run`` directory (missing parts are None; see :class:`RunData`).
+
+    An unreadable or corrupt ``truth.parquet`` (not Parquet, truncated, wrong columns,
+    values no run can hold) raises :class:`~swarmlink.errors.LogError` naming it; an
+    unreadable ``scenario.toml``, ``summary.json``, ``radio.parquet`` or
+    ``links.parquet`` is a warning and left out.
+    """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"{run_dir}: not a directory")
+        raise LogError(f"{run_dir}: not a folder")
     scenario = summary = None
-    if (run_dir / "scenario.toml").exists():
+    text = _read_text(run_dir / "scenario.toml")
+    if text is not None:
         try:
-            scenario = tomllib.loads((run_dir / "scenario.toml").read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            scenario = tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, RecursionError) as exc:
             _warn(f"unreadable scenario ({exc}); ignored", run_dir / "scenario.toml")
-    if (run_dir / "summary.json").exists():
+    if scenario is not None and "loop_rate_hz" in scenario and _loop_rate(scenario) is None:
+        _warn(
+            f"loop_rate_hz = {scenario['loop_rate_hz']!r} is not a loop rate; 10 Hz assumed",
+            run_dir / "scenario.toml",
+        )
+    text = _read_text(run_dir / "summary.json")
+    if text is not None:
         try:
-            summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            _warn(f"unreadable summary ({exc}); ignored", run_dir / "summary.json")
-    truth = _read_parquet(run_dir / "truth.parquet")
+            summary = json.loads(text)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            reason = exc.__class__.__name__
+            _warn(f"unreadable summary ({reason}); ignored", run_dir / "summary.json")
+        if summary is not None and not isinstance(summary, dict):
+            _warn("not a JSON object; ignored", run_dir / "summary.json")
+            summary = None
+    truth = _read_truth(run_dir / "truth.parquet")
     radio = _read_parquet(run_dir / "radio.parquet")
-    links = _read_parquet(run_dir / "links.parquet")
+    links = _clean_links(
+        _read_parquet(run_dir / "links.parquet", _LINKS_COLUMNS), run_dir / "links.parquet"
+    )
     field_logs = None
     field_dir = run_dir / "field"
     if field_dir.is_dir():
+        parts = _read_field_dir(field_dir)
         start = None
         if truth is not None:
-            with warnings.catch_warnings():
-                # The tel files are read again (and reported) by load_field_logs.
-                warnings.simplefilter("ignore", LogWarning)
-                files = discover_field_logs(field_dir)
-                tel = _concat(
-                    [
-                        read_tel(p, int(r))
-                        for r, k, p in zip(files.robot, files.kind, files.path, strict=True)
-                        if k == "tel"
-                    ],
-                    "tel",
-                )
+            tel = parts.all_tel()
             start = align_tel_to_truth(tel, truth) if len(tel) else None
-        field_logs = load_field_logs(field_dir, start_steps=start, start_source="truth")
+        field_logs = _assemble(parts, start, "truth")
         missing = field_logs.start_step.isna()
         if start is not None and missing.any():
             # Robots the truth could not place: the alg estimate, shifted onto the truth
@@ -1141,6 +2010,11 @@ def load_run(run_dir: Path | str) -> RunData:
                 field_logs.start_step = field_logs.start_step.fillna(fill)
                 field_logs.start_source = "truth+alg"
     rosbuzz = load_rosbuzz_dir(run_dir / "rosbuzz") if (run_dir / "rosbuzz").is_dir() else None
+    if truth is None and links is None and field_logs is None and rosbuzz is None:
+        raise LogError(
+            f"{run_dir}: a run directory with nothing to analyse (no truth.parquet, "
+            "links.parquet, field/ or rosbuzz/ logs)"
+        )
     return RunData(
         directory=run_dir,
         kind="run",
@@ -1154,25 +2028,55 @@ def load_run(run_dir: Path | str) -> RunData:
     )
 
 
+def _check_source(path: Path) -> None:
+    """LogError unless ``path`` is a folder that can be read."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror or exc}") from None
+    if not stat.S_ISDIR(mode):
+        raise LogError(
+            f"{path}: not a folder (give a run directory or a folder of field logs, "
+            "<lat>-<lon>-{alg,rob,lej,tel}-<id>.csv)"
+        )
+
+
 def load(path: Path | str) -> RunData:
     """A run directory, or a plain directory of field CSV logs (and ROSBuzz logs).
 
     Field logs alone (real drone logs: no truth) give ``kind = "field"``; ROSBuzz logs
-    are looked for in the same folder and in a ``rosbuzz/`` subfolder.
+    are looked for in the same folder and in a ``rosbuzz/`` subfolder. A path that is
+    not a readable folder, or a folder with nothing to analyse (no log names, or logs
+    without a single valid line), raises :class:`~swarmlink.errors.LogError`.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"{path}: not a directory")
+    _check_source(path)
     if is_run_dir(path):
         return load_run(path)
-    has_csv = any(parse_field_log_name(p.name) for p in path.glob("*.csv"))
+    names = _list_dir(path)
+    has_csv = any(_FIELD_NAME.match(n) for n in names)
     rosbuzz = load_rosbuzz_dir(path)
     if rosbuzz is None and (path / "rosbuzz").is_dir():
         rosbuzz = load_rosbuzz_dir(path / "rosbuzz")
     if not has_csv and rosbuzz is None:
-        raise FileNotFoundError(
-            f"{path}: no run directory (summary.json, truth.parquet), no "
-            "<lat>-<lon>-<kind>-<id>.csv field logs and no logger_<id>_<n>.log files"
+        raise LogError(
+            f"{path}: no field logs (<lat>-<lon>-{{alg,rob,lej,tel}}-<id>.csv), no ROSBuzz "
+            "logs (logger_<id>_<n>.log) and no run directory (truth.parquet, summary.json)"
         )
-    logs = load_field_logs(path) if has_csv else None
+    logs = None
+    if has_csv:
+        parts = _read_field_dir(path)
+        if not parts.valid_lines and (rosbuzz is None or rosbuzz.steps.empty):
+            n = len(parts.path_of)
+            if n == 0:
+                raise LogError(
+                    f"{path}: no usable field log (every <lat>-<lon>-<kind>-<id>.csv is "
+                    "refused: see the warnings)"
+                )
+            raise LogError(
+                f"{path}: no valid line in {n} field log file{'s' if n != 1 else ''} "
+                f"({parts.unreadable} unreadable; the others empty or corrupt: see the "
+                "warnings)"
+            )
+        logs = _assemble(parts, None, "truth")
     return RunData(directory=path, kind="field", field=logs, rosbuzz=rosbuzz)
