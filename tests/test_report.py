@@ -296,3 +296,19 @@ def test_duplicated_tel_line_analyses_like_the_clean_logs(tmp_path):
         assert result.metrics[name].equals(clean.metrics[name]), name
     doc = json.loads(result.paths["metrics_json"].read_text())
     assert any("duplicated line" in w for w in doc["warnings"])
+
+
+def test_a_new_analysis_never_mixes_with_an_earlier_report(tmp_path):
+    from swarmlink.analysis.report import FIGURE_NAMES
+    from swarmlink.sim.run import run_scenario
+    from swarmlink.sim.scenario import load_scenario
+
+    run = tmp_path / "run"
+    run_scenario(load_scenario("field-study", ["duration_s=10"]), run, progress=False)
+    _analyze(run, tmp_path / "rep")
+    assert (tmp_path / "rep" / "trajectories.png").is_file()
+    (tmp_path / "rep" / "notes.txt").write_text("mine")
+    _analyze(run, tmp_path / "rep", make_figures=False)
+    left = sorted(p.name for p in (tmp_path / "rep").iterdir())
+    assert not [name for name in left if name.split(".")[0] in FIGURE_NAMES]
+    assert "notes.txt" in left and "report.html" in left

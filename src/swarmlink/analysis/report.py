@@ -148,6 +148,19 @@ def _compute(data: RunData) -> tuple[dict[str, pd.DataFrame], pd.DataFrame, dict
     return tables, t1, summary
 
 
+#: Every file a report folder may hold: the tables and each figure as PNG and PDF.
+#: An analysis removes the ones an earlier analysis left there before it writes, so a
+#: report never mixes with an older one (e.g. figures kept after ``--no-figures``).
+REPORT_FILES = ("table1.csv", "metrics.json", "report.md", "report.html")
+FIGURE_NAMES = ("trajectories", "timing", "alg", "neighbors", "lej", "delivery", "lambda2")
+
+
+def _clear_earlier_report(out: Path) -> None:
+    names = [*REPORT_FILES, *(f"{f}{ext}" for f in FIGURE_NAMES for ext in (".png", ".pdf"))]
+    for name in names:
+        (out / name).unlink(missing_ok=True)
+
+
 def _plot_all(data: RunData, out_dir: Path) -> dict[str, list[Path]]:
     jobs = {
         "trajectories": lambda stem: figures.plot_trajectories(data, stem),
@@ -196,6 +209,7 @@ def analyze(
             data = load(run_dir)
             try:  # only once there is something to report
                 out.mkdir(parents=True, exist_ok=True)
+                _clear_earlier_report(out)
             except OSError as exc:
                 raise LogError(
                     f"{out}: cannot create the report folder ({exc.strerror or exc}); choose "
