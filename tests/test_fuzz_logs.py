@@ -34,6 +34,7 @@ import pandas as pd
 import pytest
 
 from swarmlink.analysis import analyze
+from swarmlink.analysis.metrics import TABLE1_COLUMNS
 from swarmlink.errors import SwarmlinkError
 from swarmlink.logs.readers import LogWarning
 
@@ -468,15 +469,7 @@ def run_case(seed: int, base: Path, workdir: Path, figures: bool = False, mutati
     assert not _no_inf(result), f"{where}: {_no_inf(result)}"
     json.loads(result.paths["metrics_json"].read_text(), parse_constant=lambda c: pytest.fail(c))
     table1 = pd.read_csv(result.paths["table1_csv"])
-    assert list(table1.columns) == [
-        "robot",
-        "neighbor_a",
-        "neighbor_b",
-        "lacking_a",
-        "lacking_b",
-        "corr_ab",
-        "lacking_all",
-    ]
+    assert list(table1.columns) == TABLE1_COLUMNS
     ratios = table1[["lacking_a", "lacking_b", "lacking_all"]].to_numpy(dtype=float)
     assert np.all((ratios >= 0) & (ratios <= 1)), where
     if len(chosen) == 1 and chosen[0] in LOCAL_MUTATIONS:
