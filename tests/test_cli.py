@@ -41,4 +41,4 @@ def test_run_writes_a_run_directory(tmp_path):
 def test_analyze_missing_directory(tmp_path):
     result = runner.invoke(app, ["analyze", str(tmp_path / "nope")])
     assert result.exit_code == 2
-    assert "no such directory" in result.output
+    assert "No such file or directory" in result.output

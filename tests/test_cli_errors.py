@@ -195,3 +195,78 @@ def test_demo_replaces_its_own_earlier_run(tmp_path, monkeypatch):
     run_scenario(sc, tmp_path / "d", progress=False)
     run_scenario(sc, tmp_path / "d", progress=False, force=True)
     assert (tmp_path / "d" / "summary.json").is_file()
+
+
+# ----------------------------------------------------------- found by adversarial testing
+
+SCRIPTS = {
+    "mutates_after_broadcast": (
+        "class S:\n    def step(self, robot):\n        d = {'a': 1}\n"
+        "        robot.neighbors.broadcast('t', d)\n        d['b'] = True\n"
+    ),
+    "sys_exit": "import sys\nclass S:\n    def step(self, robot):\n        sys.exit(0)\n",
+    "exit_at_import": "raise SystemExit(0)\nclass S:\n    def step(self, robot):\n        pass\n",
+    "base_exception": (
+        "class E(BaseException):\n    pass\nclass S:\n    def step(self, robot):\n"
+        "        raise E('custom base')\n"
+    ),
+    "unprintable": (
+        "class X(Exception):\n    def __str__(self):\n        raise RuntimeError('no')\n"
+        "class S:\n    def step(self, robot):\n        raise X()\n"
+    ),
+    "getattr_raises": (
+        "class S:\n    def __getattr__(self, n):\n        raise RuntimeError('x')\n"
+        "    def step(self, robot):\n        pass\n"
+    ),
+    "setattr_raises": (
+        "class S:\n    def __setattr__(self, n, v):\n        raise RuntimeError('x')\n"
+        "    def step(self, robot):\n        pass\n"
+    ),
+    "private_outbox": (
+        "class S:\n    def step(self, robot):\n"
+        "        robot.neighbors._outbox.append((5, object()))\n"
+    ),
+    "string_id": (
+        "class S:\n    def step(self, robot):\n        robot.id = 'evil'\n"
+        "        robot.neighbors.broadcast('t', 1)\n"
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_a_misbehaving_script_is_one_error_line(tmp_path, name):
+    script = tmp_path / f"{name}.py"
+    script.write_text(SCRIPTS[name])
+    args = ["run", "khepera-lab", "--set", "mode=script", "--set", f'script="{script}:S"']
+    result = runner.invoke(app, [*args, *SHORT, "--out", str(tmp_path / "out")])
+    # Buzz serializes at broadcast (a later change is not sent); packets carry the
+    # robot's real id whatever the script writes into robot.id: both simply run.
+    if name in ("mutates_after_broadcast", "string_id"):
+        assert result.exit_code == 0, result.output
+        return
+    assert result.exit_code == 2, result.output
+    (line,) = lines(result.output)
+    assert line.startswith("error: script") and "Traceback" not in result.output
+
+
+def test_a_huge_finite_velocity_saturates_to_v_max():
+    from swarmlink.law.combined import saturate
+
+    v = saturate(np.array([[1e200, -1e200, 1e200], [1e308, 1e308, 0.0], [0.1, 0, 0]]), 2.0)
+    assert np.allclose(np.linalg.norm(v[:2], axis=1), 2.0)
+    assert np.allclose(v[0], 2.0 / np.sqrt(3) * np.array([1, -1, 1]))
+    assert np.array_equal(v[2], [0.1, 0, 0])
+
+
+def test_a_path_too_long_is_one_error_line(tmp_path):
+    long = str(tmp_path / ("a" * 300))
+    for args in (["run", "khepera-lab", *SHORT, "--out", long], ["analyze", long]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, result.output
+        assert len(lines(result.output)) == 1 and lines(result.output)[0].startswith("error:")
+
+
+def test_a_scenario_file_with_a_utf8_bom_loads(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbfseed = 3\n")
+    assert load_scenario(path).seed == 3

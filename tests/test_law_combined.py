@@ -34,7 +34,8 @@ velocities = arrays(
 @given(u=velocities, v_max=st.one_of(st.just(0.0), st.floats(1e-6, 1e3)))
 def test_saturate_invariants(u, v_max):
     out = saturate(u, v_max)
-    norms, out_norms = np.linalg.norm(u, axis=1), np.linalg.norm(out, axis=1)
+    # hypot does not underflow: ‖(3e-282, 3e-282)‖ is not 0 (saturate does not round it so)
+    norms, out_norms = np.hypot.reduce(u, axis=1), np.hypot.reduce(out, axis=1)
     assert out.shape == u.shape and np.all(np.isfinite(out))
     assert np.all(out_norms <= v_max * (1 + 1e-12))
     within = norms <= v_max

@@ -695,3 +695,53 @@ def test_truth_step_far_away_does_not_allocate(sim_run, tmp_path):
     # That robot's start comes from the alg estimate, the others from the truth.
     assert data.field.start_source == "truth+alg"
     assert data.field.start_step.to_dict() == sim_run.field.start_step.to_dict()
+
+
+# ----------------------------------------------------------- found by adversarial testing
+
+
+@pytest.fixture(scope="module")
+def field_run(tmp_path_factory):
+    from swarmlink.sim.run import run_scenario
+    from swarmlink.sim.scenario import load_scenario
+
+    out = tmp_path_factory.mktemp("adv") / "fs"
+    run_scenario(load_scenario("field-study", ["duration_s=10"]), out, progress=False)
+    return out
+
+
+def test_thousands_of_phantom_senders_are_bad_lines_not_robots(field_run, tmp_path):
+    import shutil
+
+    from swarmlink.logs.readers import max_unlogged_robots
+
+    folder = tmp_path / "field"
+    shutil.copytree(field_run / "field", folder)
+    rob = sorted(folder.glob("*-rob-24.csv"))[0]
+    out = []
+    for k, line in enumerate(rob.read_text().splitlines()):
+        out.append(line)
+        if 5 <= k < 25:  # 20 lines name each of 1000 made-up senders
+            counter = line.split(",")[2]
+            out += [f"24,{1000 + j},{counter},,,24" for j in range(1000)]
+    rob.write_text("\n".join(out) + "\n")
+    with warnings.catch_warnings(record=True) as caught:  # was: no end (quadratic)
+        warnings.simplefilter("always")
+        data = load(folder)
+    assert len(data.robots) <= 3 + max_unlogged_robots(3)
+    assert any("rob-24.csv" in str(w.message) for w in caught)
+
+
+def test_a_truth_parquet_of_another_run_is_refused(field_run, tmp_path):
+    import shutil
+
+    from swarmlink.sim.run import run_scenario
+    from swarmlink.sim.scenario import load_scenario
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(field_run, mixed)
+    other = tmp_path / "other"
+    run_scenario(load_scenario("ghedini-2017", ["duration_s=1"]), other, progress=False)
+    shutil.copy(other / "truth.parquet", mixed / "truth.parquet")
+    with pytest.raises(LogError, match="different runs"):
+        load(mixed)

@@ -244,10 +244,7 @@ def analyze(
     """Analyse logs: Table I, message counts and recentness, distances, report files."""
     from swarmlink.analysis import analyze as run_analysis
     from swarmlink.analysis import print_summary
-    from swarmlink.errors import LogError
 
-    if not directory.exists():
-        raise LogError(f"{directory}: no such directory")
     result = run_analysis(directory, out, make_figures=not no_figures)
     print_summary(result, console)
     console.print(f"report: [bold]{result.paths.get('report_html', result.out_dir)}[/bold]")

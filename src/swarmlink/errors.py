@@ -9,7 +9,7 @@ where its traceback was written (see :mod:`swarmlink.cli`).
 
 from __future__ import annotations
 
-__all__ = ["LogError", "RunDirError", "SwarmlinkError", "SwarmlinkWarning"]
+__all__ = ["LogError", "RunDirError", "ScriptError", "SwarmlinkError", "SwarmlinkWarning"]
 
 
 class SwarmlinkError(Exception):
@@ -31,3 +31,23 @@ class RunDirError(SwarmlinkError, ValueError):
 class SwarmlinkWarning(UserWarning):
     """Something the user should know that does not stop the command (shown as a
     ``warning:`` line by the command line)."""
+
+
+class ScriptError(SwarmlinkError, RuntimeError):
+    """A user script (``mode = "script"``) that failed while the run was going.
+
+    The message is one line naming the script, the robot, the simulated time and what
+    the script raised (the original exception is the ``__cause__``).
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
+
+
+def describe_exception(exc: BaseException) -> str:
+    """``Type: message`` of any exception, even one whose ``__str__`` raises."""
+    try:
+        text = str(exc)
+    except Exception:
+        text = "(its message cannot be shown)"
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -102,9 +102,13 @@ def saturate(u: ArrayLike, v_max_mps: float | None) -> NDArray[np.float64]:
         return vel
     if not (v_max_mps >= 0):
         raise ValueError(f"v_max_mps must be >= 0, inf or None, got {v_max_mps}")
-    norm = np.linalg.norm(vel, axis=1)
-    over = norm > v_max_mps
-    vel[over] *= (v_max_mps / norm[over])[:, None]
+    # ‖row‖ via the row scaled by its largest entry: a huge but finite command (1e200)
+    # would overflow the norm to inf and be "saturated" to zero.
+    scale = np.max(np.abs(vel), axis=1) if vel.shape[1] else np.zeros(vel.shape[0])
+    unit = vel / np.where(scale > 0, scale, 1.0)[:, None]
+    unit_norm = np.linalg.norm(unit, axis=1)
+    over = scale > v_max_mps / np.where(unit_norm > 0, unit_norm, 1.0)
+    vel[over] = unit[over] * (v_max_mps / unit_norm[over])[:, None]
     return vel
 
 

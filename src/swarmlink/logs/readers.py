@@ -141,6 +141,13 @@ MAX_COUNTER = 2**24
 COUNTER_SLACK = 1000
 #: Lines that must name an id without log files for it to count as a robot.
 MIN_UNLOGGED_REFERENCES = 10
+
+
+def max_unlogged_robots(logged: int) -> int:
+    """Most robots without log files counted as robots of the experiment (lost logs)."""
+    return max(logged, 8)
+
+
 #: Largest distance in a neighbour table or ROSBuzz log (half the Earth's circumference).
 MAX_DISTANCE_M = 2.1e7
 _MAX_ANGLE = 2 * np.pi + 1e-3
@@ -1179,9 +1186,13 @@ def _read_field_dir(directory: Path) -> _FieldParts:
             pairs = np.unique(np.stack([rows[unknown], ids[unknown]]), axis=1)
             for x, n in zip(*np.unique(pairs[1], return_counts=True), strict=True):
                 counts[int(x)] = counts.get(int(x), 0) + int(n)
-    stray = np.asarray(
-        sorted(x for x, n in counts.items() if n < MIN_UNLOGGED_REFERENCES), dtype=np.int64
-    )
+    # At most MAX_UNLOGGED_ROBOTS(known) lost robots, the most named first: thousands of
+    # "lost" robots are a corrupted file, and each would add rows to Table I.
+    lost = sorted(
+        (x for x, n in counts.items() if n >= MIN_UNLOGGED_REFERENCES),
+        key=lambda x: (-counts[x], x),
+    )[: max_unlogged_robots(len(known))]
+    stray = np.asarray(sorted(x for x in counts if x not in set(lost)), dtype=np.int64)
     if stray.size:
         for key, c in cols.items():
             rows, ids = named[key]
@@ -1891,6 +1902,20 @@ def _read_text(path: Path) -> str | None:
 MAX_ALIGN_CANDIDATES = 200_000
 
 
+def _check_same_run(parts, truth: pd.DataFrame, run_dir: Path) -> None:
+    """LogError when the field logs' robots are not robots of ``truth.parquet``: the
+    files come from different runs, and aligning them would report another run."""
+    logged = sorted({int(r) for r in parts.robots}) if hasattr(parts, "robots") else []
+    true_ids = {int(r) for r in pd.unique(truth["robot"])}
+    alien = [r for r in logged if r not in true_ids]
+    if alien:
+        shown = ", ".join(str(r) for r in alien[:5]) + (", …" if len(alien) > 5 else "")
+        raise LogError(
+            f"{run_dir}: the field logs name robots ({shown}) that truth.parquet does not "
+            "hold: the files come from different runs (analyse the field/ folder alone)"
+        )
+
+
 def align_tel_to_truth(tel: pd.DataFrame, truth: pd.DataFrame) -> pd.Series:
     """Truth step of each robot's counter 0, by matching logged and true positions.
 
@@ -1996,6 +2021,7 @@ def load_run(run_dir: Path | str) -> RunData:
         parts = _read_field_dir(field_dir)
         start = None
         if truth is not None:
+            _check_same_run(parts, truth, run_dir)
             tel = parts.all_tel()
             start = align_tel_to_truth(tel, truth) if len(tel) else None
         field_logs = _assemble(parts, start, "truth")

@@ -67,6 +67,13 @@ def check_run_directory(out_dir: Path | str, *, force: bool = False) -> bool:
     than replacing an earlier run (``force``). See :func:`run_directory`.
     """
     out = Path(out_dir)
+    try:
+        return _check(out, force)
+    except OSError as exc:  # a name too long, a loop of links, …
+        raise RunDirError(f"{out}: cannot use this path ({exc.strerror or exc})") from None
+
+
+def _check(out: Path, force: bool) -> bool:
     if out.exists() and not out.is_dir():
         raise RunDirError(f"{out}: exists and is not a folder (choose another --out)")
     try:

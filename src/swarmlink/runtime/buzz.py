@@ -28,6 +28,7 @@ same :class:`Robot` object is what a robot process would hand the script on hard
 
 from __future__ import annotations
 
+import copy
 import importlib
 import importlib.util
 from collections.abc import Callable
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmlink.errors import ScriptError, SwarmlinkError, describe_exception
 from swarmlink.radio import codec
 from swarmlink.runtime.messages import MessageBatch, MessageKind
 from swarmlink.runtime.neighbors import NeighborEntries
@@ -63,12 +65,14 @@ class Neighbors:
 
     _table: dict[int, Neighbor] = field(default_factory=dict)
     _listeners: dict[str, Listener] = field(default_factory=dict)
-    _outbox: list[tuple[str, Any]] = field(default_factory=list)
+    _outbox: list[tuple[str, Any, int]] = field(default_factory=list)  # topic, value, bytes
 
     def broadcast(self, topic: str, value: Any) -> None:
         """Send ``(topic, value)`` to every robot in range (queued for the next packet)."""
-        codec.message_size(topic, value)  # validates the value now, not at send time
-        self._outbox.append((topic, value))
+        # Buzz serializes at the call: validate and size the value now, and keep a copy
+        # (a script may change its table after broadcasting it).
+        size = codec.message_size(topic, value)
+        self._outbox.append((topic, copy.deepcopy(value), size))
 
     def listen(self, topic: str, fn: Listener) -> None:
         """Call ``fn(topic, value, rid)`` for every message on ``topic`` (one per topic)."""
@@ -138,6 +142,16 @@ def load_script(spec: str) -> Callable[[], Any]:
         raise ValueError(f"script = {spec!r}: {target} has no {attr!r}") from None
 
 
+def _checked_message(message: Any) -> tuple[str, Any, int]:
+    """An outbox entry as broadcast() makes it; anything else is the script's error."""
+    if not (isinstance(message, tuple) and len(message) == 3):
+        raise TypeError(f"outbox entry {message!r:.60}: messages are sent with broadcast()")
+    topic, value, size = message
+    if not isinstance(topic, str) or not isinstance(size, int) or size < 1:
+        raise TypeError(f"outbox entry {message!r:.60}: messages are sent with broadcast()")
+    return topic, value, size
+
+
 class ScriptProgram:
     """Runs one user-script instance per robot inside the engine.
 
@@ -153,11 +167,19 @@ class ScriptProgram:
 
     def init(self, ids: NDArray[np.int64]) -> list[tuple[Robot, Any]]:
         pairs = []
+        self._ids = np.asarray(ids, dtype=np.int64)  # what packets carry, whatever scripts do
         for rid in ids:
             robot = Robot(int(rid))
-            script = self.factory()
-            if hasattr(script, "init"):
-                script.init(robot)
+            try:
+                script = self.factory()
+                if hasattr(script, "init"):
+                    script.init(robot)
+            except (KeyboardInterrupt, SwarmlinkError):
+                raise
+            except BaseException as exc:  # the user's code: SystemExit included
+                raise ScriptError(
+                    f"script: robot {int(rid)}: init raised {describe_exception(exc)}"
+                ) from exc
             pairs.append((robot, script))
         return pairs
 
@@ -190,24 +212,33 @@ class ScriptProgram:
                 )
                 for e in range(lo, hi)
             }
-            for m in user[inbox_receiver[user] == local]:
-                topic, value = self._sent[int(inbox.epoch[m])][int(inbox.values[m, 0])]
-                fn = robot.neighbors._listeners.get(topic)
-                if fn is not None:
-                    fn(topic, value, int(inbox_sender_id[m]))
-            robot.neighbors._outbox = []
-            script.step(robot)
-            velocity[local] = robot.velocity_mps
-            outgoing.extend((local, t, v) for t, v in robot.neighbors._outbox)
-        self._sent[step_index] = [(t, v) for _, t, v in outgoing]
+            try:
+                for m in user[inbox_receiver[user] == local]:
+                    topic, value = self._sent[int(inbox.epoch[m])][int(inbox.values[m, 0])]
+                    fn = robot.neighbors._listeners.get(topic)
+                    if fn is not None:
+                        fn(topic, value, int(inbox_sender_id[m]))
+                robot.neighbors._outbox = []
+                script.step(robot)
+                velocity[local] = robot.velocity_mps
+                sent = [_checked_message(m) for m in robot.neighbors._outbox]
+            except (KeyboardInterrupt, SwarmlinkError):
+                raise
+            except BaseException as exc:  # the user's code: SystemExit included
+                raise ScriptError(
+                    f"script: robot {int(self._ids[local])} at t = {time_s:.6g} s: the step "
+                    f"raised {describe_exception(exc)}"
+                ) from exc
+            outgoing.extend((local, *message) for message in sent)
+        self._sent[step_index] = [(t, v) for _, t, v, _ in outgoing]
         self._sent.pop(step_index - self.history_steps, None)
         n = len(outgoing)
         batch = MessageBatch.build(
             sender=np.array([o[0] for o in outgoing], dtype=np.int64),
             kind=MessageKind.USER,
-            origin=np.array([state[o[0]][0].id for o in outgoing], dtype=np.int64),
+            origin=self._ids[np.array([o[0] for o in outgoing], dtype=np.int64)],
             values=np.arange(n, dtype=np.float64)[:, None],
-            size=np.array([codec.message_size(t, v) for _, t, v in outgoing], dtype=np.int64),
+            size=np.array([size for *_, size in outgoing], dtype=np.int64),
             epoch=np.full(n, step_index, dtype=np.int64),
         )
         return state, batch, velocity

@@ -11,6 +11,7 @@ import numpy as np
 
 from swarmlink import graph
 from swarmlink.datasets import ghedini_obstacles
+from swarmlink.errors import describe_exception
 from swarmlink.estimation import (
     FloodedState,
     FloodedStateParams,
@@ -475,8 +476,10 @@ def load_user_script(spec: str) -> Callable[[], Any]:
     except ValueError as exc:  # load_script's own checks, or a file that is not Python
         text = str(exc)
         raise ScenarioError(text if text.startswith("script = ") else f"{where}: {text}") from exc
-    except Exception as exc:  # the script's own module code failed
-        raise ScenarioError(f"{where}: loading it raised {type(exc).__name__}: {exc}") from exc
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # the script's own module code failed (SystemExit too)
+        raise ScenarioError(f"{where}: loading it raised {describe_exception(exc)}") from exc
     if not callable(factory):
         raise ScenarioError(f"{where}: {type(factory).__name__} is not a class or factory")
     if isinstance(factory, type):
@@ -530,7 +533,7 @@ class _ScriptGuard:
     def _fail(self, robot, what: str, exc: BaseException) -> ScriptError:
         return ScriptError(
             f"script {self.spec}: robot {robot.id} at t = {robot.time_s:.6g} s: {what} raised "
-            f"{type(exc).__name__}: {exc}"
+            f"{describe_exception(exc)}"
         )
 
     def init(self, robot) -> None:

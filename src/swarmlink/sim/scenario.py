@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from swarmlink.errors import SwarmlinkError
+from swarmlink.errors import ScriptError, SwarmlinkError
 from swarmlink.estimation import MOVING_SWARM_PARAMS, FloodedStateParams, PIConsensusParams
 from swarmlink.radio.codec import BUFFER_HEADER_BYTES, MESSAGE_LENGTH_BYTES, PACKET_HEADER_BYTES
 
@@ -101,17 +101,6 @@ class ScenarioError(SwarmlinkError, ValueError):
         self.problems: tuple[str, ...] = tuple(_one_line(p) for p in problems) or (message,)
         #: Where the scenario came from (a file path, "preset <name>"), if known.
         self.source = source
-
-
-class ScriptError(SwarmlinkError, RuntimeError):
-    """A user script (``mode = "script"``) that failed while the run was going.
-
-    The message is one line naming the script, the robot, the simulated time and what
-    the script raised (the original exception is the ``__cause__``).
-    """
-
-    def __init__(self, message: str) -> None:
-        super().__init__(_one_line(message))
 
 
 def _one_line(text: str) -> str:
@@ -2224,7 +2213,7 @@ def _read_toml(path: Path, label: str) -> dict[str, Any]:
     if len(raw) > _MAX_TOML_BYTES:
         raise ScenarioError(f"{label}: larger than 16 MiB, not a scenario file")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a BOM (Windows editors) is not content
     except UnicodeDecodeError as exc:
         raise ScenarioError(
             f"{label}: not a UTF-8 text file (byte {exc.start}: {raw[exc.start]:#04x}); "
