@@ -102,13 +102,20 @@ def saturate(u: ArrayLike, v_max_mps: float | None) -> NDArray[np.float64]:
         return vel
     if not (v_max_mps >= 0):
         raise ValueError(f"v_max_mps must be >= 0, inf or None, got {v_max_mps}")
-    # ‖row‖ via the row scaled by its largest entry: a huge but finite command (1e200)
-    # would overflow the norm to inf and be "saturated" to zero.
-    scale = np.max(np.abs(vel), axis=1) if vel.shape[1] else np.zeros(vel.shape[0])
-    unit = vel / np.where(scale > 0, scale, 1.0)[:, None]
-    unit_norm = np.linalg.norm(unit, axis=1)
-    over = scale > v_max_mps / np.where(unit_norm > 0, unit_norm, 1.0)
-    vel[over] = unit[over] * (v_max_mps / unit_norm[over])[:, None]
+    with np.errstate(over="ignore", under="ignore"):
+        norm = np.linalg.norm(vel, axis=1)
+    # A huge finite command (1e200) overflows ‖row‖ to inf and a tiny one underflows it
+    # to 0: those rows are measured scaled by their largest entry instead.
+    odd = ~np.isfinite(norm) | ((norm == 0) & np.any(vel != 0, axis=1))
+    over = (norm > v_max_mps) & ~odd
+    vel[over] *= (v_max_mps / norm[over])[:, None]
+    if odd.any():
+        scale = np.max(np.abs(vel[odd]), axis=1)
+        unit = vel[odd] / scale[:, None]
+        unit_norm = np.linalg.norm(unit, axis=1)
+        clip = scale > v_max_mps / unit_norm
+        rows = np.flatnonzero(odd)[clip]
+        vel[rows] = unit[clip] * (v_max_mps / unit_norm[clip])[:, None]
     return vel
 
 
