@@ -745,3 +745,27 @@ def test_a_truth_parquet_of_another_run_is_refused(field_run, tmp_path):
     shutil.copy(other / "truth.parquet", mixed / "truth.parquet")
     with pytest.raises(LogError, match="different runs"):
         load(mixed)
+
+
+def test_field_logs_of_another_run_with_the_same_robots_are_reported(field_run, tmp_path):
+    import shutil
+
+    from swarmlink.sim.run import run_scenario
+    from swarmlink.sim.scenario import load_scenario
+
+    other = tmp_path / "other"
+    run_scenario(load_scenario("field-study", ["duration_s=10", "seed=7"]), other, progress=False)
+    mixed = tmp_path / "mixed"
+    shutil.copytree(field_run, mixed)
+    for csv in (mixed / "field").glob("*-24.csv"):
+        csv.unlink()
+    for csv in (other / "field").glob("*-24.csv"):
+        shutil.copy(csv, mixed / "field" / csv.name)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        load(mixed)
+    assert any("robot 24" in str(w.message) and "different runs" in str(w.message) for w in caught)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        load(field_run)
+    assert not [w for w in caught if "different runs" in str(w.message)]

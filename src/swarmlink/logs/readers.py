@@ -142,6 +142,11 @@ COUNTER_SLACK = 1000
 #: Lines that must name an id without log files for it to count as a robot.
 MIN_UNLOGGED_REFERENCES = 10
 
+#: RMS gap (m) between a robot's tel positions and its true ones, at the best alignment,
+#: above which the two are reported as possibly from different runs (a run's own logs
+#: are within GPS float precision, ~0.1 m, unless it adds large position noise).
+MAX_ALIGN_GAP_M = 25.0
+
 
 def max_unlogged_robots(logged: int) -> int:
     """Most robots without log files counted as robots of the experiment (lost logs)."""
@@ -1972,6 +1977,13 @@ def align_tel_to_truth(tel: pd.DataFrame, truth: pd.DataFrame) -> pd.Series:
             out[rid] = np.nan
         else:
             out[rid] = float(best)
+            gap = float(np.sqrt(err[best]))
+            if gap > MAX_ALIGN_GAP_M:
+                _warn(
+                    f"robot {rid}: its tel positions are {gap:.3g} m (RMS) from its true ones "
+                    f"at the best alignment (more than {MAX_ALIGN_GAP_M:g} m): its logs and "
+                    "truth.parquet may come from different runs"
+                )
     series = pd.Series(out, dtype=np.float64)
     series.index.name = "robot"
     return series
