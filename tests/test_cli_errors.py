@@ -218,9 +218,9 @@ SCRIPTS = {
         "class S:\n    def __getattr__(self, n):\n        raise RuntimeError('x')\n"
         "    def step(self, robot):\n        pass\n"
     ),
-    "setattr_raises": (
+    "setattr_raises": (  # the runtime never sets attributes on the user's instance
         "class S:\n    def __setattr__(self, n, v):\n        raise RuntimeError('x')\n"
-        "    def step(self, robot):\n        pass\n"
+        "    def step(self, robot):\n        self.seen = 1\n"
     ),
     "private_outbox": (
         "class S:\n    def step(self, robot):\n"

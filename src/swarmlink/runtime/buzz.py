@@ -160,26 +160,43 @@ class ScriptProgram:
     ``values[:, 0]`` = index into that step's list of ``(topic, value)``.
     """
 
-    def __init__(self, factory: Callable[[], Any], history_steps: int = 1000) -> None:
+    def __init__(
+        self, factory: Callable[[], Any], history_steps: int = 1000, name: str = "script"
+    ) -> None:
         self.factory = factory
         self.history_steps = history_steps
+        #: How errors name the script (its ``script =`` spec).
+        self.name = name
         self._sent: dict[int, list[tuple[str, Any]]] = {}
 
+    def _fail(self, rid: int, time_s: float, what: str, exc: BaseException) -> ScriptError:
+        return ScriptError(
+            f"script {self.name}: robot {rid} at t = {time_s:.6g} s: {what} raised "
+            f"{describe_exception(exc)}"
+        )
+
     def init(self, ids: NDArray[np.int64]) -> list[tuple[Robot, Any]]:
+        """One script instance per robot, its ``init`` called. Whatever the user's code
+        raises (SystemExit included) is a one-line :class:`ScriptError`."""
         pairs = []
         self._ids = np.asarray(ids, dtype=np.int64)  # what packets carry, whatever scripts do
         for rid in ids:
             robot = Robot(int(rid))
+            what = "creating an instance"
             try:
                 script = self.factory()
+                what = "looking up step"
+                if not callable(getattr(script, "step", None)):
+                    raise ScriptError(
+                        f"script {self.name}: its instances have no step(robot) method"
+                    )
+                what = "init"
                 if hasattr(script, "init"):
                     script.init(robot)
             except (KeyboardInterrupt, SwarmlinkError):
                 raise
             except BaseException as exc:  # the user's code: SystemExit included
-                raise ScriptError(
-                    f"script: robot {int(rid)}: init raised {describe_exception(exc)}"
-                ) from exc
+                raise self._fail(int(rid), 0.0, what, exc) from exc
             pairs.append((robot, script))
         return pairs
 
@@ -194,6 +211,11 @@ class ScriptProgram:
         table: NeighborEntries,
         alive: NDArray[np.bool_],
     ) -> tuple[list[tuple[Robot, Any]], MessageBatch, NDArray[np.float64]]:
+        """Every live robot: its listeners on this step's messages, then its ``step``.
+
+        Whatever the user's code raises, a malformed outbox and a velocity that is not ≤ 3
+        finite numbers are a one-line :class:`ScriptError` naming robot and time.
+        """
         user = np.flatnonzero(inbox.kind == MessageKind.USER)
         outgoing: list[tuple[int, str, Any]] = []
         velocity = np.zeros((len(state), 3))
@@ -212,23 +234,32 @@ class ScriptProgram:
                 )
                 for e in range(lo, hi)
             }
+            rid = int(self._ids[local])
+            what = "step"
             try:
                 for m in user[inbox_receiver[user] == local]:
                     topic, value = self._sent[int(inbox.epoch[m])][int(inbox.values[m, 0])]
                     fn = robot.neighbors._listeners.get(topic)
                     if fn is not None:
+                        what = f"the listener of {topic!r}"
                         fn(topic, value, int(inbox_sender_id[m]))
+                what = "step"
                 robot.neighbors._outbox = []
                 script.step(robot)
-                velocity[local] = robot.velocity_mps
+                what = "step (robot.velocity_mps)"
+                v = np.asarray(robot.velocity_mps, dtype=np.float64).reshape(-1)
+                what = "step (its outbox)"
                 sent = [_checked_message(m) for m in robot.neighbors._outbox]
             except (KeyboardInterrupt, SwarmlinkError):
                 raise
             except BaseException as exc:  # the user's code: SystemExit included
+                raise self._fail(rid, time_s, what, exc) from exc
+            if v.size > 3 or not np.all(np.isfinite(v)):
                 raise ScriptError(
-                    f"script: robot {int(self._ids[local])} at t = {time_s:.6g} s: the step "
-                    f"raised {describe_exception(exc)}"
-                ) from exc
+                    f"script {self.name}: robot {rid} at t = {time_s:.6g} s: the velocity "
+                    f"must be ≤ 3 finite numbers (m/s), got {v.tolist()}"
+                )
+            velocity[local, : v.size] = v
             outgoing.extend((local, *message) for message in sent)
         self._sent[step_index] = [(t, v) for _, t, v, _ in outgoing]
         self._sent.pop(step_index - self.history_steps, None)

@@ -322,7 +322,7 @@ def build_engine(scenario: Scenario) -> Engine:
 
     script = None
     if scenario.mode == "script":
-        script = ScriptProgram(load_user_script(scenario.script))
+        script = ScriptProgram(load_user_script(scenario.script), name=scenario.script)
 
     law = None
     estimator = build_estimator(scenario)
@@ -459,7 +459,8 @@ def _build_law(
 
 
 def load_user_script(spec: str) -> Callable[[], Any]:
-    """The factory of ``script = spec``, checked and guarded (see :class:`ScriptError`).
+    """The factory of ``script = spec``, checked (at run time :class:`ScriptProgram`
+    turns whatever the script raises into a one-line :class:`ScriptError`).
 
     Raises:
         ScenarioError: the script cannot be loaded (no such file or module, a syntax
@@ -488,100 +489,7 @@ def load_user_script(spec: str) -> Callable[[], Any]:
             raise ScenarioError(f"{where}: the class has no step(robot) method")
         if hasattr(factory, "init") and not callable(factory.init):
             raise ScenarioError(f"{where}: init is not a method")
-    return _GuardedFactory(factory, spec)
-
-
-class _GuardedFactory:
-    """Makes one guarded script instance per robot: whatever the user's code raises
-    (in the constructor, init, step or a listener) becomes a one-line ScriptError naming
-    the script, the robot and the simulated time; so does a non-finite velocity.
-
-    The instance stays the user's own object (the engine's ``script_state`` holds it):
-    its ``init`` and ``step`` are replaced on the instance by guarded calls of the
-    originals; an instance that takes no attributes is wrapped instead.
-    """
-
-    def __init__(self, factory: Callable[[], Any], spec: str) -> None:
-        self.factory = factory
-        self.spec = spec
-
-    def __call__(self) -> Any:
-        try:
-            inner = self.factory()
-        except Exception as exc:
-            raise ScriptError(
-                f"script {self.spec}: creating an instance raised {type(exc).__name__}: {exc}"
-            ) from exc
-        step = getattr(inner, "step", None)
-        if not callable(step):
-            raise ScriptError(f"script {self.spec}: its instances have no step(robot) method")
-        guard = _ScriptGuard(self.spec, getattr(inner, "init", None), step)
-        try:
-            inner.init = guard.init
-            inner.step = guard.step
-        except (AttributeError, TypeError):  # __slots__, frozen: wrap it
-            return guard
-        return inner
-
-
-class _ScriptGuard:
-    def __init__(self, spec: str, init: Callable | None, step: Callable) -> None:
-        self.spec = spec
-        self._init = init
-        self._step = step
-
-    def _fail(self, robot, what: str, exc: BaseException) -> ScriptError:
-        return ScriptError(
-            f"script {self.spec}: robot {robot.id} at t = {robot.time_s:.6g} s: {what} raised "
-            f"{describe_exception(exc)}"
-        )
-
-    def init(self, robot) -> None:
-        listen = robot.neighbors.listen
-
-        def guarded_listen(topic, fn):
-            if not callable(fn):
-                raise TypeError(f"listen({topic!r}, …): the listener is not callable")
-
-            def listener(topic_, value, rid):
-                try:
-                    fn(topic_, value, rid)
-                except ScriptError:
-                    raise
-                except Exception as exc:
-                    raise self._fail(robot, f"the listener of {topic_!r}", exc) from exc
-
-            listen(topic, listener)
-
-        robot.neighbors.listen = guarded_listen
-        if self._init is None:
-            return
-        try:
-            self._init(robot)
-        except ScriptError:
-            raise
-        except Exception as exc:
-            raise self._fail(robot, "init", exc) from exc
-
-    def step(self, robot) -> None:
-        try:
-            self._step(robot)
-        except ScriptError:
-            raise
-        except Exception as exc:
-            raise self._fail(robot, "step", exc) from exc
-        try:
-            v = np.asarray(robot.velocity_mps, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise self._fail(robot, "step (robot.velocity_mps)", exc) from exc
-        if v.size > 3 or not np.all(np.isfinite(v)):
-            raise ScriptError(
-                f"script {self.spec}: robot {robot.id} at t = {robot.time_s:.6g} s: the "
-                f"velocity must be ≤ 3 finite numbers (m/s), got {v.tolist()}"
-            )
-        out = np.zeros(3)
-        out[: v.size] = v
-        robot.velocity_mps = out
+    return factory
 
 
 def _as_enu3(positions_at, altitude_m: float):
