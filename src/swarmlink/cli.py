@@ -33,7 +33,7 @@ from rich.markup import escape
 from rich.table import Table
 from typer.core import TyperGroup
 
-from swarmlink.errors import SwarmlinkError, SwarmlinkWarning
+from swarmlink.errors import SwarmlinkError, SwarmlinkWarning, one_line
 
 console = Console()
 err = Console(stderr=True)
@@ -46,7 +46,7 @@ MAX_WARNING_LINES = 20
 
 
 def _one_line(text: str) -> str:
-    return " ".join(str(text).split()) or "(no message)"
+    return " ".join(one_line(text).split()) or "(no message)"
 
 
 def _error(message: str) -> None:

@@ -9,7 +9,15 @@ where its traceback was written (see :mod:`swarmlink.cli`).
 
 from __future__ import annotations
 
-__all__ = ["LogError", "RunDirError", "ScriptError", "SwarmlinkError", "SwarmlinkWarning"]
+__all__ = [
+    "LogError",
+    "RunDirError",
+    "ScriptError",
+    "SwarmlinkError",
+    "SwarmlinkWarning",
+    "describe_exception",
+    "one_line",
+]
 
 
 class SwarmlinkError(Exception):
@@ -41,7 +49,7 @@ class ScriptError(SwarmlinkError, RuntimeError):
     """
 
     def __init__(self, message: str) -> None:
-        super().__init__(" ".join(str(message).split()))
+        super().__init__(" ".join(one_line(message).split()))
 
 
 def describe_exception(exc: BaseException) -> str:
@@ -51,3 +59,20 @@ def describe_exception(exc: BaseException) -> str:
     except Exception:
         text = "(its message cannot be shown)"
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def one_line(text: str) -> str:
+    """``text`` with line breaks and other unprintable characters escaped (one line)."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch.isprintable():
+            out.append(ch)
+        elif ch in "\n\r\t":
+            out.append(" ")
+        else:
+            code = ord(ch)
+            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
+    return "".join(out)

@@ -1907,12 +1907,11 @@ def _read_text(path: Path) -> str | None:
 MAX_ALIGN_CANDIDATES = 200_000
 
 
-def _check_same_run(parts, truth: pd.DataFrame, run_dir: Path) -> None:
+def _check_same_run(parts: _FieldParts, truth: pd.DataFrame, run_dir: Path) -> None:
     """LogError when the field logs' robots are not robots of ``truth.parquet``: the
     files come from different runs, and aligning them would report another run."""
-    logged = sorted({int(r) for r in parts.robots}) if hasattr(parts, "robots") else []
     true_ids = {int(r) for r in pd.unique(truth["robot"])}
-    alien = [r for r in logged if r not in true_ids]
+    alien = [r for r in parts.robots if r not in true_ids]
     if alien:
         shown = ", ".join(str(r) for r in alien[:5]) + (", …" if len(alien) > 5 else "")
         raise LogError(

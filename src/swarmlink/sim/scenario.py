@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from swarmlink.errors import ScriptError, SwarmlinkError
+from swarmlink.errors import one_line as _one_line
 from swarmlink.estimation import MOVING_SWARM_PARAMS, FloodedStateParams, PIConsensusParams
 from swarmlink.radio.codec import BUFFER_HEADER_BYTES, MESSAGE_LENGTH_BYTES, PACKET_HEADER_BYTES
 
@@ -101,23 +102,6 @@ class ScenarioError(SwarmlinkError, ValueError):
         self.problems: tuple[str, ...] = tuple(_one_line(p) for p in problems) or (message,)
         #: Where the scenario came from (a file path, "preset <name>"), if known.
         self.source = source
-
-
-def _one_line(text: str) -> str:
-    """``text`` with line breaks and other unprintable characters escaped (one line)."""
-    text = str(text)
-    if text.isprintable():
-        return text
-    out = []
-    for ch in text:
-        if ch.isprintable():
-            out.append(ch)
-        elif ch in "\n\r\t":
-            out.append(" ")
-        else:
-            code = ord(ch)
-            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
-    return "".join(out)
 
 
 # Upper bounds shared by many fields, each with the reason an error message gives.
