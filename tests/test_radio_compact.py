@@ -185,9 +185,21 @@ def test_bad_layouts():
     with pytest.raises(ValueError):
         RecordLayout(())
     with pytest.raises(ValueError):
-        RecordLayout(("u4",))
+        RecordLayout(("u8",))
     with pytest.raises(ValueError):
         RecordLayout(("u2", "f4"), wrap=(True,))
+
+
+def test_u4_ids_for_swarms_beyond_16_bit_ids():
+    layout = RecordLayout(("u4", "f4"))
+    assert layout.itemsize == 8
+    rows = np.array([[70_000.0, 1.5], [2.0**32 - 1, -2.0]])
+    np.testing.assert_array_equal(layout.decode(layout.encode(rows)), layout.quantize(rows))
+    np.testing.assert_array_equal(layout.quantize(rows), rows)
+    with pytest.raises(ValueError, match="must lie in"):
+        layout.quantize([[2.0**32, 0.0]])
+    with pytest.raises(ValueError, match="must lie in"):
+        RecordLayout(("u2", "f4")).quantize([[70_000.0, 0.0]])
 
 
 # --- wrapping counters ------------------------------------------------------------

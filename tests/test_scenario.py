@@ -570,8 +570,8 @@ def test_every_section_is_strict_and_frozen():
         (["mode=script", "script=a/b:C"], "script = 'a/b:C': 'a/b' is neither a .py file"),
         (["mode=script", "script=x.py:1C"], "script = 'x.py:1C': must be 'path/to/file.py"),
         (
-            ["robots.count=50000", "limits.max_memory_gib=0"],
-            "robots.count = 50000: the law program keys 2-hop reports",
+            ["robots.count=2", "robots.ids=[1, 2000000]"],
+            "robots.ids = [1, 2000000]: the law program keys 2-hop reports",
         ),
         (
             ["robots.v_max_mps=1000", "duration_s=1e6"],

@@ -31,16 +31,17 @@ from swarmlink.radio.codec import CorruptPacketError, string_message_size
 
 __all__ = ["RecordLayout", "float32_layout", "unwrap_u16"]
 
-_KINDS = {"u2": 2, "i2": 2, "f4": 4}
+_KINDS = {"u2": 2, "u4": 4, "i2": 2, "f4": 4}
 
 
 @dataclass(frozen=True)
 class RecordLayout:
-    """Fixed-width binary rows: one numpy type code per column (``u2``, ``i2``, ``f4``).
+    """Fixed-width binary rows: one numpy type code per column (``u2``, ``u4``, ``i2``, ``f4``).
 
     ``u2`` columns carry non-negative integers modulo 2^16 (ids must be < 2^16; counters
-    wrap and are unwrapped by the receiver with :func:`unwrap_u16`), ``i2`` signed 16-bit
-    integers (must fit), ``f4`` float32.
+    wrap and are unwrapped by the receiver with :func:`unwrap_u16`), ``u4`` ids of swarms
+    beyond Buzz's 16-bit robot ids (< 2^32), ``i2`` signed 16-bit integers (must fit),
+    ``f4`` float32.
     """
 
     columns: tuple[str, ...]
@@ -73,8 +74,9 @@ class RecordLayout:
     def quantize(self, values: ArrayLike) -> NDArray[np.float64]:
         """(R, width) the values a receiver decodes: float32-rounded, counters mod 2^16.
 
-        Raises ValueError for an id outside [0, 65 535], a non-integer in an integer
-        column, or a non-finite value in an integer column (NaN/inf floats pass as such).
+        Raises ValueError for an id outside [0, 65 535] (``u4``: [0, 2^32 − 1]), a
+        non-integer in an integer column, or a non-finite value in an integer column
+        (NaN/inf floats pass as such).
         """
         vals = np.asarray(values, dtype=np.float64)
         if vals.ndim == 1:
@@ -93,7 +95,7 @@ class RecordLayout:
             if kind == "u2" and self._wraps(i):
                 out[:, i] = np.mod(col, 65536.0)
                 continue
-            low, high = (0, 65535) if kind == "u2" else (-32768, 32767)
+            low, high = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}[kind]
             if col.size and (col.min() < low or col.max() > high):
                 raise ValueError(f"column {i} ({kind}) must lie in [{low}, {high}]")
             out[:, i] = col

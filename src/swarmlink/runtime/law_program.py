@@ -36,6 +36,11 @@ from swarmlink.law import (
 from swarmlink.law.collision import collision_avoidance, obstacle_offsets
 from swarmlink.law.goal import goal_control
 from swarmlink.law.guard import link_guard
+from swarmlink.law.two_hop import (
+    TwoHopStore,
+    merge_chunks,
+    robustness_from_store,
+)
 from swarmlink.radio import codec
 from swarmlink.radio.compact import RecordLayout, float32_layout
 from swarmlink.runtime.cache import NeighborCache
@@ -86,6 +91,13 @@ class LawParams:
     collision_gain: float = 0.0  # Ghedini's collision avoidance (0: off; their value 1)
     collision_radius_m: float = 2.0
     goal_slowdown_m: float = 2.0  # the goal term shrinks linearly inside this distance
+    # "compiled": 2-hop reports in a TwoHopStore, u_r by law.two_hop's kernels;
+    # "reference": a NeighborCache and law.robustness.robustness_control (same numbers,
+    # bit for bit: tests/test_two_hop.py; ~20x slower at 1 000 robots).
+    two_hop_kernel: str = "compiled"
+    # Robot ids ≥ 65 536 (beyond Buzz's 16-bit robot ids): compact rows carry 32-bit ids,
+    # 2 bytes more per id on the wire (so fewer 2-hop entries fit a chunk).
+    wide_ids: bool = False
 
 
 @dataclass(frozen=True)
@@ -116,7 +128,9 @@ class LawState:
     ids: NDArray[np.int64]
     estimator: object
     estimates: NeighborCache  # (receiver, sender) → sender's last estimator values
-    reports: NeighborCache  # (receiver, relay·id_span + reported) → relay→reported east, north
+    # (receiver, reported, relay) → relay→reported east, north; a NeighborCache keyed
+    # (receiver, relay·id_span + reported) with the reference kernel.
+    reports: TwoHopStore | NeighborCache
     chunk_cursor: NDArray[np.int64]
     id_span: int
     record_width: int
@@ -139,6 +153,8 @@ class LawStepOutput:
 
 #: 2-hop chunk row on the wire in compact mode: neighbour id, range (m), azimuth (rad).
 CHUNK_LAYOUT = RecordLayout(("u2", "f4", "f4"))
+#: The same with 32-bit ids, for swarms whose ids pass Buzz's 16 bits (``wide_ids``).
+WIDE_CHUNK_LAYOUT = RecordLayout(("u4", "f4", "f4"))
 #: Most neighbour entries per chunk: Buzz float tables (the field encoding), compact rows.
 _MAX_CHUNK_BUZZ = 6
 _MAX_CHUNK_COMPACT = 12
@@ -165,6 +181,7 @@ class LawProgram:
         self, estimator, params: LawParams | None = None, goals_m=None, obstacles_m=None
     ) -> None:
         self.params = params or LawParams()
+        self.chunk_layout = WIDE_CHUNK_LAYOUT if self.params.wide_ids else CHUNK_LAYOUT
         self.obstacles_m = None if obstacles_m is None else np.asarray(obstacles_m, float)
         self.plan = self._plan(estimator)
         if self.plan.records_per_step and hasattr(estimator, "with_record_budget"):
@@ -188,7 +205,7 @@ class LawProgram:
     def _chunk_bytes(self, entries: int) -> int:
         topic = len(SUFFIX[MessageKind.NEIGHBORS])
         if self.params.compact_payloads:
-            size = CHUNK_LAYOUT.message_size(topic, entries)
+            size = self.chunk_layout.message_size(topic, entries)
         else:
             size = codec.float_table_message_size(topic, 3 * entries)
         return int(size) + codec.MESSAGE_LENGTH_BYTES
@@ -200,7 +217,7 @@ class LawProgram:
         if layout is not None:
             return layout
         width = int(getattr(est, "record_width", 0))
-        return RecordLayout(("u2", "u2") + ("f4",) * width)
+        return RecordLayout(("u4" if self.params.wide_ids else "u2", "u2") + ("f4",) * width)
 
     def _records_bytes(self, estimator, count: int) -> int:
         if count == 0:
@@ -269,10 +286,20 @@ class LawProgram:
         else:
             est_state = self.estimator.init(ids, rng)
         width = int(getattr(self.estimator, "message_width", 0))
-        if id_span * id_span > 2**31:
+        compiled = self.params.two_hop_kernel == "compiled"
+        if not compiled and id_span * id_span > 2**31:
             raise ValueError("2-hop report keys need robot ids below 46341")
+        if compiled and ids.size * id_span * id_span >= 2**63:
+            raise ValueError("2-hop report keys need robots · id_span² < 2**63")
         if self.params.compact_payloads and id_span > 65536:
-            raise ValueError("compact payloads carry robot ids below 65536")
+            if not self.params.wide_ids:
+                raise ValueError("compact payloads carry robot ids below 65536 (wide_ids off)")
+            layout = getattr(self.estimator, "record_layout", None)
+            if layout is not None and layout.columns[0] == "u2":
+                raise ValueError(
+                    f"{type(self.estimator).__name__}'s records carry 16-bit robot ids "
+                    "(ids below 65536)"
+                )
         if self.goals_m is not None and self.goals_m.shape != (ids.size, self.params.dimension):
             raise ValueError(
                 f"goals_m must be ({ids.size}, {self.params.dimension}), got {self.goals_m.shape}"
@@ -281,7 +308,7 @@ class LawProgram:
             ids=ids,
             estimator=est_state,
             estimates=NeighborCache.empty(width),
-            reports=NeighborCache.empty(2),
+            reports=TwoHopStore.empty(id_span) if compiled else NeighborCache.empty(2),
             chunk_cursor=np.zeros(ids.size, dtype=np.int64),
             id_span=int(id_span),
             record_width=int(getattr(self.estimator, "record_width", 0)),
@@ -486,12 +513,17 @@ class LawProgram:
     def _store_reports(self, state, step_index, inbox_receiver, inbox, inbox_sender_id):
         rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
         reports = state.reports
-        if step_index % _PURGE_EVERY_STEPS == 0:
+        compiled = isinstance(reports, TwoHopStore)
+        if not compiled and step_index % _PURGE_EVERY_STEPS == 0:
             # Expired reports are skipped when read; dropping them costs a full copy, so
             # it is done now and then.
             reports = reports.purge(step_index - self.params.report_max_age_steps)
         if rows.size == 0:
             return reports
+        if compiled:
+            return self._merge_chunks(
+                state, reports, step_index, rows, inbox_receiver, inbox, inbox_sender_id
+            )
         triples = inbox.values[rows, : 3 * state.chunk_size].reshape(rows.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         rec = np.repeat(inbox_receiver[rows], triples.shape[1])[valid.ravel()]
@@ -504,10 +536,59 @@ class LawProgram:
         relay_to_k = np.column_stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)])
         return reports.merge(rec, relay * state.id_span + reported, relay_to_k, step_index)
 
+    def _merge_chunks(self, state, reports, step_index, rows, inbox_receiver, inbox, sender_id):
+        """The compiled path of :meth:`_store_reports`: the same reports, merged into a
+        :class:`TwoHopStore`. Every copy of one broadcast chunk (same ``ref``) carries
+        the same entries, so they are decoded once per chunk, not once per delivery."""
+        refs = inbox.ref[rows]
+        if refs.size and refs.min() >= 0:
+            _, first, which = np.unique(refs, return_index=True, return_inverse=True)
+        else:  # messages not from a PayloadStore: no refs to share the decoding
+            first, which = np.arange(rows.size), np.arange(rows.size)
+        triples = inbox.values[rows[first], : 3 * state.chunk_size].reshape(first.size, -1, 3)
+        valid = np.isfinite(triples[:, :, 0])
+        reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
+        if np.any(reported[valid] >= state.id_span) or np.any(reported[valid] < 0):
+            raise ValueError(f"2-hop chunks name robot ids outside [0, {state.id_span})")
+        # Stored as the relay's east/north offset to the reported robot (bearing from
+        # north toward east), converted once on receipt rather than every step.
+        rng_m, azimuth = triples[:, :, 1], triples[:, :, 2]
+        relay_to_k = np.stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)], axis=-1)
+        return merge_chunks(
+            reports,
+            inbox_receiver[rows],
+            sender_id[rows],
+            which,
+            reported,
+            relay_to_k,
+            step_index,
+            self.params.report_max_age_steps,
+        )
+
     def _robustness(self, state, reports, step_index, table, in_range, rng):
         p = self.params
         n = state.ids.size
         dim = p.dimension
+        if isinstance(reports, TwoHopStore):
+            if p.threshold is None:
+                thresholds = rng.random(n)  # the draws robustness_control would make
+            else:
+                thresholds = np.full(n, float(p.threshold))
+            u_r, nu = robustness_from_store(
+                reports,
+                step_index,
+                p.report_max_age_steps,
+                table.receiver,
+                table.sender,
+                table.offset_m,
+                in_range,
+                state.ids,
+                dim=dim,
+                beta=p.beta,
+                thresholds=thresholds,
+                single_neighbor_vulnerable=p.single_neighbor_vulnerable,
+            )
+            return _RobustnessOut(u_r, nu)
         relay = reports.sender // state.id_span
         reported = reports.sender % state.id_span
         # Reported robot's offset = offset to the relay (own table) + relay's offset to it.
@@ -642,9 +723,9 @@ class LawProgram:
         if self.params.compact_payloads:
             flat = values.reshape(-1, 3)
             ok = valid.ravel()
-            flat[ok] = CHUNK_LAYOUT.quantize(flat[ok])
+            flat[ok] = self.chunk_layout.quantize(flat[ok])
             values = flat.reshape(has.size, m, 3)
-            size = CHUNK_LAYOUT.message_size(len(topic), take)
+            size = self.chunk_layout.message_size(len(topic), take)
         else:
             size = codec.float_table_message_size(len(topic), 3 * take)
         return MessageBatch.build(
@@ -655,6 +736,12 @@ class LawProgram:
             n_values=3 * take,
             size=size,
         )
+
+
+@dataclass(frozen=True)
+class _RobustnessOut:
+    u_r: NDArray[np.float64]
+    vulnerability: NDArray[np.float64]
 
 
 def _with_position_records(

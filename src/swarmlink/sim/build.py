@@ -399,6 +399,7 @@ def _law_params(scenario: Scenario, budget_bytes: int) -> LawParams:
         max_age_steps=scenario.estimator.max_age_steps,
         payload_budget_bytes=budget_bytes,
         compact_payloads=scenario.estimator.encoding == "compact",
+        wide_ids=int(scenario.robot_ids[-1]) >= 65536,
         flood_budget_fraction=lw.flood_budget_fraction,
         link_guard=lw.link_guard,
         guard_fraction=lw.guard_fraction,

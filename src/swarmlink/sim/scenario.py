@@ -130,9 +130,10 @@ _WHY_DELAY = "a per-frame delay above 10 s is not a radio link"
 _WHY_PROBABILITY = "a probability"
 _MAX_ID = 2**31 - 1
 _M_PER_DEG_LAT = 111_320.0
-#: The law program keys 2-hop reports by (id, id) in 31 bits: id_span² ≤ 2³¹ (its
-#: compact payloads' 16-bit ids, ≤ 65535, are then never the limit).
-_LAW_MAX_ID = 46_339
+#: The law program keys 2-hop reports by (receiver, reported id, relay id) in 63 bits:
+#: robots · id_span² < 2⁶³ holds for every swarm with ids below 2²⁰ (ids ≥ 65 536 go
+#: on the wire as 32-bit ids, see LawParams.wide_ids).
+_LAW_MAX_ID = 2**20 - 1
 
 
 def _field(
@@ -1655,8 +1656,9 @@ class Scenario(_Section):
         shown = _show(list(self.robots.ids)) if self.robots.ids else str(n)
         if self.mode == "law" and max_id > _LAW_MAX_ID:
             raise ValueError(
-                f"{what} = {shown}: the law program keys 2-hop reports by id pairs in 31 bits "
-                f"(robot ids ≤ {_LAW_MAX_ID}); law mode runs at most {_LAW_MAX_ID + 1} robots"
+                f"{what} = {shown}: the law program keys 2-hop reports by (robot, id, id) in "
+                f"63 bits (robot ids ≤ {_LAW_MAX_ID}); law mode runs at most "
+                f"{_LAW_MAX_ID + 1} robots"
             )
         self._check_reach()
         self._check_limits()

@@ -1,0 +1,770 @@
+"""Incremental 2-hop knowledge and the robustness term over it (compiled kernels).
+
+The swarm engine's robots hold, each, the latest 2-hop report per (relay, reported
+robot) they heard in the last ``report_max_age_steps``: ~d² rows per robot (d ≈ 16
+neighbours: 250 000 rows at 1 000 robots, 25 M at 100 000), and about as many arrive
+every step (every neighbour's chunk). :class:`TwoHopStore` keeps them in one array
+sorted by ``(receiver, reported, relay)``, so that
+
+* a step's arrivals are sorted once (``np.sort`` of packed keys, in blocks of whole
+  receivers) and merged in one linear pass (:func:`merge_reports`) that also drops the
+  rows that expired — O(held + arrived) per step, no re-sort of what did not change;
+* u_r reads each receiver's rows grouped by reported robot with relays ascending
+  (:func:`robustness_from_store`), exactly the order in which the reference kernel
+  :func:`swarmlink.law.robustness.robustness_control` adds them, so the two agree bit
+  for bit (``tests/test_two_hop.py`` binds them on random swarms with loss, failures,
+  stale reports, 3-D and the single-neighbour rule).
+
+The kernels are numba-compiled with an on-disk cache (the first call on a machine
+compiles them: a few seconds).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "TwoHopStore",
+    "expand_chunks",
+    "merge_chunks",
+    "merge_reports",
+    "robustness_from_store",
+]
+
+#: Rows per sort block: the local row index takes this many low bits of a packed key.
+_ROW_BITS = 16
+#: Fold the delta into main every this many steps (or when it passes 1/16 of main).
+_COMPACT_EVERY = 10
+
+
+@dataclass(frozen=True)
+class TwoHopStore:
+    """The latest 2-hop report per ``(receiver, reported, relay)``.
+
+    Rows live in a large sorted *main* table, refreshed in place, and a small sorted
+    *delta* of keys main does not have; :func:`merge_chunks` folds the delta into main
+    (dropping expired rows) every ``_COMPACT_EVERY`` steps or when it grows. Which rows
+    sit where never changes a result.
+
+    Attributes:
+        key: (M,) int64, ``(receiver · span + reported) · span + relay``, increasing.
+        values: (M, 2) float64, the relay's east/north offset to the reported robot (m).
+        arrived: (M,) int64, the step at which that report arrived.
+        span: one more than the largest robot id (ids lie in ``[0, span)``).
+        delta_key, delta_values, delta_arrived: the delta, same layout.
+
+    Ownership: a merge refreshes ``values``/``arrived`` of main *in place* (copying
+    ~d² rows per robot every step is what made the engine slow) and returns the new
+    store; the store passed in must not be used afterwards (the law program never does).
+    """
+
+    key: NDArray[np.int64]
+    values: NDArray[np.float64]
+    arrived: NDArray[np.int64]
+    span: int
+    delta_key: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    delta_values: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    delta_arrived: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @classmethod
+    def empty(cls, span: int) -> TwoHopStore:
+        if span < 1:
+            raise ValueError(f"span must be >= 1, got {span}")
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, np.zeros((0, 2)), z.copy(), int(span))
+
+    @property
+    def size(self) -> int:
+        return int(self.key.size + self.delta_key.size)
+
+    def compacted(self, older_than_step: int | None = None) -> TwoHopStore:
+        """One sorted table (delta folded in), without rows older than the given step."""
+        cutoff = np.iinfo(np.int64).min if older_than_step is None else int(older_than_step)
+        key, val, arr = _union(
+            self.key, self.values, self.arrived,
+            self.delta_key, self.delta_values, self.delta_arrived, cutoff,
+        )  # fmt: skip
+        return TwoHopStore(key, val, arr, self.span)
+
+    def rows(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """(receiver, relay, reported) of every row (main and delta, key order)."""
+        key = self.compacted().key
+        span = self.span
+        return key // (span * span), key % span, (key // span) % span
+
+
+@numba.njit(cache=True)
+def _expand(msg_rec, msg_relay, msg_chunk, reported, offsets):  # pragma: no cover
+    n_out = 0
+    for r in range(msg_rec.size):
+        for j in range(reported.shape[1]):
+            n_out += reported[msg_chunk[r], j] >= 0
+    rec = np.empty(n_out, dtype=np.int64)
+    relay = np.empty(n_out, dtype=np.int64)
+    rep = np.empty(n_out, dtype=np.int64)
+    vals = np.empty((n_out, 2))
+    m = 0
+    for r in range(msg_rec.size):
+        c = msg_chunk[r]
+        for j in range(reported.shape[1]):
+            if reported[c, j] >= 0:
+                rec[m] = msg_rec[r]
+                relay[m] = msg_relay[r]
+                rep[m] = reported[c, j]
+                vals[m, 0] = offsets[c, j, 0]
+                vals[m, 1] = offsets[c, j, 1]
+                m += 1
+    return rec, relay, rep, vals
+
+
+def expand_chunks(
+    message_receiver: NDArray[np.int64],
+    message_relay: NDArray[np.int64],
+    message_chunk: NDArray[np.int64],
+    reported: NDArray[np.int64],
+    offsets_m: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """One report row per entry of each delivered chunk, in message then entry order.
+
+    Args:
+        message_receiver, message_relay: (R,) each delivered chunk's receiver and sender.
+        message_chunk: (R,) row of the chunk's decoded entries in ``reported``.
+        reported: (C, m) ids of the chunks' entries, −1 for empty slots.
+        offsets_m: (C, m, 2) the relay's east/north offset to each entry (m).
+
+    Returns:
+        (receiver, relay, reported, offsets) of the D report rows, for
+        :func:`merge_reports`.
+    """
+    return _expand(
+        np.asarray(message_receiver, dtype=np.int64),
+        np.asarray(message_relay, dtype=np.int64),
+        np.asarray(message_chunk, dtype=np.int64),
+        np.ascontiguousarray(reported, dtype=np.int64),
+        np.ascontiguousarray(offsets_m, dtype=np.float64),
+    )
+
+
+@numba.njit(cache=True)
+def _pack_blocks(receiver, relay, reported, block_lo, block_start, span):  # pragma: no cover
+    """Packed sort keys ``(local key << ROW_BITS) | local row`` per receiver block."""
+    packed = np.empty(receiver.size, dtype=np.int64)
+    for b in range(block_start.size - 1):
+        lo = block_lo[b]
+        a = block_start[b]
+        for r in range(a, block_start[b + 1]):
+            local = ((receiver[r] - lo) * span + reported[r]) * span + relay[r]
+            packed[r] = (local << _ROW_BITS) | (r - a)
+    return packed
+
+
+@numba.njit(cache=True)
+def _unpack(packed, block_lo, block_start, span):  # pragma: no cover
+    """Global keys and input rows of block-sorted packed keys."""
+    key = np.empty(packed.size, dtype=np.int64)
+    src = np.empty(packed.size, dtype=np.int64)
+    mask = (np.int64(1) << _ROW_BITS) - 1
+    span2 = span * span
+    for b in range(block_start.size - 1):
+        base = block_lo[b] * span2
+        a = block_start[b]
+        for r in range(a, block_start[b + 1]):
+            key[r] = (packed[r] >> _ROW_BITS) + base
+            src[r] = a + (packed[r] & mask)
+    return key, src
+
+
+@numba.njit(cache=True)
+def _merge(old_key, old_val, old_arr, new_key, new_src, new_val, step, cutoff):  # pragma: no cover
+    """Merge sorted arrivals into the sorted store, dropping rows that arrived before
+    ``cutoff``; of equal arrival keys (sorted in input order) the last one wins."""
+    n_old = old_key.size
+    n_new = new_key.size
+    out_key = np.empty(n_old + n_new, dtype=np.int64)
+    out_val = np.empty((n_old + n_new, 2))
+    out_arr = np.empty(n_old + n_new, dtype=np.int64)
+    i = 0
+    m = 0
+    r = 0
+    while r < n_new:
+        key = new_key[r]
+        while r + 1 < n_new and new_key[r + 1] == key:
+            r += 1
+        src = new_src[r]
+        while i < n_old and old_key[i] < key:
+            if old_arr[i] >= cutoff:
+                out_key[m] = old_key[i]
+                out_val[m, 0] = old_val[i, 0]
+                out_val[m, 1] = old_val[i, 1]
+                out_arr[m] = old_arr[i]
+                m += 1
+            i += 1
+        if i < n_old and old_key[i] == key:
+            i += 1  # replaced
+        out_key[m] = key
+        out_val[m, 0] = new_val[src, 0]
+        out_val[m, 1] = new_val[src, 1]
+        out_arr[m] = step
+        m += 1
+        r += 1
+    while i < n_old:
+        if old_arr[i] >= cutoff:
+            out_key[m] = old_key[i]
+            out_val[m, 0] = old_val[i, 0]
+            out_val[m, 1] = old_val[i, 1]
+            out_arr[m] = old_arr[i]
+            m += 1
+        i += 1
+    # Views: the spare tail (replaced rows) is cheaper to keep than to copy out.
+    return out_key[:m], out_val[:m], out_arr[:m]
+
+
+@numba.njit(cache=True)
+def _union(key, val, arr, dkey, dval, darr, cutoff):  # pragma: no cover
+    """Two sorted tables with disjoint keys as one, without rows older than cutoff."""
+    n_a = key.size
+    n_b = dkey.size
+    out_key = np.empty(n_a + n_b, dtype=np.int64)
+    out_val = np.empty((n_a + n_b, 2))
+    out_arr = np.empty(n_a + n_b, dtype=np.int64)
+    i = 0
+    j = 0
+    m = 0
+    while i < n_a or j < n_b:
+        if j >= n_b or (i < n_a and key[i] < dkey[j]):
+            if arr[i] >= cutoff:
+                out_key[m] = key[i]
+                out_val[m, 0] = val[i, 0]
+                out_val[m, 1] = val[i, 1]
+                out_arr[m] = arr[i]
+                m += 1
+            i += 1
+        else:
+            if darr[j] >= cutoff:
+                out_key[m] = dkey[j]
+                out_val[m, 0] = dval[j, 0]
+                out_val[m, 1] = dval[j, 1]
+                out_arr[m] = darr[j]
+                m += 1
+            j += 1
+    return out_key[:m], out_val[:m], out_arr[:m]
+
+
+@numba.njit(cache=True)
+def _refresh(
+    key,
+    val,
+    arr,
+    dkey,
+    dval,
+    darr,
+    packed,
+    row_start,
+    block_lo,
+    block_start,
+    msg_chunk,
+    offsets,
+    span,
+    slot_bits,
+    step,
+):  # pragma: no cover
+    """Refresh, in place, the main and delta rows of block-sorted packed arrivals (of
+    equal keys the last in input order wins); returns the arrivals neither holds."""
+    n_main = key.size
+    n_d = dkey.size
+    ins_key = np.empty(packed.size, dtype=np.int64)
+    ins_val = np.empty((packed.size, 2))
+    low = (np.int64(1) << _ROW_BITS) - 1
+    slot_mask = (np.int64(1) << slot_bits) - 1
+    span2 = span * span
+    i = 0
+    d = 0
+    m = 0
+    for b in range(block_start.size - 1):
+        base = block_lo[b] * span2
+        msg0 = block_start[b]
+        end = row_start[b + 1]
+        r = row_start[b]
+        while r < end:
+            kk = (packed[r] >> _ROW_BITS) + base
+            while r + 1 < end and (packed[r + 1] >> _ROW_BITS) + base == kk:
+                r += 1
+            ref = packed[r] & low
+            c = msg_chunk[msg0 + (ref >> slot_bits)]
+            j = ref & slot_mask
+            r += 1
+            while i < n_main and key[i] < kk:
+                i += 1
+            if i < n_main and key[i] == kk:
+                val[i, 0] = offsets[c, j, 0]
+                val[i, 1] = offsets[c, j, 1]
+                arr[i] = step
+                continue
+            while d < n_d and dkey[d] < kk:
+                d += 1
+            if d < n_d and dkey[d] == kk:
+                dval[d, 0] = offsets[c, j, 0]
+                dval[d, 1] = offsets[c, j, 1]
+                darr[d] = step
+                continue
+            ins_key[m] = kk
+            ins_val[m, 0] = offsets[c, j, 0]
+            ins_val[m, 1] = offsets[c, j, 1]
+            m += 1
+    return ins_key[:m].copy(), ins_val[:m].copy()
+
+
+def _blocks(
+    receiver: NDArray[np.int64], span: int, row_bits: int = _ROW_BITS
+) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+    """Cut receiver-grouped rows into blocks of whole receivers whose packed keys fit
+    int64: (first receiver, first row) per block, the rows' end appended. None when one
+    receiver alone has too many rows (then a stable argsort is used)."""
+    n_rows = receiver.size
+    limit = 1 << row_bits
+    room = (1 << (63 - _ROW_BITS)) // (span * span)  # receiver indices per block
+    starts = np.flatnonzero(np.diff(receiver, prepend=-1))  # each receiver's first row
+    run_end = np.append(starts[1:], n_rows)
+    if room < 1 or np.any(run_end - starts > limit):
+        return None
+    run_rec = receiver[starts]
+    cuts, firsts = [0], []
+    g = 0
+    while g < starts.size:
+        firsts.append(int(run_rec[g]))
+        by_rows = int(np.searchsorted(run_end, starts[g] + limit, side="right"))
+        by_ids = int(np.searchsorted(run_rec, run_rec[g] + room, side="left"))
+        g = min(by_rows, by_ids)
+        cuts.append(int(starts[g]) if g < starts.size else n_rows)
+    return np.asarray(firsts, dtype=np.int64), np.asarray(cuts, dtype=np.int64)
+
+
+def merge_reports(
+    store: TwoHopStore,
+    receiver: NDArray[np.int64],
+    relay: NDArray[np.int64],
+    reported: NDArray[np.int64],
+    values: NDArray[np.float64],
+    step: int,
+    max_age_steps: int,
+) -> TwoHopStore:
+    """Store the reports that arrived at ``step``; drop those older than the age limit.
+
+    Args:
+        receiver: (D,) local receiver index, grouped (non-decreasing), as delivered.
+        relay, reported: (D,) global ids in ``[0, span)``.
+        values: (D, 2) the relay's east/north offset to the reported robot (m).
+        step: this step; rows that arrived before ``step − max_age_steps`` are dropped
+            (they can never be used again).
+
+    Several arrivals on one ``(receiver, reported, relay)``: the last one (input order)
+    wins, as in :meth:`swarmlink.runtime.cache.NeighborCache.merge`.
+    """
+    span = store.span
+    cutoff = int(step) - int(max_age_steps)
+    receiver = np.asarray(receiver, dtype=np.int64)
+    vals = np.ascontiguousarray(values, dtype=np.float64).reshape(receiver.size, 2)
+    if receiver.size and np.any(np.diff(receiver) < 0):
+        raise ValueError("arrivals must be grouped by receiver (non-decreasing)")
+    relay = np.asarray(relay, dtype=np.int64)
+    reported = np.asarray(reported, dtype=np.int64)
+    if receiver.size and span * span * (int(receiver[-1]) + 1) >= 2**63:
+        raise ValueError(f"2-hop keys (receivers · {span}²) do not fit int64")
+    blocks = _blocks(receiver, span) if receiver.size else None
+    if blocks is not None:
+        # np.sort of keys carrying their row in the low bits is several times faster
+        # than a stable argsort; blocks of whole receivers keep the keys in 63 bits.
+        lo, start = blocks
+        packed = _pack_blocks(receiver, relay, reported, lo, start, span)
+        for a, b in itertools.pairwise(start.tolist()):
+            packed[a:b].sort()
+        new_key, new_src = _unpack(packed, lo, start, span)
+    else:
+        new_key = (receiver * span + reported) * span + relay
+        new_src = np.argsort(new_key, kind="stable")
+        new_key = new_key[new_src]
+    if store.delta_key.size:
+        store = store.compacted(cutoff)
+    key, val, arr = _merge(
+        store.key, store.values, store.arrived, new_key, new_src, vals, int(step), cutoff
+    )
+    return TwoHopStore(key, val, arr, span)
+
+
+@numba.njit(cache=True)
+def _pack_chunks(
+    msg_rec, msg_relay, msg_chunk, reported, block_lo, block_start, span, slot_bits
+):  # pragma: no cover
+    """Packed sort keys of every chunk entry: ``(local key << 16) | (message in block
+    << slot_bits | slot)``, so the low bits give the entry back and order ties by input."""
+    n_out = 0
+    for r in range(msg_rec.size):
+        for j in range(reported.shape[1]):
+            n_out += reported[msg_chunk[r], j] >= 0
+    packed = np.empty(n_out, dtype=np.int64)
+    row_start = np.empty(block_start.size, dtype=np.int64)
+    m = 0
+    for b in range(block_start.size - 1):
+        lo = block_lo[b]
+        a = block_start[b]
+        row_start[b] = m
+        for r in range(a, block_start[b + 1]):
+            c = msg_chunk[r]
+            head = (msg_rec[r] - lo) * span
+            for j in range(reported.shape[1]):
+                k = reported[c, j]
+                if k >= 0:
+                    local = (head + k) * span + msg_relay[r]
+                    packed[m] = (local << _ROW_BITS) | ((r - a) << slot_bits) | j
+                    m += 1
+    row_start[block_start.size - 1] = m
+    return packed, row_start
+
+
+@numba.njit(cache=True)
+def _merge_packed(
+    old_key,
+    old_val,
+    old_arr,
+    packed,
+    row_start,
+    block_lo,
+    block_start,
+    msg_chunk,
+    offsets,
+    span,
+    slot_bits,
+    step,
+    cutoff,
+):  # pragma: no cover
+    """:func:`_merge` reading block-sorted packed chunk entries directly."""
+    n_old = old_key.size
+    n_new = packed.size
+    out_key = np.empty(n_old + n_new, dtype=np.int64)
+    out_val = np.empty((n_old + n_new, 2))
+    out_arr = np.empty(n_old + n_new, dtype=np.int64)
+    low = (np.int64(1) << _ROW_BITS) - 1
+    slot_mask = (np.int64(1) << slot_bits) - 1
+    span2 = span * span
+    i = 0
+    m = 0
+    for b in range(block_start.size - 1):
+        base = block_lo[b] * span2
+        msg0 = block_start[b]
+        end = row_start[b + 1]
+        r = row_start[b]
+        while r < end:
+            key = (packed[r] >> _ROW_BITS) + base
+            while r + 1 < end and (packed[r + 1] >> _ROW_BITS) + base == key:
+                r += 1
+            ref = packed[r] & low
+            c = msg_chunk[msg0 + (ref >> slot_bits)]
+            j = ref & slot_mask
+            while i < n_old and old_key[i] < key:
+                if old_arr[i] >= cutoff:
+                    out_key[m] = old_key[i]
+                    out_val[m, 0] = old_val[i, 0]
+                    out_val[m, 1] = old_val[i, 1]
+                    out_arr[m] = old_arr[i]
+                    m += 1
+                i += 1
+            if i < n_old and old_key[i] == key:
+                i += 1  # replaced
+            out_key[m] = key
+            out_val[m, 0] = offsets[c, j, 0]
+            out_val[m, 1] = offsets[c, j, 1]
+            out_arr[m] = step
+            m += 1
+            r += 1
+    while i < n_old:
+        if old_arr[i] >= cutoff:
+            out_key[m] = old_key[i]
+            out_val[m, 0] = old_val[i, 0]
+            out_val[m, 1] = old_val[i, 1]
+            out_arr[m] = old_arr[i]
+            m += 1
+        i += 1
+    return out_key[:m], out_val[:m], out_arr[:m]
+
+
+def merge_chunks(
+    store: TwoHopStore,
+    message_receiver: NDArray[np.int64],
+    message_relay: NDArray[np.int64],
+    message_chunk: NDArray[np.int64],
+    reported: NDArray[np.int64],
+    offsets_m: NDArray[np.float64],
+    step: int,
+    max_age_steps: int,
+) -> TwoHopStore:
+    """``merge_reports(store, *expand_chunks(...), step, max_age_steps)`` in two passes
+    over the arrivals and no per-arrival temporaries but one sort key (same result).
+
+    ``message_receiver`` must be grouped (non-decreasing), as delivered.
+    """
+    rec = np.asarray(message_receiver, dtype=np.int64)
+    relay = np.asarray(message_relay, dtype=np.int64)
+    chunk = np.asarray(message_chunk, dtype=np.int64)
+    rep = np.ascontiguousarray(reported, dtype=np.int64)
+    off = np.ascontiguousarray(offsets_m, dtype=np.float64)
+    span = store.span
+    slot_bits = max(int(rep.shape[1]) - 1, 0).bit_length() if rep.ndim == 2 else 0
+    blocks = None
+    if rec.size and slot_bits < _ROW_BITS and span * span * (int(rec.max()) + 1) < 2**63:
+        if np.any(np.diff(rec) < 0):
+            raise ValueError("messages must be grouped by receiver (non-decreasing)")
+        blocks = _blocks(rec, span, _ROW_BITS - slot_bits)
+    if blocks is None:
+        return merge_reports(
+            store, *expand_chunks(rec, relay, chunk, rep, off), step, max_age_steps
+        )
+    lo, start = blocks
+    packed, row_start = _pack_chunks(rec, relay, chunk, rep, lo, start, span, slot_bits)
+    for a, b in itertools.pairwise(row_start.tolist()):
+        packed[a:b].sort()
+    step = int(step)
+    cutoff = step - int(max_age_steps)
+    ins_key, ins_val = _refresh(
+        store.key, store.values, store.arrived,
+        store.delta_key, store.delta_values, store.delta_arrived,
+        packed, row_start, lo, start, chunk, off, span, slot_bits, step,
+    )  # fmt: skip
+    dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
+    if ins_key.size:
+        dkey, dval, darr = _merge(
+            dkey, dval, darr, ins_key, np.arange(ins_key.size), ins_val, step, cutoff
+        )
+    out = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr)
+    if step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024:
+        out = out.compacted(cutoff)
+    return out
+
+
+@numba.njit(cache=True)
+def _robustness(
+    key,
+    val,
+    arrived,
+    dkey,
+    dval,
+    darr,
+    cutoff,
+    span,
+    tab_rec,
+    tab_snd,
+    tab_off,
+    tab_in,
+    own,
+    n,
+    dim,
+    beta,
+    thresholds,
+    single_rule,
+    relay_fallback,
+    mark,
+):  # pragma: no cover
+    """u_r and ν per receiver (see robustness_from_store); ``mark`` is (span,) zeros.
+
+    Main and delta rows are read as one sorted sequence (their keys are disjoint)."""
+    u_r = np.zeros((n, dim))
+    nu = np.zeros(n)
+    span2 = span * span
+    big = np.iinfo(np.int64).max
+    p = 0
+    dq = 0
+    t = 0
+    n_rows = key.size
+    n_d = dkey.size
+    n_tab = tab_rec.size
+    pos = np.zeros(3)
+    q = np.zeros(3)
+    for i in range(n):
+        # Mark the receiver's table: +row+1 for in-range neighbours, -(row+1) for
+        # out-of-range entries (they locate relay offsets but are not 1-hop).
+        t0 = t
+        n_nb = 0
+        while t < n_tab and tab_rec[t] == i:
+            if tab_in[t]:
+                mark[tab_snd[t]] = t + 1
+                n_nb += 1
+            else:
+                mark[tab_snd[t]] = -(t + 1)
+            t += 1
+        t1 = t
+        me = own[i]
+        lo = i * span2
+        hi = lo + span2
+        while p < n_rows and key[p] < lo:
+            p += 1
+        while dq < n_d and dkey[dq] < lo:
+            dq += 1
+        n_two = 0
+        n_path = 0
+        q[0] = 0.0
+        q[1] = 0.0
+        q[2] = 0.0
+        q_cnt = 0
+        while True:
+            km = key[p] if p < n_rows and key[p] < hi else big
+            kd = dkey[dq] if dq < n_d and dkey[dq] < hi else big
+            if km == big and kd == big:
+                break
+            rep = (min(km, kd) - lo) // span
+            first = lo + rep * span  # key of (i, rep, relay 0)
+            end = first + span
+            skip = rep == me or mark[rep] > 0  # itself or a 1-hop neighbour: not 2-hop
+            # One reported robot: its rows, relays ascending.
+            c = 0
+            cnt = 0.0
+            pos[0] = 0.0
+            pos[1] = 0.0
+            pos[2] = 0.0
+            while True:
+                km = key[p] if p < n_rows and key[p] < end else big
+                kd = dkey[dq] if dq < n_d and dkey[dq] < end else big
+                if km == big and kd == big:
+                    break
+                if km < kd:
+                    kk, v0, v1, age_ok = km, val[p, 0], val[p, 1], arrived[p] >= cutoff
+                    p += 1
+                else:
+                    kk, v0, v1, age_ok = kd, dval[dq, 0], dval[dq, 1], darr[dq] >= cutoff
+                    dq += 1
+                if skip or not age_ok:
+                    continue
+                e = mark[kk - first]
+                if e <= 0:
+                    continue
+                e -= 1
+                x = tab_off[e, 0] + v0
+                y = tab_off[e, 1] + v1
+                ok = np.isfinite(x) and np.isfinite(y)
+                z = tab_off[e, 2] if dim == 3 else 0.0
+                if not ok:
+                    if relay_fallback:
+                        x = tab_off[e, 0]
+                        y = tab_off[e, 1]
+                    else:
+                        x = 0.0
+                        y = 0.0
+                        z = 0.0
+                if ok or relay_fallback:
+                    cnt += 1.0
+                pos[0] += x
+                pos[1] += y
+                pos[2] += z
+                c += 1
+            if c == 0:
+                continue
+            n_two += 1
+            if c <= beta:
+                n_path += 1
+                if cnt > 0:
+                    q[0] += pos[0] / cnt
+                    q[1] += pos[1] / cnt
+                    q[2] += pos[2] / cnt
+                    q_cnt += 1
+        for r in range(t0, t1):
+            mark[tab_snd[r]] = 0
+        n_pi = n_nb + n_two
+        v = n_path / n_pi if n_pi > 0 else 0.0
+        nu[i] = v
+        if single_rule and n_nb == 1:
+            for r in range(t0, t1):
+                if tab_in[r]:
+                    for d in range(dim):
+                        q[d] = 0.0 + tab_off[r, d]
+            q_cnt = 1
+            triggered = True
+        else:
+            triggered = v >= thresholds[i]
+            if q_cnt > 0:
+                for d in range(dim):
+                    q[d] = q[d] / q_cnt
+        if not triggered or q_cnt == 0:
+            continue
+        finite = True
+        biggest = 0.0
+        for d in range(dim):
+            if not np.isfinite(q[d]):
+                finite = False
+            biggest = max(biggest, abs(q[d]))
+        if not finite or biggest == 0.0:
+            continue
+        s = 0.0
+        for d in range(dim):
+            scaled = q[d] / biggest
+            s += scaled * scaled
+        norm = np.sqrt(s)
+        for d in range(dim):
+            u_r[i, d] = (q[d] / biggest) / norm
+    return u_r, nu
+
+
+def robustness_from_store(
+    store: TwoHopStore,
+    step: int,
+    max_age_steps: int,
+    table_receiver: NDArray[np.int64],
+    table_sender: NDArray[np.int64],
+    table_offset_m: NDArray[np.float64],
+    in_range: NDArray[np.bool_],
+    own_id: NDArray[np.int64],
+    *,
+    dim: int = 2,
+    beta: int = 1,
+    thresholds: NDArray[np.float64],
+    single_neighbor_vulnerable: bool = False,
+    unknown_position: str = "relay",
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """u_r (n, dim) and ν (n,) of every receiver from its table and its held reports.
+
+    The same quantities as :func:`swarmlink.law.robustness.robustness_control` called
+    the way :class:`~swarmlink.runtime.law_program.LawProgram` does (module docstring):
+    a report counts if it is at most ``max_age_steps`` old, its relay is an in-range
+    entry of the receiver's table, and its robot is neither the receiver nor an in-range
+    neighbour; its position is the relay's table offset plus the reported offset.
+
+    Args:
+        table_receiver, table_sender: (E,) the receivers' neighbour tables, sorted by
+            (receiver, sender); table_offset_m: (E, ≥ dim) offsets (m).
+        in_range: (E,) which entries are 1-hop neighbours (range ≤ comm_range_m).
+        own_id: (n,) each receiver's global id.
+        thresholds: (n,) the r each receiver compares ν with.
+    """
+    n = int(own_id.size)
+    tab_rec = np.asarray(table_receiver, dtype=np.int64)
+    tab_snd = np.asarray(table_sender, dtype=np.int64)
+    if tab_snd.size and int(tab_snd.max()) >= store.span:
+        raise ValueError(f"neighbour ids must lie in [0, {store.span})")
+    tab_off = np.ascontiguousarray(table_offset_m, dtype=np.float64)
+    if tab_off.shape[1] < 3:
+        tab_off = np.column_stack([tab_off, np.zeros((tab_off.shape[0], 3 - tab_off.shape[1]))])
+    mark = np.zeros(store.span, dtype=np.int64)
+    return _robustness(
+        store.key,
+        store.values,
+        store.arrived,
+        store.delta_key,
+        store.delta_values,
+        store.delta_arrived,
+        int(step) - int(max_age_steps),
+        store.span,
+        tab_rec,
+        tab_snd,
+        tab_off,
+        np.asarray(in_range, dtype=np.bool_),
+        np.asarray(own_id, dtype=np.int64),
+        n,
+        int(dim),
+        int(beta),
+        np.asarray(thresholds, dtype=np.float64),
+        bool(single_neighbor_vulnerable),
+        unknown_position == "relay",
+        mark,
+    )

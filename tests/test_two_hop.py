@@ -1,0 +1,262 @@
+"""The compiled 2-hop store and u_r (law/two_hop.py) against the reference kernels.
+
+The reference is the NeighborCache of reports + law.robustness.robustness_control (the
+numpy kernel, itself tested against hand-built graphs in test_law_robustness.py). Every
+comparison here is exact (bit for bit): the compiled kernels add the same numbers in the
+same order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from swarmlink.law import robustness_control
+from swarmlink.law.two_hop import (
+    TwoHopStore,
+    _blocks,
+    expand_chunks,
+    merge_chunks,
+    merge_reports,
+    robustness_from_store,
+)
+from swarmlink.runtime.cache import NeighborCache
+from swarmlink.sim import build as sim_build
+from swarmlink.sim.build import build_engine
+from swarmlink.sim.scenario import load_scenario
+
+# -- kernel level -----------------------------------------------------------------------
+
+
+def _random_chunks(rng, n, span, m, n_msgs, nan_fraction=0.0):
+    """Delivered chunks grouped by receiver: (receiver, relay, chunk row) + chunk table."""
+    n_chunks = max(1, n_msgs // 3)
+    reported = rng.integers(0, span, (n_chunks, m))
+    reported[rng.random((n_chunks, m)) < 0.2] = -1  # empty slots
+    offsets = rng.normal(0.0, 10.0, (n_chunks, m, 2))
+    offsets[rng.random((n_chunks, m)) < nan_fraction] = np.nan
+    receiver = np.sort(rng.integers(0, n, n_msgs))
+    relay = rng.integers(0, span, n_msgs)
+    chunk = rng.integers(0, n_chunks, n_msgs)
+    return receiver, relay, chunk, reported, offsets
+
+
+def _reference_merge(cache, span, receiver, relay, chunk, reported, offsets, step):
+    rec, rel, rep, vals = expand_chunks(receiver, relay, chunk, reported, offsets)
+    return cache.merge(rec, rel * span + rep, vals, step)
+
+
+def _as_reference_rows(store: TwoHopStore, cutoff: int):
+    """The store's live rows as the reference cache orders them (receiver, relay, id)."""
+    full = store.compacted(cutoff)
+    rec, relay, rep = full.rows()
+    order = np.lexsort((rep, relay, rec))
+    return rec[order], relay[order], rep[order], full.values[order], full.arrived[order]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_merge_chunks_holds_what_the_reference_cache_holds(seed):
+    rng = np.random.default_rng(seed)
+    n, span, m, max_age = 40, 60, int(rng.integers(1, 13)), int(rng.integers(1, 6))
+    store = TwoHopStore.empty(span)
+    cache = NeighborCache.empty(2)
+    for step in range(25):
+        parts = _random_chunks(rng, n, span, m, int(rng.integers(0, 300)))
+        if parts[0].size:
+            store = merge_chunks(store, *parts, step, max_age)
+            cache = _reference_merge(cache, span, *parts, step)
+        cutoff = step - max_age
+        live = cache.purge(cutoff)
+        rec, relay, rep, vals, arrived = _as_reference_rows(store, cutoff)
+        np.testing.assert_array_equal(rec, live.receiver)
+        np.testing.assert_array_equal(relay * span + rep, live.sender)
+        np.testing.assert_array_equal(vals, live.values)
+        np.testing.assert_array_equal(arrived, live.arrived)
+
+
+def test_repeated_arrival_in_one_step_last_wins():
+    span = 10
+    reported = np.array([[3, -1], [3, -1]])
+    offsets = np.array([[[1.0, 2.0], [0, 0]], [[5.0, 6.0], [0, 0]]])
+    # Receiver 0 hears relay 7 twice (two packets in one step): the later one wins.
+    store = merge_chunks(
+        TwoHopStore.empty(span), np.array([0, 0]), np.array([7, 7]), np.array([0, 1]),
+        reported, offsets, 4, 30,
+    )  # fmt: skip
+    assert store.size == 1
+    np.testing.assert_array_equal(store.compacted().values, [[5.0, 6.0]])
+    generic = merge_reports(
+        TwoHopStore.empty(span), *expand_chunks(
+            np.array([0, 0]), np.array([7, 7]), np.array([0, 1]), reported, offsets
+        ), 4, 30,
+    )  # fmt: skip
+    np.testing.assert_array_equal(generic.values, [[5.0, 6.0]])
+
+
+def test_blocks_cover_whole_receivers_within_the_key_budget():
+    rng = np.random.default_rng(3)
+    receiver = np.sort(rng.integers(0, 5000, 400_000))
+    lo, start = _blocks(receiver, 5000, 10)
+    assert start[0] == 0 and start[-1] == receiver.size
+    sizes = np.diff(start)
+    assert np.all(sizes <= 1 << 10) and np.all(sizes > 0)
+    # Cuts fall between receivers, and each block starts at its first receiver.
+    assert np.all(receiver[start[1:-1]] != receiver[start[1:-1] - 1])
+    np.testing.assert_array_equal(lo, receiver[start[:-1]])
+    # A receiver with more rows than a block holds: no blocks (the argsort path).
+    assert _blocks(np.zeros(2000, dtype=np.int64), 10, 10) is None
+
+
+def _random_table(rng, n, span, own, p_out=0.2, dim=2):
+    rows = []
+    for i in range(n):
+        nb = rng.choice(np.delete(np.arange(span), own[i]), rng.integers(0, 8), replace=False)
+        rows += [(i, j) for j in np.sort(nb)]
+    rows = np.array(rows, dtype=np.int64).reshape(-1, 2)
+    off = rng.normal(0.0, 8.0, (rows.shape[0], 3))
+    if dim == 2:
+        off[:, 2] = 0.0
+    in_range = rng.random(rows.shape[0]) >= p_out
+    return rows[:, 0], rows[:, 1], off, in_range
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_robustness_from_store_equals_robustness_control(seed):
+    rng = np.random.default_rng(100 + seed)
+    n, span = 30, 45
+    dim = 3 if seed % 4 == 3 else 2
+    own = rng.permutation(span)[:n]
+    beta = int(rng.integers(0, 3))
+    single = bool(seed % 2)
+    unknown = "skip" if seed % 3 == 2 else "relay"
+    max_age = 3
+    store = TwoHopStore.empty(span)
+    cache = NeighborCache.empty(2)
+    for step in range(8):
+        parts = _random_chunks(rng, n, span, 6, 200, nan_fraction=0.1)
+        store = merge_chunks(store, *parts, step, max_age)
+        cache = _reference_merge(cache, span, *parts, step)
+    tab_rec, tab_snd, tab_off, in_range = _random_table(rng, n, span, own, dim=dim)
+    thresholds = rng.random(n)
+    u_r, nu = robustness_from_store(
+        store, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, dim=dim, beta=beta,
+        thresholds=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
+    )  # fmt: skip
+
+    # The reference, fed as LawProgram._robustness feeds it.
+    relay, reported = cache.sender // span, cache.sender % span
+    key_tab = tab_rec * (1 << 32) + tab_snd
+    key_rel = cache.receiver * (1 << 32) + relay
+    pos = np.minimum(np.searchsorted(key_tab, key_rel), key_tab.size - 1)
+    keep = np.flatnonzero((key_tab[pos] == key_rel) & (cache.arrived >= step - max_age))
+    pos = pos[keep]
+    offset = np.empty((keep.size, dim))
+    offset[:, :2] = tab_off[pos, :2] + cache.values[keep]
+    if dim == 3:
+        offset[:, 2] = tab_off[pos, 2]
+    ref = robustness_control(
+        tab_rec[in_range], tab_snd[in_range], tab_off[in_range][:, :dim], own,
+        cache.receiver[keep], relay[keep], reported[keep], offset, n, beta=beta,
+        threshold=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
+        id_span=span,
+    )  # fmt: skip
+    np.testing.assert_array_equal(u_r, ref.u_r)
+    np.testing.assert_array_equal(nu, ref.vulnerability)
+    assert np.any(u_r != 0.0)  # the case is not trivial
+
+
+# -- in the engine: whole runs, compiled vs reference ----------------------------------
+
+_CASES = {
+    "large-swarm, loss 20 %, failures": (
+        "large-swarm",
+        150,
+        ["radio.channel.loss_prob=0.2", "failures.kind=exponential",
+         "failures.target_fraction=0.3"],
+        {},
+    ),
+    "stochastic threshold, β = 2, single-neighbour rule, reports age out fast": (
+        "large-swarm",
+        120,
+        ["law.threshold=\"stochastic\"", "law.beta=2", "law.single_neighbor_vulnerable=true"],
+        {"report_max_age_steps": 2},
+    ),
+    "u_r every 3 steps, latency": (
+        "large-swarm",
+        100,
+        ["law.robustness_every_steps=3", "radio.channel.frame_overhead_s=0.05"],
+        {},
+    ),
+    "ghedini-2017 (flooded-state estimator), targeted failures": (
+        "ghedini-2017",
+        None,
+        ["failures.kind=targeted", "failures.targeted_count=3", "failures.targeted_time_s=2"],
+        {},
+    ),
+}  # fmt: skip
+
+
+def _engine(monkeypatch, preset, n, overrides, law_changes):
+    over = list(overrides)
+    if n is not None:
+        side = math.sqrt(n / (1000 / 220.0**2))
+        over += [
+            f"robots.count={n}",
+            f"robots.arena_m=[{side:.3f}, {side:.3f}]",
+            "robots.require_connected=false",
+        ]
+    scenario = load_scenario(preset, over)
+    engines = {}
+    original = sim_build._law_params
+    for kernel in ("compiled", "reference"):
+
+        def params(sc, budget, kernel=kernel):
+            return replace(original(sc, budget), two_hop_kernel=kernel, **law_changes)
+
+        monkeypatch.setattr(sim_build, "_law_params", params)
+        engines[kernel] = build_engine(scenario)
+    monkeypatch.setattr(sim_build, "_law_params", original)
+    return engines["compiled"], engines["reference"]
+
+
+@pytest.mark.parametrize("case", list(_CASES))
+def test_engine_runs_identical_with_compiled_and_reference_kernels(monkeypatch, case):
+    preset, n, overrides, law_changes = _CASES[case]
+    fast, ref = _engine(monkeypatch, preset, n, overrides, law_changes)
+    assert isinstance(fast.law_state.reports, TwoHopStore)
+    assert isinstance(ref.law_state.reports, NeighborCache)
+    moved = False
+    for _ in range(45):
+        a, b = fast.step(), ref.step()
+        np.testing.assert_array_equal(a.positions_m, b.positions_m)
+        np.testing.assert_array_equal(
+            fast.last_law_output.velocity_mps, ref.last_law_output.velocity_mps
+        )
+        np.testing.assert_array_equal(
+            fast.last_law_output.vulnerability, ref.last_law_output.vulnerability
+        )
+        moved |= bool(np.any(fast.law_state.last_u_r != 0.0))
+    np.testing.assert_array_equal(fast.positions, ref.positions)
+    assert moved  # u_r acted in the run
+
+
+def test_ids_beyond_16_bits_run_with_32_bit_ids_on_the_wire():
+    ids = list(range(100_000, 100_060))
+    small = load_scenario("large-swarm", ["robots.count=60", "robots.arena_m=[54.0, 54.0]"])
+    wide = load_scenario(
+        "large-swarm", ["robots.count=60", "robots.arena_m=[54.0, 54.0]", f"robots.ids={ids}"]
+    )
+    e_small, e_wide = build_engine(small), build_engine(wide)
+    assert not e_small.law.params.wide_ids and e_wide.law.params.wide_ids
+    # 12-byte chunk entries instead of 10: fewer fit the same packet.
+    assert e_wide.law.chunk_layout.itemsize == 12 and e_small.law.chunk_layout.itemsize == 10
+    assert e_wide.law.plan.chunk_size < e_small.law.plan.chunk_size
+    assert e_wide.law.plan.total_bytes <= small.radio.stack.payload_budget_bytes
+    for _ in range(20):
+        record = e_wide.step()
+    assert record.table.count > 0 and int(record.table.sender.min()) >= 100_000
+    assert np.any(e_wide.law_state.last_u_r != 0.0)
+    assert e_wide.law_state.reports.size > 0
