@@ -541,7 +541,19 @@ class LawProgram:
         :class:`TwoHopStore`. Every copy of one broadcast chunk (same ``ref``) carries
         the same entries, so they are decoded once per chunk, not once per delivery."""
         refs = inbox.ref[rows]
-        if refs.size and refs.min() >= 0:
+        low = int(refs.min())
+        window = int(refs.max()) - low + 1
+        if low >= 0 and window <= 8 * rows.size + 1024:
+            # Refs are consecutive per step's batch, so a direct-address table over their
+            # (short) window finds the distinct chunks without sorting.
+            rel = refs - low
+            slot = np.full(window, -1, dtype=np.int64)
+            slot[rel] = np.arange(rel.size)  # some delivery of each chunk
+            present = np.flatnonzero(slot >= 0)
+            first = slot[present]
+            slot[present] = np.arange(present.size)
+            which = slot[rel]
+        elif low >= 0:
             _, first, which = np.unique(refs, return_index=True, return_inverse=True)
         else:  # messages not from a PayloadStore: no refs to share the decoding
             first, which = np.arange(rows.size), np.arange(rows.size)
