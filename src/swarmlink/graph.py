@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import networkx as nx
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
@@ -126,6 +127,25 @@ def segment_sum(values: ArrayLike, receiver: NDArray[np.int64], n_receivers: int
     vals = np.asarray(values, dtype=np.float64)
     if vals.ndim == 1:
         return np.bincount(receiver, weights=vals, minlength=n_receivers)
+    if (
+        vals.ndim == 2
+        and isinstance(receiver, np.ndarray)
+        and receiver.dtype == np.int64
+        and receiver.shape == (vals.shape[0],)
+    ):
+        # One compiled pass over the edges instead of a bincount per column; the same
+        # sums (0.0 plus the edges in input order), bit for bit.
+        out = _segment_sum_rows(vals, receiver, int(n_receivers))
+        if out is not None:
+            return out
+    return _segment_sum_reference(vals, receiver, n_receivers)
+
+
+def _segment_sum_reference(
+    vals: NDArray[np.float64], receiver: NDArray[np.int64], n_receivers: int
+) -> NDArray[np.float64]:
+    """The numpy form of :func:`segment_sum` for (E, ...) values (a bincount per column);
+    the reference of the compiled kernel, and the path that reports bad indices."""
     out = np.zeros((n_receivers, *vals.shape[1:]), dtype=np.float64)
     if vals.shape[0] == 0:
         return out
@@ -134,6 +154,31 @@ def segment_sum(values: ArrayLike, receiver: NDArray[np.int64], n_receivers: int
     for col in range(flat.shape[1]):
         out_flat[:, col] = np.bincount(receiver, weights=flat[:, col], minlength=n_receivers)
     return out
+
+
+def _segment_sum_rows(
+    vals: NDArray[np.float64], receiver: NDArray[np.int64], n_receivers: int
+) -> NDArray[np.float64] | None:
+    """(n, k) row sums by receiver, or None when an index is outside ``[0, n)``."""
+    out = np.zeros((n_receivers, vals.shape[1]), dtype=np.float64)
+    if not _segment_sum_kernel(vals, receiver, out):
+        return None
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _segment_sum_kernel(vals, receiver, out):  # pragma: no cover - compiled
+    """``out[receiver[e]] += vals[e]`` in edge order (as ``np.bincount``); False on a
+    receiver outside ``[0, len(out))`` (nothing is guaranteed about ``out`` then)."""
+    n = out.shape[0]
+    k = vals.shape[1]
+    for e in range(receiver.size):
+        r = receiver[e]
+        if r < 0 or r >= n:
+            return False
+        for c in range(k):
+            out[r, c] += vals[e, c]
+    return True
 
 
 def range_edges(positions: ArrayLike, comm_range_m: float) -> EdgeList:

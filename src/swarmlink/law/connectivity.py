@@ -16,6 +16,7 @@ same call on its own star with ``n_receivers=1``.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -41,6 +42,44 @@ def _check_star(
     Shared by every kernel in :mod:`swarmlink.law`: ``receiver`` (E,) ints in
     ``[0, n_receivers)``, ``offsets_m`` (E, m) finite with m = 2 or 3.
     """
+    if (
+        type(n_receivers) is int
+        and isinstance(receiver, np.ndarray)
+        and isinstance(offsets_m, np.ndarray)
+        and receiver.dtype == np.int64
+        and offsets_m.dtype == np.float64
+        and receiver.ndim == 1
+        and offsets_m.ndim == 2
+        and offsets_m.shape[1] in (2, 3)
+        and offsets_m.shape[0] == receiver.size
+        and n_receivers >= 0
+        and _star_ok(receiver, offsets_m, n_receivers)
+    ):
+        # Arrays of the right types: one compiled pass checks indices and finiteness
+        # (the hot path of every kernel); anything else gets the checks below, which
+        # also name what is wrong.
+        return receiver, offsets_m
+    return _check_star_reference(receiver, offsets_m, n_receivers)
+
+
+@numba.njit(cache=True)
+def _star_ok(receiver, offsets, n_receivers):  # pragma: no cover - compiled
+    """All receivers in ``[0, n_receivers)`` and all offsets finite."""
+    m = offsets.shape[1]
+    for e in range(receiver.size):
+        r = receiver[e]
+        if r < 0 or r >= n_receivers:
+            return False
+        for c in range(m):
+            if not np.isfinite(offsets[e, c]):
+                return False
+    return True
+
+
+def _check_star_reference(
+    receiver: ArrayLike, offsets_m: ArrayLike, n_receivers: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The checks of :func:`_check_star` in numpy, with the error messages."""
     if isinstance(n_receivers, bool) or int(n_receivers) != n_receivers or n_receivers < 0:
         raise ValueError(f"n_receivers must be a non-negative integer, got {n_receivers!r}")
     rec = np.asarray(receiver)
@@ -73,12 +112,59 @@ def _norm_and_unit(
     """Row norms and unit rows without under/overflow; zero rows get norm 0, unit 0."""
     if vectors.shape[0] == 0:
         return np.zeros(0), np.zeros_like(vectors)
+    if vectors.dtype == np.float64 and vectors.ndim == 2:
+        dist = np.empty(vectors.shape[0])
+        unit = np.empty(vectors.shape)
+        _norm_and_unit_kernel(vectors, dist, unit)
+        return dist, unit
+    return _norm_and_unit_reference(vectors)
+
+
+def _norm_and_unit_reference(
+    vectors: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The numpy form of :func:`_norm_and_unit` (the compiled kernel's reference)."""
+    if vectors.shape[0] == 0:
+        return np.zeros(0), np.zeros_like(vectors)
     biggest = np.abs(vectors).max(axis=1)
     nonzero = biggest > 0
     scaled = vectors / np.where(nonzero, biggest, 1.0)[:, None]
     scaled_norm = np.linalg.norm(scaled, axis=1)
     unit = scaled / np.where(nonzero, scaled_norm, 1.0)[:, None]
     return biggest * scaled_norm, unit
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _row_norm_unit(vectors, e, unit):  # pragma: no cover - compiled
+    """Row ``e``'s norm, its unit row written to ``unit[e]``: the operations of
+    :func:`_norm_and_unit_reference` in its order (largest |entry| with NaN winning as
+    in ``np.max``, squares summed left to right as ``np.linalg.norm``)."""
+    m = vectors.shape[1]
+    big = abs(vectors[e, 0])
+    for c in range(1, m):
+        a = abs(vectors[e, c])
+        if a > big or a != a:
+            big = a
+    div = big if big > 0 else 1.0
+    sq = 0.0
+    for c in range(m):
+        scaled = vectors[e, c] / div
+        unit[e, c] = scaled
+        if c == 0:
+            sq = scaled * scaled
+        else:
+            sq += scaled * scaled
+    norm = np.sqrt(sq)
+    udiv = norm if big > 0 else 1.0
+    for c in range(m):
+        unit[e, c] = unit[e, c] / udiv
+    return big * norm
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _norm_and_unit_kernel(vectors, dist, unit):  # pragma: no cover - compiled
+    for e in range(vectors.shape[0]):
+        dist[e] = _row_norm_unit(vectors, e, unit)
 
 
 def _check_per_receiver(name: str, values: ArrayLike, n_receivers: int) -> NDArray[np.float64]:
@@ -198,11 +284,90 @@ def lambda2_gradient(
     nbr = np.asarray(neighbor_fiedler, dtype=np.float64)
     if nbr.shape != (rec.size,):
         raise ValueError(f"neighbor_fiedler must be ({rec.size},), got shape {nbr.shape}")
+    out = np.zeros((n_receivers, off.shape[1]))
+    # exp is numpy's (its SIMD exp need not match libm's bit for bit); the rest is one
+    # compiled pass with the operations of lambda2_gradient_reference in its order.
+    weight = np.exp(_gaussian_exponent(off, 2.0 * width_m * width_m))
+    in_range = comm_range_m is not None
+    if not _lambda2_gradient_kernel(
+        rec,
+        off,
+        weight,
+        in_range,
+        float(comm_range_m) if in_range else 0.0,
+        width_m * width_m,
+        own,
+        nbr,
+        out,
+    ):
+        raise ValueError("neighbor_fiedler must be finite")
+    return out
+
+
+def _lambda2_gradient_reference(
+    receiver: ArrayLike,
+    offsets_m: ArrayLike,
+    own_fiedler: ArrayLike,
+    neighbor_fiedler: ArrayLike,
+    width_m: float,
+    n_receivers: int,
+    comm_range_m: float | None = None,
+) -> NDArray[np.float64]:
+    """:func:`lambda2_gradient` in plain numpy: the reference its compiled kernel is
+    tested against bit for bit (same arguments, same result)."""
+    rec, off = _check_star_reference(receiver, offsets_m, n_receivers)
+    _check_width(width_m, comm_range_m)
+    own = _check_per_receiver("own_fiedler", own_fiedler, n_receivers)
+    nbr = np.asarray(neighbor_fiedler, dtype=np.float64)
+    if nbr.shape != (rec.size,):
+        raise ValueError(f"neighbor_fiedler must be ({rec.size},), got shape {nbr.shape}")
     if not np.all(np.isfinite(nbr)):
         raise ValueError("neighbor_fiedler must be finite")
     diff2 = np.square(own[rec] - nbr)
     per_edge = gaussian_weights_gradient(off, width_m, comm_range_m) * diff2[:, None]
     return segment_sum(per_edge, rec, n_receivers)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _gaussian_exponent(offsets, denominator):  # pragma: no cover - compiled
+    """(E,) ``−d²/denominator`` with ``d = ‖offset‖`` as ``np.linalg.norm`` rounds it
+    (then squared: d·d, not the sum of squares)."""
+    m = offsets.shape[1]
+    out = np.empty(offsets.shape[0])
+    for e in range(offsets.shape[0]):
+        sq = offsets[e, 0] * offsets[e, 0]
+        for c in range(1, m):
+            sq += offsets[e, c] * offsets[e, c]
+        d = np.sqrt(sq)
+        out[e] = -(d * d) / denominator
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _lambda2_gradient_kernel(
+    rec, off, weight, in_range, comm_range_m, width_sq, own, nbr, out
+):  # pragma: no cover - compiled
+    """``out[i] += (a_ij/s² · offset)·(v_i − v_j)²`` in edge order (False: a non-finite
+    neighbour entry). ``weight`` is exp of :func:`_gaussian_exponent`."""
+    m = off.shape[1]
+    for e in range(rec.size):
+        if not np.isfinite(nbr[e]):
+            return False
+    for e in range(rec.size):
+        r = rec[e]
+        w = weight[e]
+        if in_range:
+            sq = off[e, 0] * off[e, 0]
+            for c in range(1, m):
+                sq += off[e, c] * off[e, c]
+            if not np.sqrt(sq) <= comm_range_m:
+                w = 0.0
+        coef = w / width_sq
+        diff = own[r] - nbr[e]
+        diff2 = diff * diff
+        for c in range(m):
+            out[r, c] += (coef * off[e, c]) * diff2
+    return True
 
 
 def connectivity_control(
