@@ -11,11 +11,19 @@ farther. It is the negative gradient of the pair potential
 
 from __future__ import annotations
 
+from functools import lru_cache
+
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from swarmlink.graph import segment_sum
-from swarmlink.law.connectivity import _check_star, _norm_and_unit
+from swarmlink.graph import _segment_sum_reference
+from swarmlink.law.connectivity import (
+    _check_star,
+    _check_star_reference,
+    _norm_and_unit_reference,
+    _row_norm_unit,
+)
 
 __all__ = [
     "DEFAULT_MIN_DISTANCE_FRACTION",
@@ -122,6 +130,51 @@ def coverage_control(
         gets zeros.
     """
     rec, off = _check_star(receiver, offsets_m, n_receivers)
+    floor = _checked_floor(a, b, delta_m, iota, min_distance_m)
+    out = np.zeros((n_receivers, off.shape[1]))
+    if rec.size == 0:
+        return out
+    # The two powers are numpy's (its SIMD pow need not match libm's bit for bit); the
+    # rest is two compiled passes with the operations of the reference in its order.
+    dist, unit, ratio = _coverage_geometry(off, float(floor), float(delta_m))
+    with np.errstate(over="ignore", invalid="ignore"):
+        power_b = np.power(ratio, b)
+        power_ab = np.power(ratio, a - b, out=ratio)
+    _coverage_sum(rec, dist, unit, power_b, power_ab, float(iota), float(floor), out)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _checked_floor(
+    a: float, b: float, delta_m: float, iota: float, min_distance_m: float | None
+) -> float:
+    """The distance floor of :func:`coverage_control`, after checking the parameters
+    (cached: the law calls it every step with the same ones)."""
+    _check_lj(a, b, delta_m, iota)
+    floor = DEFAULT_MIN_DISTANCE_FRACTION * delta_m if min_distance_m is None else min_distance_m
+    if not (np.isfinite(floor) and floor > 0):
+        raise ValueError(f"min_distance_m must be finite and > 0, got {min_distance_m}")
+    if not abs(float(lennard_jones_magnitude(floor, a, b, delta_m, iota))) <= _MAX_MAGNITUDE:
+        raise ValueError(
+            f"min_distance_m={floor} is too small for a={a}: the force there overflows"
+        )
+    return floor
+
+
+def _coverage_control_reference(
+    receiver: ArrayLike,
+    offsets_m: ArrayLike,
+    n_receivers: int,
+    a: float = 4.0,
+    b: float = 2.0,
+    delta_m: float = 8.0,
+    iota: float = 30.0,
+    *,
+    min_distance_m: float | None = None,
+) -> NDArray[np.float64]:
+    """:func:`coverage_control` in plain numpy: the reference its compiled kernels are
+    tested against bit for bit."""
+    rec, off = _check_star_reference(receiver, offsets_m, n_receivers)
     _check_lj(a, b, delta_m, iota)
     floor = DEFAULT_MIN_DISTANCE_FRACTION * delta_m if min_distance_m is None else min_distance_m
     if not (np.isfinite(floor) and floor > 0):
@@ -131,8 +184,44 @@ def coverage_control(
             f"min_distance_m={floor} is too small for a={a}: the force there overflows"
         )
     # Unit vectors first: dividing the huge magnitude by a tiny distance could overflow.
-    dist, unit = _norm_and_unit(off)
+    dist, unit = _norm_and_unit_reference(off)
     has_bearing = dist > 0
     mag = lennard_jones_magnitude(np.maximum(dist, floor), a, b, delta_m, iota)
     per_edge = np.where(has_bearing, mag, 0.0)[:, None] * unit
-    return segment_sum(per_edge, rec, n_receivers)
+    return _segment_sum_reference(per_edge, rec, n_receivers)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _coverage_geometry(off, floor, delta_m):  # pragma: no cover - compiled
+    """(dist, unit, δ/max(dist, floor)) per edge (see :func:`_norm_and_unit`)."""
+    n_e = off.shape[0]
+    dist = np.empty(n_e)
+    unit = np.empty(off.shape)
+    ratio = np.empty(n_e)
+    for e in range(n_e):
+        d = _row_norm_unit(off, e, unit)
+        dist[e] = d
+        ratio[e] = delta_m / (d if d >= floor else floor)
+    return dist, unit, ratio
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _coverage_sum(
+    rec, dist, unit, power_b, power_ab, iota, floor, out
+):  # pragma: no cover - compiled
+    """``out[i] += m(d)·unit`` in edge order, m as :func:`lennard_jones_magnitude`
+    evaluates it (0 where the bracket is 0 or the offset is zero)."""
+    m = unit.shape[1]
+    for e in range(rec.size):
+        d = dist[e]
+        if not d > 0:
+            mag = 0.0
+        else:
+            bracket = power_b[e] * (power_ab[e] - 1.0)
+            if bracket == 0.0:
+                mag = 0.0
+            else:
+                mag = -(iota / (d if d >= floor else floor)) * bracket
+        r = rec[e]
+        for c in range(m):
+            out[r, c] += mag * unit[e, c]
