@@ -111,6 +111,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -453,6 +454,58 @@ class PIConsensus:
                 f"PI-consensus messages have {width} floats, got {neighbors.values.shape[1]}"
             )
         rec = neighbors.receiver
+        n_e = rec.size
+        if not (
+            _is_array(rec, np.int64, (n_e,))
+            and _is_array(neighbors.weight, np.float64, (n_e,))
+            and _is_array(neighbors.age, np.int64, (n_e,))
+            and _is_array(neighbors.values, np.float64, (n_e, width))
+            and (n_e == 0 or (0 <= rec.min() and rec.max() < n))
+        ):
+            return self._step_reference(state, neighbors)
+        x, y, w = state.x, state.y, state.w
+        bound = state.degree_bound
+        known = np.empty(n_e, dtype=bool)
+        new_x, new_y, new_w = np.empty(n), np.empty((n, 2)), np.empty((n, 2))
+        if p.degree_bound is None:
+            bound = np.empty(n)
+        # One compiled pass: degree bound, Laplacian sums and the Euler step, with the
+        # operations of _step_reference in its order (see _pi_kernel).
+        _pi_kernel(
+            rec,
+            neighbors.weight,
+            neighbors.age,
+            neighbors.values,
+            int(p.max_age_steps),
+            MissingPolicy(p.policy) is MissingPolicy.DROP,
+            p.degree_bound is None,
+            state.degree_bound,
+            x,
+            y,
+            w,
+            float(p.k1),
+            float(p.k2),
+            float(p.k3),
+            float(p.gamma),
+            float(p.kp),
+            float(p.ki),
+            float(p.h),
+            known,
+            bound,
+            new_x,
+            new_y,
+            new_w,
+        )
+        return self._finish_step(state, neighbors, known, bound, new_x, new_y, new_w)
+
+    def _step_reference(
+        self, state: PIConsensusState, neighbors: NeighborValues
+    ) -> PIConsensusState:
+        """The numpy form of :meth:`step` after its checks: the reference of the
+        compiled kernel, and the path for inputs it does not take."""
+        p = self.params
+        n = state.n_local
+        rec = neighbors.receiver
         known = neighbors.age <= p.max_age_steps
         use = usable_edges(neighbors, p.policy, p.max_age_steps) & known
         w_e = neighbors.weight * use
@@ -479,7 +532,20 @@ class PIConsensus:
         dy = p.gamma * (alpha - y) - p.kp * ly + p.ki * lw
         dw = -p.ki * ly
         new_y = y + p.h * dy
+        return self._finish_step(state, neighbors, known, bound, x + p.h * dx, new_y, w + p.h * dw)
 
+    def _finish_step(
+        self,
+        state: PIConsensusState,
+        neighbors: NeighborValues,
+        known: NDArray[np.bool_],
+        bound: NDArray[np.float64],
+        new_x: NDArray[np.float64],
+        new_y: NDArray[np.float64],
+        new_w: NDArray[np.float64],
+    ) -> PIConsensusState:
+        """Settling checkpoint, swarm-size step and the new state."""
+        p = self.params
         # Settling checkpoint every W steps (of the robot's own count).
         ref, held = state.lambda_ref, state.lambda_held
         check = (state.step + 1) % p.settle_window_steps == 0
@@ -496,9 +562,9 @@ class PIConsensus:
         return PIConsensusState(
             robot_id=state.robot_id,
             step=state.step + 1,
-            x=x + p.h * dx,
+            x=new_x,
             y=new_y,
-            w=w + p.h * dw,
+            w=new_w,
             degree_bound=bound,
             lambda_ref=ref,
             lambda_held=held,
@@ -666,3 +732,88 @@ class PIConsensus:
             "n_estimate": n_estimate,
             "n_mature": n_mature,
         }
+
+
+def _is_array(a: object, dtype: type, shape: tuple[int, ...]) -> bool:
+    return isinstance(a, np.ndarray) and a.dtype == dtype and a.shape == shape
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _pi_kernel(
+    rec,
+    weight,
+    age,
+    vals,
+    max_age,
+    drop,
+    learn_bound,
+    old_bound,
+    x,
+    y,
+    w,
+    k1,
+    k2,
+    k3,
+    gamma,
+    kp,
+    ki,
+    h,
+    known,
+    bound,
+    new_x,
+    new_y,
+    new_w,
+):  # pragma: no cover - compiled
+    """The λ2 dynamics of :meth:`PIConsensus._step_reference`, bit for bit: degree
+    and heard bound (``np.bincount`` / ``np.maximum.at`` in edge order), the weighted
+    Laplacian sums of ``[x, y1, y2, w1, w2]`` (each column 0.0 plus its edges in edge
+    order), then the Euler step robot by robot (same operations, same order). Writes
+    ``known`` (E,), ``bound`` (n,) when learning it, and the new x, y, w."""
+    n = x.size
+    n_e = rec.size
+    degree = np.zeros(n)
+    heard = np.zeros(n)
+    acc = np.zeros((n, 5))
+    for e in range(n_e):
+        r = rec[e]
+        kn = age[e] <= max_age
+        known[e] = kn
+        use = (age[e] == 0 if drop else age[e] <= max_age) and kn
+        we = weight[e] * (1.0 if use else 0.0)
+        if learn_bound:
+            degree[r] += weight[e] * (1.0 if kn else 0.0)
+            v = vals[e, 5] if use else 0.0
+            cur = heard[r]
+            heard[r] = cur if (cur >= v or cur != cur) else v
+        acc[r, 0] += we * (x[r] - vals[e, 0])
+        acc[r, 1] += we * (y[r, 0] - vals[e, 1])
+        acc[r, 2] += we * (y[r, 1] - vals[e, 2])
+        acc[r, 3] += we * (w[r, 0] - vals[e, 3])
+        acc[r, 4] += we * (w[r, 1] - vals[e, 4])
+    for i in range(n):
+        if learn_bound:
+            b = old_bound[i]
+            d = degree[i]
+            b = b if (b >= d or b != b) else d
+            hd = heard[i]
+            b = b if (b >= hd or b != b) else hd
+            bound[i] = b
+        else:
+            b = old_bound[i]
+        s = 1.0 / (b if (b >= 1e-12 or b != b) else 1e-12)
+        lx = acc[i, 0] * s
+        ly1 = acc[i, 1] * s
+        ly2 = acc[i, 2] * s
+        lw1 = acc[i, 3] * s
+        lw2 = acc[i, 4] * s
+        xi = x[i]
+        y1 = y[i, 0]
+        y2 = y[i, 1]
+        dx = (-k1) * y1 - k2 * lx - k3 * (y2 - 1.0) * xi
+        dy1 = gamma * (xi - y1) - kp * ly1 + ki * lw1
+        dy2 = gamma * (xi * xi - y2) - kp * ly2 + ki * lw2
+        new_x[i] = xi + h * dx
+        new_y[i, 0] = y1 + h * dy1
+        new_y[i, 1] = y2 + h * dy2
+        new_w[i, 0] = w[i, 0] + h * ((-ki) * ly1)
+        new_w[i, 1] = w[i, 1] + h * ((-ki) * ly2)
