@@ -260,3 +260,22 @@ def test_ids_beyond_16_bits_run_with_32_bit_ids_on_the_wire():
     assert record.table.count > 0 and int(record.table.sender.min()) >= 100_000
     assert np.any(e_wide.law_state.last_u_r != 0.0)
     assert e_wide.law_state.reports.size > 0
+
+
+def test_threads_give_the_same_run():
+    """The 2-hop kernels split over threads (receivers, arrival blocks) change nothing."""
+    side = math.sqrt(300 / (1000 / 220.0**2))
+    scenario = load_scenario(
+        "large-swarm",
+        ["robots.count=300", f"robots.arena_m=[{side:.3f}, {side:.3f}]",
+         "robots.require_connected=false", "radio.channel.loss_prob=0.1"],
+    )  # fmt: skip
+    one, two = build_engine(scenario), build_engine(scenario, threads=2)
+    assert two.law.threads == 2
+    for _ in range(25):
+        one.step(), two.step()
+        np.testing.assert_array_equal(one.positions, two.positions)
+        np.testing.assert_array_equal(one.law_state.last_u_r, two.law_state.last_u_r)
+    a, b = one.law_state.reports.compacted(), two.law_state.reports.compacted()
+    np.testing.assert_array_equal(a.key, b.key)
+    np.testing.assert_array_equal(a.values, b.values)

@@ -214,6 +214,15 @@ def run(
     force: Annotated[
         bool, typer.Option("--force", help="Replace a run already in the run directory")
     ] = False,
+    threads: Annotated[
+        int,
+        typer.Option(
+            "--threads",
+            min=1,
+            max=256,
+            help="Threads for the law's 2-hop kernels (same results; pays from ~10 000 robots)",
+        ),
+    ] = 1,
 ) -> None:
     """Simulate a scenario and write its run directory (truth, radio, field logs, summary)."""
     from swarmlink.sim.build import scenario_warnings
@@ -223,7 +232,7 @@ def run(
     for line in scenario_warnings(sc):
         err.print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
     out_dir = out if out is not None else _default_run_dir(sc.name)
-    result = run_scenario(sc, out_dir, progress=not quiet, force=force)
+    result = run_scenario(sc, out_dir, progress=not quiet, force=force, threads=threads)
     if quiet:
         typer.echo(json.dumps({"out": str(out_dir), "steps_per_s": result.summary["steps_per_s"]}))
         return

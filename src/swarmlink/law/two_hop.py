@@ -256,7 +256,9 @@ def _union(key, val, arr, dkey, dval, darr, cutoff):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _refresh(
+def _refresh_blocks(
+    b0,
+    b1,
     key,
     val,
     arr,
@@ -272,20 +274,21 @@ def _refresh(
     span,
     slot_bits,
     step,
+    ins_key,
+    ins_val,
 ):  # pragma: no cover
-    """Refresh, in place, the main and delta rows of block-sorted packed arrivals (of
-    equal keys the last in input order wins); returns the arrivals neither holds."""
+    """Refresh, in place, the main and delta rows of the block-sorted packed arrivals of
+    blocks ``b0 ≤ b < b1`` (of equal keys the last in input order wins); the arrivals
+    neither holds go to ``ins_key``/``ins_val`` from row 0; returns how many."""
     n_main = key.size
     n_d = dkey.size
-    ins_key = np.empty(packed.size, dtype=np.int64)
-    ins_val = np.empty((packed.size, 2))
     low = (np.int64(1) << _ROW_BITS) - 1
     slot_mask = (np.int64(1) << slot_bits) - 1
     span2 = span * span
-    i = 0
-    d = 0
+    i = np.searchsorted(key, block_lo[b0] * span2) if b0 < b1 else 0
+    d = np.searchsorted(dkey, block_lo[b0] * span2) if b0 < b1 else 0
     m = 0
-    for b in range(block_start.size - 1):
+    for b in range(b0, b1):
         base = block_lo[b] * span2
         msg0 = block_start[b]
         end = row_start[b + 1]
@@ -316,7 +319,120 @@ def _refresh(
             ins_val[m, 0] = offsets[c, j, 0]
             ins_val[m, 1] = offsets[c, j, 1]
             m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _refresh(
+    key,
+    val,
+    arr,
+    dkey,
+    dval,
+    darr,
+    packed,
+    row_start,
+    block_lo,
+    block_start,
+    msg_chunk,
+    offsets,
+    span,
+    slot_bits,
+    step,
+):  # pragma: no cover
+    """:func:`_refresh_blocks` over all blocks; returns the arrivals neither holds."""
+    ins_key = np.empty(packed.size, dtype=np.int64)
+    ins_val = np.empty((packed.size, 2))
+    m = _refresh_blocks(
+        0,
+        block_lo.size,
+        key,
+        val,
+        arr,
+        dkey,
+        dval,
+        darr,
+        packed,
+        row_start,
+        block_lo,
+        block_start,
+        msg_chunk,
+        offsets,
+        span,
+        slot_bits,
+        step,
+        ins_key,
+        ins_val,
+    )
     return ins_key[:m].copy(), ins_val[:m].copy()
+
+
+@numba.njit(cache=True, parallel=True)
+def _refresh_parallel(
+    key,
+    val,
+    arr,
+    dkey,
+    dval,
+    darr,
+    packed,
+    row_start,
+    block_lo,
+    block_start,
+    msg_chunk,
+    offsets,
+    span,
+    slot_bits,
+    step,
+    parts,
+):  # pragma: no cover
+    """:func:`_refresh` with the blocks split in ``parts`` ranges, one per thread (they
+    touch disjoint rows); the new arrivals come back in key order as from _refresh."""
+    n_blocks = block_lo.size
+    cut = np.empty(parts + 1, dtype=np.int64)
+    for h in range(parts + 1):
+        cut[h] = n_blocks * h // parts
+    ins_key = np.empty(packed.size, dtype=np.int64)
+    ins_val = np.empty((packed.size, 2))
+    found = np.zeros(parts, dtype=np.int64)
+    for h in numba.prange(parts):
+        first = row_start[cut[h]]
+        found[h] = _refresh_blocks(
+            cut[h],
+            cut[h + 1],
+            key,
+            val,
+            arr,
+            dkey,
+            dval,
+            darr,
+            packed,
+            row_start,
+            block_lo,
+            block_start,
+            msg_chunk,
+            offsets,
+            span,
+            slot_bits,
+            step,
+            ins_key[first:],
+            ins_val[first:],
+        )
+    total = found.sum()
+    out_key = np.empty(total, dtype=np.int64)
+    out_val = np.empty((total, 2))
+    m = 0
+    for h in range(parts):
+        first = row_start[cut[h]]
+        out_key[m : m + found[h]] = ins_key[first : first + found[h]]
+        out_val[m : m + found[h]] = ins_val[first : first + found[h]]
+        m += found[h]
+    return out_key, out_val
+
+
+def _use_threads(threads: int) -> None:
+    """Let numba's parallel kernels use ``threads`` threads (at most its pool's size)."""
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
 
 
 def _blocks(
@@ -426,72 +542,6 @@ def _pack_chunks(
     return packed, row_start
 
 
-@numba.njit(cache=True)
-def _merge_packed(
-    old_key,
-    old_val,
-    old_arr,
-    packed,
-    row_start,
-    block_lo,
-    block_start,
-    msg_chunk,
-    offsets,
-    span,
-    slot_bits,
-    step,
-    cutoff,
-):  # pragma: no cover
-    """:func:`_merge` reading block-sorted packed chunk entries directly."""
-    n_old = old_key.size
-    n_new = packed.size
-    out_key = np.empty(n_old + n_new, dtype=np.int64)
-    out_val = np.empty((n_old + n_new, 2))
-    out_arr = np.empty(n_old + n_new, dtype=np.int64)
-    low = (np.int64(1) << _ROW_BITS) - 1
-    slot_mask = (np.int64(1) << slot_bits) - 1
-    span2 = span * span
-    i = 0
-    m = 0
-    for b in range(block_start.size - 1):
-        base = block_lo[b] * span2
-        msg0 = block_start[b]
-        end = row_start[b + 1]
-        r = row_start[b]
-        while r < end:
-            key = (packed[r] >> _ROW_BITS) + base
-            while r + 1 < end and (packed[r + 1] >> _ROW_BITS) + base == key:
-                r += 1
-            ref = packed[r] & low
-            c = msg_chunk[msg0 + (ref >> slot_bits)]
-            j = ref & slot_mask
-            while i < n_old and old_key[i] < key:
-                if old_arr[i] >= cutoff:
-                    out_key[m] = old_key[i]
-                    out_val[m, 0] = old_val[i, 0]
-                    out_val[m, 1] = old_val[i, 1]
-                    out_arr[m] = old_arr[i]
-                    m += 1
-                i += 1
-            if i < n_old and old_key[i] == key:
-                i += 1  # replaced
-            out_key[m] = key
-            out_val[m, 0] = offsets[c, j, 0]
-            out_val[m, 1] = offsets[c, j, 1]
-            out_arr[m] = step
-            m += 1
-            r += 1
-    while i < n_old:
-        if old_arr[i] >= cutoff:
-            out_key[m] = old_key[i]
-            out_val[m, 0] = old_val[i, 0]
-            out_val[m, 1] = old_val[i, 1]
-            out_arr[m] = old_arr[i]
-            m += 1
-        i += 1
-    return out_key[:m], out_val[:m], out_arr[:m]
-
-
 def merge_chunks(
     store: TwoHopStore,
     message_receiver: NDArray[np.int64],
@@ -501,11 +551,13 @@ def merge_chunks(
     offsets_m: NDArray[np.float64],
     step: int,
     max_age_steps: int,
+    threads: int = 1,
 ) -> TwoHopStore:
     """``merge_reports(store, *expand_chunks(...), step, max_age_steps)`` in two passes
     over the arrivals and no per-arrival temporaries but one sort key (same result).
 
-    ``message_receiver`` must be grouped (non-decreasing), as delivered.
+    ``message_receiver`` must be grouped (non-decreasing), as delivered. ``threads``:
+    the arrivals' blocks split over this many threads (same result).
     """
     rec = np.asarray(message_receiver, dtype=np.int64)
     relay = np.asarray(message_relay, dtype=np.int64)
@@ -529,11 +581,16 @@ def merge_chunks(
         packed[a:b].sort()
     step = int(step)
     cutoff = step - int(max_age_steps)
-    ins_key, ins_val = _refresh(
+    args = (
         store.key, store.values, store.arrived,
         store.delta_key, store.delta_values, store.delta_arrived,
         packed, row_start, lo, start, chunk, off, span, slot_bits, step,
     )  # fmt: skip
+    if threads > 1:
+        _use_threads(threads)
+        ins_key, ins_val = _refresh_parallel(*args, int(threads))
+    else:
+        ins_key, ins_val = _refresh(*args)
     dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
     if ins_key.size:
         dkey, dval, darr = _merge(
@@ -546,7 +603,9 @@ def merge_chunks(
 
 
 @numba.njit(cache=True)
-def _robustness(
+def _robustness_rows(
+    i0,
+    i1,
     key,
     val,
     arrived,
@@ -560,30 +619,30 @@ def _robustness(
     tab_off,
     tab_in,
     own,
-    n,
     dim,
     beta,
     thresholds,
     single_rule,
     relay_fallback,
     mark,
+    u_r,
+    nu,
 ):  # pragma: no cover
-    """u_r and ν per receiver (see robustness_from_store); ``mark`` is (span,) zeros.
+    """u_r and ν of receivers ``i0 ≤ i < i1`` into ``u_r``/``nu`` (see
+    robustness_from_store); ``mark`` is (span,) zeros, and zeros again on return.
 
     Main and delta rows are read as one sorted sequence (their keys are disjoint)."""
-    u_r = np.zeros((n, dim))
-    nu = np.zeros(n)
     span2 = span * span
     big = np.iinfo(np.int64).max
-    p = 0
-    dq = 0
-    t = 0
+    p = np.searchsorted(key, i0 * span2)
+    dq = np.searchsorted(dkey, i0 * span2)
+    t = np.searchsorted(tab_rec, i0)
     n_rows = key.size
     n_d = dkey.size
     n_tab = tab_rec.size
     pos = np.zeros(3)
     q = np.zeros(3)
-    for i in range(n):
+    for i in range(i0, i1):
         # Mark the receiver's table: +row+1 for in-range neighbours, -(row+1) for
         # out-of-range entries (they locate relay offsets but are not 1-hop).
         t0 = t
@@ -703,6 +762,115 @@ def _robustness(
         norm = np.sqrt(s)
         for d in range(dim):
             u_r[i, d] = (q[d] / biggest) / norm
+
+
+@numba.njit(cache=True)
+def _robustness(
+    key,
+    val,
+    arrived,
+    dkey,
+    dval,
+    darr,
+    cutoff,
+    span,
+    tab_rec,
+    tab_snd,
+    tab_off,
+    tab_in,
+    own,
+    n,
+    dim,
+    beta,
+    thresholds,
+    single_rule,
+    relay_fallback,
+    mark,
+):  # pragma: no cover
+    u_r = np.zeros((n, dim))
+    nu = np.zeros(n)
+    _robustness_rows(
+        0,
+        n,
+        key,
+        val,
+        arrived,
+        dkey,
+        dval,
+        darr,
+        cutoff,
+        span,
+        tab_rec,
+        tab_snd,
+        tab_off,
+        tab_in,
+        own,
+        dim,
+        beta,
+        thresholds,
+        single_rule,
+        relay_fallback,
+        mark,
+        u_r,
+        nu,
+    )
+    return u_r, nu
+
+
+@numba.njit(cache=True, parallel=True)
+def _robustness_parallel(
+    key,
+    val,
+    arrived,
+    dkey,
+    dval,
+    darr,
+    cutoff,
+    span,
+    tab_rec,
+    tab_snd,
+    tab_off,
+    tab_in,
+    own,
+    n,
+    dim,
+    beta,
+    thresholds,
+    single_rule,
+    relay_fallback,
+    parts,
+):  # pragma: no cover
+    """:func:`_robustness` with the receivers split in ``parts`` ranges, one per thread
+    (receivers are independent: the same numbers, whatever the split)."""
+    u_r = np.zeros((n, dim))
+    nu = np.zeros(n)
+    for h in numba.prange(parts):
+        mark = np.zeros(span, dtype=np.int64)
+        _robustness_rows(
+            n * h // parts,
+            n * (h + 1) // parts,
+            key,
+            val,
+            arrived,
+            dkey,
+            dval,
+            darr,
+            cutoff,
+            span,
+            tab_rec,
+            tab_snd,
+            tab_off,
+            tab_in,
+            own,
+            dim,
+            beta,
+            thresholds,
+            single_rule,
+            relay_fallback,
+            mark,
+            u_r,
+            nu,
+        )
     return u_r, nu
 
 
@@ -721,6 +889,7 @@ def robustness_from_store(
     thresholds: NDArray[np.float64],
     single_neighbor_vulnerable: bool = False,
     unknown_position: str = "relay",
+    threads: int = 1,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """u_r (n, dim) and ν (n,) of every receiver from its table and its held reports.
 
@@ -736,6 +905,7 @@ def robustness_from_store(
         in_range: (E,) which entries are 1-hop neighbours (range ≤ comm_range_m).
         own_id: (n,) each receiver's global id.
         thresholds: (n,) the r each receiver compares ν with.
+        threads: receivers split over this many threads (same result).
     """
     n = int(own_id.size)
     tab_rec = np.asarray(table_receiver, dtype=np.int64)
@@ -745,8 +915,7 @@ def robustness_from_store(
     tab_off = np.ascontiguousarray(table_offset_m, dtype=np.float64)
     if tab_off.shape[1] < 3:
         tab_off = np.column_stack([tab_off, np.zeros((tab_off.shape[0], 3 - tab_off.shape[1]))])
-    mark = np.zeros(store.span, dtype=np.int64)
-    return _robustness(
+    args = (
         store.key,
         store.values,
         store.arrived,
@@ -766,5 +935,8 @@ def robustness_from_store(
         np.asarray(thresholds, dtype=np.float64),
         bool(single_neighbor_vulnerable),
         unknown_position == "relay",
-        mark,
     )
+    if threads > 1:
+        _use_threads(threads)
+        return _robustness_parallel(*args, int(threads))
+    return _robustness(*args, np.zeros(store.span, dtype=np.int64))

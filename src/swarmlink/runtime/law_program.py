@@ -172,14 +172,25 @@ class LawProgram:
         goals_m: (n, dimension) each local robot's own goal position, or None.
         obstacles_m: (K, dimension) static obstacle points the robots know (a map), for
             collision avoidance, or None.
+        threads: threads for the compiled 2-hop kernels (receivers split; the same
+            numbers whatever the count). 1: no thread pool.
 
     Raises:
         ValueError: when the estimator's per-step traffic cannot fit the packet budget.
     """
 
     def __init__(
-        self, estimator, params: LawParams | None = None, goals_m=None, obstacles_m=None
+        self,
+        estimator,
+        params: LawParams | None = None,
+        goals_m=None,
+        obstacles_m=None,
+        *,
+        threads: int = 1,
     ) -> None:
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.threads = int(threads)
         self.params = params or LawParams()
         self.chunk_layout = WIDE_CHUNK_LAYOUT if self.params.wide_ids else CHUNK_LAYOUT
         self.obstacles_m = None if obstacles_m is None else np.asarray(obstacles_m, float)
@@ -575,6 +586,7 @@ class LawProgram:
             relay_to_k,
             step_index,
             self.params.report_max_age_steps,
+            threads=self.threads,
         )
 
     def _robustness(self, state, reports, step_index, table, in_range, rng):
@@ -599,6 +611,7 @@ class LawProgram:
                 beta=p.beta,
                 thresholds=thresholds,
                 single_neighbor_vulnerable=p.single_neighbor_vulnerable,
+                threads=self.threads,
             )
             return _RobustnessOut(u_r, nu)
         relay = reports.sender // state.id_span

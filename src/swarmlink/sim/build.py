@@ -262,8 +262,12 @@ def goal_positions(scenario: Scenario, start_m: np.ndarray) -> np.ndarray | None
     return centre + goals.spread_m * unit
 
 
-def build_engine(scenario: Scenario) -> Engine:
-    """Everything the scenario describes, wired into an engine at step 0."""
+def build_engine(scenario: Scenario, *, threads: int = 1) -> Engine:
+    """Everything the scenario describes, wired into an engine at step 0.
+
+    ``threads``: threads for the law program's compiled 2-hop kernels (an execution
+    setting, not part of the scenario: results are the same for any count).
+    """
     robots = scenario.robots
     n = robots.count
     dim = robots.dimension
@@ -329,7 +333,7 @@ def build_engine(scenario: Scenario) -> Engine:
     if scenario.mode == "law":
         if estimator is None:
             raise ScenarioError("estimator.kind = 'none' needs mode = 'scripted'")
-        law = _build_law(scenario, estimator, stack, start)
+        law = _build_law(scenario, estimator, stack, start, threads=threads)
 
     # The engine initialises every program (script init included: its errors are
     # ScriptErrors); what it still rejects is a combination of the scenario's values.
@@ -419,7 +423,11 @@ def _plan_messages(plan, compact: bool) -> int:
 
 
 def _build_law(
-    scenario: Scenario, estimator, stack: radio_stack.StackConfig, start: np.ndarray
+    scenario: Scenario,
+    estimator,
+    stack: radio_stack.StackConfig,
+    start: np.ndarray,
+    threads: int = 1,
 ) -> LawProgram:
     """The control-law program, its packet planned for the scenario's stack.
 
@@ -445,7 +453,11 @@ def _build_law(
     for _ in range(3):
         try:
             law = LawProgram(
-                estimator, _law_params(scenario, budget), goals_m=goals, obstacles_m=obstacles
+                estimator,
+                _law_params(scenario, budget),
+                goals_m=goals,
+                obstacles_m=obstacles,
+                threads=threads,
             )
         except ValueError as exc:
             text = str(exc)

@@ -359,6 +359,7 @@ def run_scenario(
     progress: bool = True,
     trace_memory: bool = False,
     force: bool = False,
+    threads: int = 1,
 ) -> RunResult:
     """Build and run ``scenario``; write its run directory to ``out_dir`` (if given).
 
@@ -366,9 +367,10 @@ def run_scenario(
     :class:`swarmlink.errors.RunDirError` unless ``force``, which replaces it once the new
     run is complete (:func:`swarmlink.logs.rundir.run_directory`). The engine is built
     before anything is written, so a scenario that cannot run leaves no folder behind.
-    A rich progress bar appears once a run has taken more than a second.
+    A rich progress bar appears once a run has taken more than a second. ``threads``:
+    see :func:`swarmlink.sim.build.build_engine` (same results for any count).
     """
-    engine = build_engine(scenario)
+    engine = build_engine(scenario, threads=threads)
     if out_dir is None:
         return _run(scenario, engine, None, progress, trace_memory)
     with run_directory(out_dir, force=force) as stage:
