@@ -114,16 +114,11 @@ class MessageBatch:
 
     def take(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> MessageBatch:
         """The messages at ``index`` (integer or boolean)."""
-        return MessageBatch(
-            self.sender[index],
-            self.kind[index],
-            self.origin[index],
-            self.epoch[index],
-            self.values[index],
-            self.n_values[index],
-            self.size[index],
-            self.ref[index],
-        )
+        index = np.asarray(index)
+        if index.dtype == bool or index.ndim != 1:
+            return MessageBatch(*(getattr(self, f)[index] for f in _FIELDS))
+        # ndarray.take gathers rows faster than fancy indexing (same values, same errors).
+        return MessageBatch(*(getattr(self, f).take(index, axis=0) for f in _FIELDS))
 
     @staticmethod
     def concat(batches: list[MessageBatch]) -> MessageBatch:

@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
@@ -39,6 +40,74 @@ from swarmlink.runtime.neighbors import NeighborEntries, NeighborTable
 from swarmlink.sim.failures import most_central_robots
 
 __all__ = ["Engine", "StepRecord"]
+
+
+def arrival_order_reference(
+    receiver: NDArray[np.int64], arrival_s: NDArray[np.float64]
+) -> NDArray[np.int64]:
+    """(L,) link order by receiver, then arrival time; ties keep input order (numpy).
+
+    One float key (receiver + arrival as a fraction of the window) sorts like
+    ``lexsort((arrival, receiver))``; :func:`arrival_order` must match it bit for bit.
+    """
+    if receiver.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.argsort(_arrival_key(receiver, arrival_s), kind="stable")
+
+
+def _arrival_key(receiver: NDArray[np.int64], arrival_s: NDArray[np.float64]):
+    t0 = float(arrival_s.min())
+    span = max(float(arrival_s.max()) - t0, 1e-9) * (1.0 + 1e-6)
+    return receiver + (arrival_s - t0) / span
+
+
+def arrival_order(
+    receiver: NDArray[np.int64], arrival_s: NDArray[np.float64], n_robots: int
+) -> NDArray[np.int64]:
+    """:func:`arrival_order_reference`, by a counting sort on receivers (0..n_robots-1).
+
+    A stable argsort of L floats costs O(L log L) (20 ms at 150 000 links); the key's
+    integer part is the receiver, so bucketing by receiver and sorting each (small)
+    bucket by the same key gives the identical permutation in O(L).
+    """
+    if receiver.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    key = _arrival_key(receiver, arrival_s)
+    return _bucket_order(np.ascontiguousarray(receiver, dtype=np.int64), key, int(n_robots))
+
+
+@numba.njit(cache=True)
+def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
+    n = receiver.size
+    bound = np.zeros(n_robots + 1, dtype=np.int64)
+    for i in range(n):
+        bound[receiver[i] + 1] += 1
+    for r in range(n_robots):
+        bound[r + 1] += bound[r]
+    fill = bound[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        r = receiver[i]
+        order[fill[r]] = i
+        fill[r] += 1
+    for r in range(n_robots):
+        lo, hi = bound[r], bound[r + 1]
+        if hi - lo > 32:
+            # Big buckets (dense swarms): a stable merge sort instead of insertion.
+            sub = order[lo:hi].copy()
+            perm = np.argsort(key[sub], kind="mergesort")
+            order[lo:hi] = sub[perm]
+            continue
+        for j in range(lo + 1, hi):
+            v = order[j]
+            kv = key[v]
+            m = j - 1
+            # Strictly greater: equal keys keep their input order (stable).
+            while m >= lo and key[order[m]] > kv:
+                order[m + 1] = order[m]
+                m -= 1
+            order[m + 1] = v
+    return order
 
 
 @dataclass
@@ -403,57 +472,67 @@ class Engine:
             if due.size == 0:
                 continue
             live = alive[tr.link_receiver[due]]
-            self.counters["delivered_to_dead"] += int((~live).sum())
-            if due[live].size:
-                parts.append((tr, due[live]))
+            n_dead = due.size - int(np.count_nonzero(live))
+            if n_dead:
+                self.counters["delivered_to_dead"] += n_dead
+                due = due[live]
+            if due.size:
+                parts.append((tr, due))
         if not parts:
             z = np.zeros(0, dtype=np.int64)
             empty = MessageBatch.empty()
             return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, empty
-        rx = np.concatenate([tr.link_receiver[d] for tr, d in parts])
-        tx = np.concatenate([tr.link_sender[d] for tr, d in parts])
-        arrival = np.concatenate([tr.link_arrival_s[d] for tr, d in parts])
-        # One float key (receiver + arrival as a fraction of the window) sorts like
-        # lexsort((arrival, receiver)) at a fraction of the cost; ties keep input order.
-        t0 = float(arrival.min())
-        span = max(float(arrival.max()) - t0, 1e-9) * (1.0 + 1e-6)
-        order = np.argsort(rx + (arrival - t0) / span, kind="stable")
-        rank = np.empty(order.size, dtype=np.int64)
-        rank[order] = np.arange(order.size)
-        msg_rx, msg_parts, msg_rank = [], [], []
-        offset = 0
-        for tr, d in parts:
-            if len(parts) == 1:
-                local = order
-            else:
-                local = order[(order >= offset) & (order < offset + d.size)] - offset
-            rows = radio_stack.deliver_messages(
-                tr.result, tr.link_sender[d[local]], tr.link_receiver[d[local]]
-            )
-            msg_rx.append(rows.receiver)
-            msg_parts.append(tr.payload.take(rows.message))
-            msg_rank.append(rank[offset + local][rows.link])
-            offset += d.size
         if len(parts) == 1:
-            m_rx, m_batch = msg_rx[0], msg_parts[0]
+            tr, d = parts[0]
+            rx, tx, arrival = tr.link_receiver[d], tr.link_sender[d], tr.link_arrival_s[d]
         else:
-            m_order = np.argsort(np.concatenate(msg_rank), kind="stable")
-            m_rx = np.concatenate(msg_rx)[m_order]
-            m_batch = MessageBatch.concat(msg_parts).take(m_order)
-        send = np.concatenate([tr.send_time_s[tr.link_sender[d]] for tr, d in parts])
-        size = np.concatenate([tr.result.frame_bytes[tr.link_sender[d]] for tr, d in parts])
-        number = np.concatenate([tr.packet_number[tr.link_sender[d]] for tr, d in parts])
-        header = np.concatenate([tr.header_position_m[tr.link_sender[d]] for tr, d in parts])
+            rx = np.concatenate([tr.link_receiver[d] for tr, d in parts])
+            tx = np.concatenate([tr.link_sender[d] for tr, d in parts])
+            arrival = np.concatenate([tr.link_arrival_s[d] for tr, d in parts])
+        order = arrival_order(rx, arrival, self.n)
+        rx, tx, arrival = rx[order], tx[order], arrival[order]
+        # Per-sender arrays of every part side by side: link j reads row ``flat[j]``.
+        if len(parts) == 1:
+            flat = tx
+            tr = parts[0][0]
+            send, header, number = tr.send_time_s, tr.header_position_m, tr.packet_number
+            size, n_msg = tr.result.frame_bytes, tr.result.n_messages
+        else:
+            part = np.repeat(np.arange(len(parts)), [d.size for _, d in parts])[order]
+            flat = part * self.n + tx
+            send = np.concatenate([tr.send_time_s for tr, _ in parts])
+            header = np.concatenate([tr.header_position_m for tr, _ in parts])
+            number = np.concatenate([tr.packet_number for tr, _ in parts])
+            size = np.concatenate([tr.result.frame_bytes for tr, _ in parts])
+            n_msg = np.concatenate([tr.result.n_messages for tr, _ in parts])
+        counts = n_msg[flat]
+        msg_rx = np.repeat(rx, counts)
+        if len(parts) == 1:
+            first = tr.result.message_offsets[tx]
+            payload = tr.payload
+        else:
+            # The parts' payloads as one batch (only those with a delivered message: the
+            # inbox is as wide as the widest of them), each packet's first message in it.
+            per_part = np.bincount(part, weights=counts, minlength=len(parts)) > 0
+            base = np.zeros(len(parts), dtype=np.int64)
+            used = [tr.payload for (tr, _), u in zip(parts, per_part, strict=True) if u]
+            base[per_part] = np.cumsum([0] + [b.count for b in used])[:-1]
+            offsets = np.concatenate([tr.result.message_offsets[:-1] for tr, _ in parts])
+            first = offsets[flat] + base[part]
+            payload = MessageBatch.concat(used) if used else MessageBatch.empty()
+        # Packet j's messages are rows first[j] .. first[j] + counts[j] - 1, in FIFO order.
+        start = first - (np.cumsum(counts) - counts)
+        rows = np.arange(msg_rx.size, dtype=np.int64) + np.repeat(start, counts)
         return (
-            rx[order],
-            tx[order],
-            send[order],
-            arrival[order],
-            size[order],
-            number[order],
-            header[order],
-            m_rx,
-            m_batch,
+            rx,
+            tx,
+            send[flat],
+            arrival,
+            size[flat],
+            number[flat],
+            header[flat],
+            msg_rx,
+            payload.take(rows),
         )
 
     def _channel(self, k: int, packed: radio_stack.PackResult, alive: NDArray[np.bool_]):
