@@ -37,3 +37,58 @@ def test_arrival_order_single_arrival_time_keeps_input_order_per_receiver():
     receiver = np.array([2, 0, 2, 1, 0, 2], dtype=np.int64)
     arrival = np.full(6, 3.5)
     np.testing.assert_array_equal(arrival_order(receiver, arrival, 4), [1, 4, 3, 0, 2, 5])
+
+
+def _sorted_table(rng: np.random.Generator, size: int, width: int, key_space: int):
+    key = np.unique(rng.integers(0, key_space, size)).astype(np.int64)
+    values = rng.normal(size=(key.size, width))
+    values[rng.random(values.shape) < 0.1] = np.nan  # NaNs are copied, never compared
+    arrived = rng.integers(0, 5, key.size).astype(np.int64)
+    return key, values, arrived
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize(
+    ("old_size", "new_size", "width"),
+    [(0, 0, 3), (0, 7, 2), (9, 0, 6), (50, 50, 1), (400, 90, 8), (30, 600, 2), (5, 5, 0)],
+)
+def test_merge_kernel_matches_reference(seed, old_size, new_size, width):
+    from swarmlink.runtime.cache import _merge_sorted, _merge_sorted_reference
+
+    rng = np.random.default_rng(seed)
+    space = 2 * max(old_size, new_size, 1)  # many replaced and many inserted keys
+    key, values, arrived = _sorted_table(rng, old_size, width, space)
+    new_key, new_vals, _ = _sorted_table(rng, new_size, width, space)
+    got = _merge_sorted(key, values, arrived, new_key, new_vals, 7)
+    want = _merge_sorted_reference(key, values, arrived, new_key, new_vals, 7)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype and g.shape == w.shape
+        np.testing.assert_array_equal(g, w)
+
+
+def test_merge_keeps_last_delivery_and_old_cache_intact():
+    from swarmlink.runtime.cache import NeighborCache
+
+    rng = np.random.default_rng(3)
+    cache = NeighborCache.empty(2)
+    for step in range(6):
+        d = int(rng.integers(0, 40))
+        rec = rng.integers(0, 5, d)
+        snd = rng.integers(0, 9, d)
+        vals = rng.normal(size=(d, 2))
+        before = (cache.key.copy(), cache.values.copy(), cache.arrived.copy())
+        new = cache.merge(rec, snd, vals, step)
+        for a, b in zip(before, (cache.key, cache.values, cache.arrived), strict=True):
+            np.testing.assert_array_equal(a, b)  # merge never writes into its input
+        want = {
+            (int(k) >> 32, int(k) & 0xFFFFFFFF): (v, a)
+            for k, v, a in zip(cache.key, cache.values, cache.arrived, strict=True)
+        }
+        for r, s, v in zip(rec, snd, vals, strict=True):
+            want[(int(r), int(s))] = (v, step)
+        keys = sorted(want)
+        np.testing.assert_array_equal(new.receiver, [k[0] for k in keys])
+        np.testing.assert_array_equal(new.sender, [k[1] for k in keys])
+        np.testing.assert_array_equal(new.values.reshape(-1, 2), [want[k][0] for k in keys])
+        np.testing.assert_array_equal(new.arrived, [want[k][1] for k in keys])
+        cache = new

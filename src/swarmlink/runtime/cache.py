@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -37,6 +38,83 @@ def _encode(receiver: NDArray[np.int64], sender: NDArray[np.int64]) -> NDArray[n
 def _check_ids(name: str, ids: NDArray[np.int64]) -> None:
     if ids.size and (ids.min() < 0 or ids.max() > MAX_ROBOT_ID):
         raise ValueError(f"{name} ids must lie in [0, {MAX_ROBOT_ID}]")
+
+
+def _merge_sorted_reference(
+    key: NDArray[np.int64],
+    values: NDArray[np.float64],
+    arrived: NDArray[np.int64],
+    new_key: NDArray[np.int64],
+    new_vals: NDArray[np.float64],
+    step: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+    """Merge sorted unique ``new_key`` (D,) with ``new_vals`` (D, k) into a sorted table.
+
+    Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit): a new key
+    replaces the value of an equal stored key, else it is inserted; both get ``step``.
+    """
+    pos = np.searchsorted(key, new_key)
+    hit = np.zeros(new_key.size, dtype=bool)
+    inside = pos < key.size
+    hit[inside] = key[pos[inside]] == new_key[inside]
+    miss = ~hit
+    # Slots of the merged table: inserted keys land at pos + (how many inserted
+    # before them); old entries fill the rest in order.
+    n_new = int(miss.sum())
+    size = key.size + n_new
+    dest_new = pos[miss] + np.arange(n_new)
+    old_slot = np.ones(size, dtype=bool)
+    old_slot[dest_new] = False
+    out_key = np.empty(size, dtype=np.int64)
+    out_vals = np.empty((size, values.shape[1]))
+    out_arr = np.empty(size, dtype=np.int64)
+    out_key[old_slot], out_key[dest_new] = key, new_key[miss]
+    out_vals[old_slot], out_vals[dest_new] = values, new_vals[miss]
+    out_arr[old_slot], out_arr[dest_new] = arrived, step
+    # Replaced entries: old index pos[hit] moved by the insertions before it.
+    moved = pos[hit] + np.searchsorted(pos[miss], pos[hit], side="right")
+    out_vals[moved] = new_vals[hit]
+    out_arr[moved] = step
+    return out_key, out_vals, out_arr
+
+
+@numba.njit(cache=True)
+def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no cover
+    """:func:`_merge_sorted_reference` as one two-pointer pass (compiled).
+
+    The numpy version spends most of its time in boolean-mask scatters of the whole
+    table (30-40 ms for the 280 000 two-hop reports of a 1 000-robot swarm).
+    """
+    m, d, w = key.size, new_key.size, values.shape[1]
+    n_new = 0
+    i = 0
+    for j in range(d):
+        while i < m and key[i] < new_key[j]:
+            i += 1
+        if i >= m or key[i] != new_key[j]:
+            n_new += 1
+    size = m + n_new
+    out_key = np.empty(size, dtype=np.int64)
+    out_vals = np.empty((size, w), dtype=np.float64)
+    out_arr = np.empty(size, dtype=np.int64)
+    i = 0
+    j = 0
+    for o in range(size):
+        if j >= d or (i < m and key[i] < new_key[j]):
+            out_key[o] = key[i]
+            for c in range(w):
+                out_vals[o, c] = values[i, c]
+            out_arr[o] = arrived[i]
+            i += 1
+        else:
+            if i < m and key[i] == new_key[j]:
+                i += 1  # replaced by the delivery
+            out_key[o] = new_key[j]
+            for c in range(w):
+                out_vals[o, c] = new_vals[j, c]
+            out_arr[o] = step
+            j += 1
+    return out_key, out_vals, out_arr
 
 
 @dataclass(frozen=True)
@@ -137,29 +215,15 @@ class NeighborCache:
         new_key = new_key[order]
         last = np.ones(new_key.size, dtype=bool)
         last[:-1] = new_key[1:] != new_key[:-1]
-        new_key, new_vals = new_key[last], vals[order[last]]
-        pos = np.searchsorted(self.key, new_key)
-        hit = np.zeros(new_key.size, dtype=bool)
-        inside = pos < self.key.size
-        hit[inside] = self.key[pos[inside]] == new_key[inside]
-        miss = ~hit
-        # Slots of the merged table: inserted keys land at pos + (how many inserted
-        # before them); old entries fill the rest in order.
-        n_new = int(miss.sum())
-        size = self.key.size + n_new
-        dest_new = pos[miss] + np.arange(n_new)
-        old_slot = np.ones(size, dtype=bool)
-        old_slot[dest_new] = False
-        key = np.empty(size, dtype=np.int64)
-        values = np.empty((size, self.width))
-        arrived = np.empty(size, dtype=np.int64)
-        key[old_slot], key[dest_new] = self.key, new_key[miss]
-        values[old_slot], values[dest_new] = self.values, new_vals[miss]
-        arrived[old_slot], arrived[dest_new] = self.arrived, step
-        # Replaced entries: old index pos[hit] moved by the insertions before it.
-        moved = pos[hit] + np.searchsorted(pos[miss], pos[hit], side="right")
-        values[moved] = new_vals[hit]
-        arrived[moved] = step
+        new_key, new_vals = new_key[last], vals.take(order[last], axis=0)
+        key, values, arrived = _merge_sorted(
+            self.key,
+            np.ascontiguousarray(self.values, dtype=np.float64),
+            self.arrived,
+            new_key,
+            new_vals,
+            int(step),
+        )
         return NeighborCache._sorted(key, values, arrived)
 
     def view(
