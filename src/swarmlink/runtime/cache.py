@@ -216,6 +216,10 @@ class NeighborCache:
         last = np.ones(new_key.size, dtype=bool)
         last[:-1] = new_key[1:] != new_key[:-1]
         new_key, new_vals = new_key[last], vals.take(order[last], axis=0)
+        if self.size == 0:
+            # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
+            arrived = np.full(new_key.size, step, dtype=np.int64)
+            return NeighborCache._sorted(new_key, new_vals, arrived)
         key, values, arrived = _merge_sorted(
             self.key,
             np.ascontiguousarray(self.values, dtype=np.float64),

@@ -403,10 +403,12 @@ class Engine:
                 header[:, 2] = self.positions[:, 2]
         attempt_tx, attempt_rx, attempt_d, delivered = self._channel(k, packed, alive)
         tx_d, rx_d = attempt_tx[delivered], attempt_rx[delivered]
-        delay = self.latency.link_delay_s(packed.frame_bytes[tx_d], packed.n_frames[tx_d])
-        arrival = tick[tx_d] + delay
+        # Delay depends on the sender's packet only: computed per robot, read per link.
+        sender_delay = self.latency.link_delay_s(packed.frame_bytes, packed.n_frames)
+        delay, send_tick = sender_delay[tx_d], tick[tx_d]
+        arrival = send_tick + delay
         deliver_at = radio_latency.delivery_step(
-            tick[tx_d], delay, self.phase_s[rx_d], self.period_s
+            send_tick, delay, self.phase_s[rx_d], self.period_s
         )
         deliver_at = np.maximum(deliver_at, k + 1)
         if tx_d.size or packed.n_sent:
@@ -545,11 +547,19 @@ class Engine:
         pairs = tree.query_pairs(max_range, output_type="ndarray")
         if pairs.size == 0:
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
-        tx = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
-        rx = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
-        keep = packed.transmitted[tx] & alive[tx] & alive[rx]
-        tx, rx = tx[keep], rx[keep]
-        dist = np.linalg.norm(self.positions[tx] - self.positions[rx], axis=1)
+        a = pairs[:, 0].astype(np.int64, copy=False)
+        b = pairs[:, 1].astype(np.int64, copy=False)
+        # Links a→b then b→a (each filtered), as the concatenated pair list; the distance
+        # is computed once per pair (the negated offset squares to the same bits).
+        can_send = packed.transmitted & alive
+        fwd = can_send[a] & alive[b]
+        bwd = can_send[b] & alive[a]
+        pos = self.positions
+        off = [pos[a, c] - pos[b, c] for c in range(3)]
+        pair_d = np.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+        tx = np.concatenate([a[fwd], b[bwd]])
+        rx = np.concatenate([b[fwd], a[bwd]])
+        dist = np.concatenate([pair_d[fwd], pair_d[bwd]])
         self.channel_state, delivered = self.channel.deliver(
             self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]
         )
