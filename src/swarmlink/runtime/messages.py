@@ -178,6 +178,13 @@ class PayloadStore:
         which = np.searchsorted(np.asarray(self._first), refs, side="right") - 1
         if np.any(which < 0):
             raise KeyError("message ref was released")
+        if which[0] == which[-1] and np.all(which == which[0]):
+            # All from one batch (the usual case: the queues drain every step).
+            batch = self._batches[int(which[0])]
+            local = refs - self._first[int(which[0])]
+            if np.any(local >= batch.count):
+                raise KeyError("unknown message ref")
+            return batch.take(local)
         parts, order = [], []
         for b in np.unique(which):
             sel = np.flatnonzero(which == b)
