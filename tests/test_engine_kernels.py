@@ -92,4 +92,3 @@ def test_merge_keeps_last_delivery_and_old_cache_intact():
         np.testing.assert_array_equal(new.values.reshape(-1, 2), [want[k][0] for k in keys])
         np.testing.assert_array_equal(new.arrived, [want[k][1] for k in keys])
         cache = new
-
