@@ -114,16 +114,11 @@ class MessageBatch:
 
     def take(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> MessageBatch:
         """The messages at ``index`` (integer or boolean)."""
-        return MessageBatch(
-            self.sender[index],
-            self.kind[index],
-            self.origin[index],
-            self.epoch[index],
-            self.values[index],
-            self.n_values[index],
-            self.size[index],
-            self.ref[index],
-        )
+        index = np.asarray(index)
+        if index.dtype == bool or index.ndim != 1:
+            return MessageBatch(*(getattr(self, f)[index] for f in _FIELDS))
+        # ndarray.take gathers rows faster than fancy indexing (same values, same errors).
+        return MessageBatch(*(getattr(self, f).take(index, axis=0) for f in _FIELDS))
 
     @staticmethod
     def concat(batches: list[MessageBatch]) -> MessageBatch:
@@ -183,6 +178,13 @@ class PayloadStore:
         which = np.searchsorted(np.asarray(self._first), refs, side="right") - 1
         if np.any(which < 0):
             raise KeyError("message ref was released")
+        if which[0] == which[-1] and np.all(which == which[0]):
+            # All from one batch (the usual case: the queues drain every step).
+            batch = self._batches[int(which[0])]
+            local = refs - self._first[int(which[0])]
+            if np.any(local >= batch.count):
+                raise KeyError("unknown message ref")
+            return batch.take(local)
         parts, order = [], []
         for b in np.unique(which):
             sel = np.flatnonzero(which == b)
