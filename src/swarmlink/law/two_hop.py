@@ -268,11 +268,8 @@ def _refresh_blocks(
     packed,
     row_start,
     block_lo,
-    block_start,
-    msg_chunk,
-    offsets,
+    new_val,
     span,
-    slot_bits,
     step,
     ins_key,
     ins_val,
@@ -283,62 +280,45 @@ def _refresh_blocks(
     n_main = key.size
     n_d = dkey.size
     low = (np.int64(1) << _ROW_BITS) - 1
-    slot_mask = (np.int64(1) << slot_bits) - 1
     span2 = span * span
     i = np.searchsorted(key, block_lo[b0] * span2) if b0 < b1 else 0
     d = np.searchsorted(dkey, block_lo[b0] * span2) if b0 < b1 else 0
     m = 0
     for b in range(b0, b1):
         base = block_lo[b] * span2
-        msg0 = block_start[b]
+        first = row_start[b]
         end = row_start[b + 1]
-        r = row_start[b]
+        r = first
         while r < end:
             kk = (packed[r] >> _ROW_BITS) + base
             while r + 1 < end and (packed[r + 1] >> _ROW_BITS) + base == kk:
                 r += 1
-            ref = packed[r] & low
-            c = msg_chunk[msg0 + (ref >> slot_bits)]
-            j = ref & slot_mask
+            src = first + (packed[r] & low)
             r += 1
             while i < n_main and key[i] < kk:
                 i += 1
             if i < n_main and key[i] == kk:
-                val[i, 0] = offsets[c, j, 0]
-                val[i, 1] = offsets[c, j, 1]
+                val[i, 0] = new_val[src, 0]
+                val[i, 1] = new_val[src, 1]
                 arr[i] = step
                 continue
             while d < n_d and dkey[d] < kk:
                 d += 1
             if d < n_d and dkey[d] == kk:
-                dval[d, 0] = offsets[c, j, 0]
-                dval[d, 1] = offsets[c, j, 1]
+                dval[d, 0] = new_val[src, 0]
+                dval[d, 1] = new_val[src, 1]
                 darr[d] = step
                 continue
             ins_key[m] = kk
-            ins_val[m, 0] = offsets[c, j, 0]
-            ins_val[m, 1] = offsets[c, j, 1]
+            ins_val[m, 0] = new_val[src, 0]
+            ins_val[m, 1] = new_val[src, 1]
             m += 1
     return m
 
 
 @numba.njit(cache=True)
 def _refresh(
-    key,
-    val,
-    arr,
-    dkey,
-    dval,
-    darr,
-    packed,
-    row_start,
-    block_lo,
-    block_start,
-    msg_chunk,
-    offsets,
-    span,
-    slot_bits,
-    step,
+    key, val, arr, dkey, dval, darr, packed, row_start, block_lo, new_val, span, step
 ):  # pragma: no cover
     """:func:`_refresh_blocks` over all blocks; returns the arrivals neither holds."""
     ins_key = np.empty(packed.size, dtype=np.int64)
@@ -355,11 +335,8 @@ def _refresh(
         packed,
         row_start,
         block_lo,
-        block_start,
-        msg_chunk,
-        offsets,
+        new_val,
         span,
-        slot_bits,
         step,
         ins_key,
         ins_val,
@@ -369,22 +346,7 @@ def _refresh(
 
 @numba.njit(cache=True, parallel=True)
 def _refresh_parallel(
-    key,
-    val,
-    arr,
-    dkey,
-    dval,
-    darr,
-    packed,
-    row_start,
-    block_lo,
-    block_start,
-    msg_chunk,
-    offsets,
-    span,
-    slot_bits,
-    step,
-    parts,
+    key, val, arr, dkey, dval, darr, packed, row_start, block_lo, new_val, span, step, parts
 ):  # pragma: no cover
     """:func:`_refresh` with the blocks split in ``parts`` ranges, one per thread (they
     touch disjoint rows); the new arrivals come back in key order as from _refresh."""
@@ -409,11 +371,8 @@ def _refresh_parallel(
             packed,
             row_start,
             block_lo,
-            block_start,
-            msg_chunk,
-            offsets,
+            new_val,
             span,
-            slot_bits,
             step,
             ins_key[first:],
             ins_val[first:],
@@ -514,15 +473,17 @@ def merge_reports(
 
 @numba.njit(cache=True)
 def _pack_chunks(
-    msg_rec, msg_relay, msg_chunk, reported, block_lo, block_start, span, slot_bits
+    msg_rec, msg_relay, msg_chunk, reported, offsets, block_lo, block_start, span
 ):  # pragma: no cover
-    """Packed sort keys of every chunk entry: ``(local key << 16) | (message in block
-    << slot_bits | slot)``, so the low bits give the entry back and order ties by input."""
+    """Packed sort keys of every chunk entry, ``(local key << 16) | row in block`` (the
+    low bits give the row back and order ties by input), and the rows' offsets (D, 2)
+    in arrival order (consecutive rows share a chunk: read once, sequentially)."""
     n_out = 0
     for r in range(msg_rec.size):
         for j in range(reported.shape[1]):
             n_out += reported[msg_chunk[r], j] >= 0
     packed = np.empty(n_out, dtype=np.int64)
+    vals = np.empty((n_out, 2))
     row_start = np.empty(block_start.size, dtype=np.int64)
     m = 0
     for b in range(block_start.size - 1):
@@ -536,10 +497,12 @@ def _pack_chunks(
                 k = reported[c, j]
                 if k >= 0:
                     local = (head + k) * span + msg_relay[r]
-                    packed[m] = (local << _ROW_BITS) | ((r - a) << slot_bits) | j
+                    packed[m] = (local << _ROW_BITS) | (m - row_start[b])
+                    vals[m, 0] = offsets[c, j, 0]
+                    vals[m, 1] = offsets[c, j, 1]
                     m += 1
     row_start[block_start.size - 1] = m
-    return packed, row_start
+    return packed, row_start, vals
 
 
 def merge_chunks(
@@ -576,7 +539,7 @@ def merge_chunks(
             store, *expand_chunks(rec, relay, chunk, rep, off), step, max_age_steps
         )
     lo, start = blocks
-    packed, row_start = _pack_chunks(rec, relay, chunk, rep, lo, start, span, slot_bits)
+    packed, row_start, vals = _pack_chunks(rec, relay, chunk, rep, off, lo, start, span)
     for a, b in itertools.pairwise(row_start.tolist()):
         packed[a:b].sort()
     step = int(step)
@@ -584,7 +547,7 @@ def merge_chunks(
     args = (
         store.key, store.values, store.arrived,
         store.delta_key, store.delta_values, store.delta_arrived,
-        packed, row_start, lo, start, chunk, off, span, slot_bits, step,
+        packed, row_start, lo, vals, span, step,
     )  # fmt: skip
     if threads > 1:
         _use_threads(threads)
