@@ -603,8 +603,8 @@ def _robustness_rows(
     n_rows = key.size
     n_d = dkey.size
     n_tab = tab_rec.size
-    pos = np.zeros(3)
     q = np.zeros(3)
+    inv_span = 1.0 / span
     for i in range(i0, i1):
         # Mark the receiver's table: +row+1 for in-range neighbours, -(row+1) for
         # out-of-range entries (they locate relay offsets but are not 1-hop).
@@ -627,25 +627,37 @@ def _robustness_rows(
             dq += 1
         n_two = 0
         n_path = 0
-        q[0] = 0.0
-        q[1] = 0.0
-        q[2] = 0.0
+        qx = 0.0
+        qy = 0.0
+        qz = 0.0
         q_cnt = 0
         while True:
             km = key[p] if p < n_rows and key[p] < hi else big
             kd = dkey[dq] if dq < n_d and dkey[dq] < hi else big
             if km == big and kd == big:
                 break
-            rep = (min(km, kd) - lo) // span
+            # rep = (key − lo) // span without a 64-bit division (tens of cycles) per
+            # group: a float estimate, corrected by one step.
+            off = min(km, kd) - lo
+            rep = np.int64(off * inv_span)
+            if rep * span > off:
+                rep -= 1
+            elif (rep + 1) * span <= off:
+                rep += 1
             first = lo + rep * span  # key of (i, rep, relay 0)
             end = first + span
-            skip = rep == me or mark[rep] > 0  # itself or a 1-hop neighbour: not 2-hop
-            # One reported robot: its rows, relays ascending.
+            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
+                while p < n_rows and key[p] < end:
+                    p += 1
+                while dq < n_d and dkey[dq] < end:
+                    dq += 1
+                continue
+            # One reported robot: its rows, relays ascending (main and delta merged).
             c = 0
             cnt = 0.0
-            pos[0] = 0.0
-            pos[1] = 0.0
-            pos[2] = 0.0
+            px = 0.0
+            py = 0.0
+            pz = 0.0
             while True:
                 km = key[p] if p < n_rows and key[p] < end else big
                 kd = dkey[dq] if dq < n_d and dkey[dq] < end else big
@@ -657,7 +669,7 @@ def _robustness_rows(
                 else:
                     kk, v0, v1, age_ok = kd, dval[dq, 0], dval[dq, 1], darr[dq] >= cutoff
                     dq += 1
-                if skip or not age_ok:
+                if not age_ok:
                     continue
                 e = mark[kk - first]
                 if e <= 0:
@@ -677,9 +689,9 @@ def _robustness_rows(
                         z = 0.0
                 if ok or relay_fallback:
                     cnt += 1.0
-                pos[0] += x
-                pos[1] += y
-                pos[2] += z
+                px += x
+                py += y
+                pz += z
                 c += 1
             if c == 0:
                 continue
@@ -687,10 +699,13 @@ def _robustness_rows(
             if c <= beta:
                 n_path += 1
                 if cnt > 0:
-                    q[0] += pos[0] / cnt
-                    q[1] += pos[1] / cnt
-                    q[2] += pos[2] / cnt
+                    qx += px / cnt
+                    qy += py / cnt
+                    qz += pz / cnt
                     q_cnt += 1
+        q[0] = qx
+        q[1] = qy
+        q[2] = qz
         for r in range(t0, t1):
             mark[tab_snd[r]] = 0
         n_pi = n_nb + n_two
