@@ -10,6 +10,7 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py --json     # one JSON object per size
     python benchmarks/sim.py --sizes 10 100
     python benchmarks/sim.py --profile  # also: share of a step per phase
+    python benchmarks/sim.py --threads 2  # the 2-hop kernels on two threads (off by default)
 
 The floor (issue 9): on the same positions as the measured steps, the least any engine
 must do per step — cKDTree neighbour pairs within the radio range, one channel draw per
@@ -31,12 +32,14 @@ import time
 
 import numpy as np
 
-STEPS = {10: 400, 100: 200, 1000: 60, 10000: 12}
+STEPS = {10: 400, 100: 200, 1000: 60, 10000: 12, 100000: 3}
 WARMUP = 3
 DENSITY_PER_M2 = 1000 / 220.0**2
 
 
-def measure(n: int, steps: int, robustness_every: int = 1, profile: bool = False) -> dict:
+def measure(
+    n: int, steps: int, robustness_every: int = 1, profile: bool = False, threads: int = 1
+) -> dict:
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.scenario import load_scenario
 
@@ -51,7 +54,7 @@ def measure(n: int, steps: int, robustness_every: int = 1, profile: bool = False
         ],
     )
     t0 = time.perf_counter()
-    engine = build_engine(sc)
+    engine = build_engine(sc, threads=threads)
     build_s = time.perf_counter() - t0
     for _ in range(WARMUP):
         engine.step()
@@ -73,6 +76,7 @@ def measure(n: int, steps: int, robustness_every: int = 1, profile: bool = False
     return {
         "robots": n,
         "robustness_every_steps": robustness_every,
+        "threads": threads,
         "steps": steps,
         "steps_per_s": steps / wall,
         "ms_per_step": 1000 * wall / steps,
@@ -169,12 +173,15 @@ def main() -> None:
         help="u_r evaluated every n-th step (held in between); one row per value",
     )
     parser.add_argument("--profile", action="store_true", help="share of a step per phase")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="threads for the law's 2-hop kernels (default 1)"
+    )
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--child-every", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         steps = STEPS.get(args.child, 20)
-        print(json.dumps(measure(args.child, steps, args.child_every, args.profile)))
+        print(json.dumps(measure(args.child, steps, args.child_every, args.profile, args.threads)))
         return
     rows = []
     for n in args.sizes:
@@ -188,6 +195,8 @@ def main() -> None:
                     "--child-every",
                     str(every),
                     *(["--profile"] if args.profile else []),
+                    "--threads",
+                    str(args.threads),
                 ],
                 check=True,
                 capture_output=True,
@@ -199,7 +208,10 @@ def main() -> None:
             print(json.dumps(row))
         return
     cpu = platform.processor() or platform.machine()
-    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(
+        f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"2-hop kernels on {args.threads} thread(s)"
+    )
     head = f"{'robots':>7} {'u_r every':>9} {'steps/s':>9} {'ms/step':>9} {'nbrs/robot':>11}"
     print(head + f" {'peak RSS MB':>12} {'floor ms':>9} {'× floor':>8}")
     for r in rows:

@@ -84,22 +84,26 @@ class RecordLayout:
         if vals.ndim != 2 or vals.shape[1] != self.width:
             raise ValueError(f"values must be (R, {self.width}), got shape {vals.shape}")
         out = np.empty_like(vals)
-        for i, kind in enumerate(self.columns):
-            col = vals[:, i]
-            if kind == "f4":
-                with np.errstate(over="ignore"):
-                    out[:, i] = col.astype(np.float32).astype(np.float64)
-                continue
-            if not np.all(np.isfinite(col)) or np.any(col != np.rint(col)):
-                raise ValueError(f"column {i} ({kind}) must hold finite integers")
-            if kind == "u2" and self._wraps(i):
-                out[:, i] = np.mod(col, 65536.0)
-                continue
-            low, high = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}[kind]
-            if col.size and (col.min() < low or col.max() > high):
-                raise ValueError(f"column {i} ({kind}) must lie in [{low}, {high}]")
-            out[:, i] = col
+        for i in range(self.width):
+            out[:, i] = self.quantize_column(i, vals[:, i])
         return out
+
+    def quantize_column(self, col: int, values: ArrayLike) -> NDArray[np.float64]:
+        """Column ``col`` of :meth:`quantize` for an array of that column's values (any
+        shape; a contiguous array is much faster than a column of a row-major table)."""
+        kind = self.columns[col]
+        vals = np.asarray(values, dtype=np.float64)
+        if kind == "f4":
+            with np.errstate(over="ignore"):
+                return vals.astype(np.float32).astype(np.float64)
+        if not np.all(np.isfinite(vals)) or np.any(vals != np.rint(vals)):
+            raise ValueError(f"column {col} ({kind}) must hold finite integers")
+        if kind == "u2" and self._wraps(col):
+            return np.mod(vals, 65536.0)
+        low, high = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}[kind]
+        if vals.size and (vals.min() < low or vals.max() > high):
+            raise ValueError(f"column {col} ({kind}) must lie in [{low}, {high}]")
+        return vals.copy()
 
     def encode(self, values: ArrayLike) -> bytes:
         """Rows as big-endian bytes (``rows × itemsize``)."""

@@ -740,19 +740,25 @@ class LawProgram:
         rows = first[has, None] + local
         valid = slots[None, :] < take[:, None]
         rows = np.where(valid, rows, 0)
-        values = np.full((has.size, m, 3), np.nan)
-        values[:, :, 0] = np.where(valid, table.sender[rows], np.nan)
-        values[:, :, 1] = np.where(valid, table.range_m[rows], np.nan)
-        values[:, :, 2] = np.where(valid, table.azimuth_rad[rows], np.nan)
+        ids = table.sender[rows].astype(np.float64)
+        rng_m, azimuth = table.range_m[rows], table.azimuth_rad[rows]
         topic = SUFFIX[MessageKind.NEIGHBORS]
         if self.params.compact_payloads:
-            flat = values.reshape(-1, 3)
-            ok = valid.ravel()
-            flat[ok] = self.chunk_layout.quantize(flat[ok])
-            values = flat.reshape(has.size, m, 3)
-            size = self.chunk_layout.message_size(len(topic), take)
+            # Column by column on contiguous (senders, m) arrays: the wire's rounding
+            # (RecordLayout.quantize) without gathering rows of a row-major table.
+            layout = self.chunk_layout
+            ids = layout.quantize_column(0, ids)
+            rng_m = layout.quantize_column(1, rng_m)
+            azimuth = layout.quantize_column(2, azimuth)
+            size = layout.message_size(len(topic), take)
         else:
             size = codec.float_table_message_size(len(topic), 3 * take)
+        values = np.empty((has.size, m, 3))
+        values[:, :, 0] = ids
+        values[:, :, 1] = rng_m
+        values[:, :, 2] = azimuth
+        if not valid.all():
+            values[~valid] = np.nan
         return MessageBatch.build(
             sender=has,
             kind=MessageKind.NEIGHBORS,
