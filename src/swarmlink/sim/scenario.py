@@ -1728,10 +1728,15 @@ class Scenario(_Section):
 #: a robot's own state; a directed radio link (neighbour table, channel attempt,
 #: delivered messages); the law's 2-hop tables when ψ > 0 (per link and per 2-hop
 #: entry); a buffered log row (truth + radio Parquet rows, numpy int64/float64).
+#: The 2-hop figures are those of law.two_hop's store (issue 9): 32-byte rows held
+#: (≈ 1.1·d² per robot) plus the copy a compaction makes, and per link this step's
+#: arrivals and chunk messages; peak RSS measured 0.82 GB at 10 000 robots and 4.8 GB
+#: at 100 000 (large-swarm, density kept) against estimates of 1.1 and 5.5 GB without
+#: the log buffers.
 _BYTES_PER_ROBOT = 4096
 _BYTES_PER_LINK = 768
-_BYTES_PER_LINK_2HOP = 3686
-_BYTES_PER_2HOP_ENTRY = 128
+_BYTES_PER_LINK_2HOP = 600
+_BYTES_PER_2HOP_ENTRY = 80
 _BYTES_PER_LOG_ROW = 224
 _BYTES_INTERPRETER = 256 * 2**20
 #: Above this many robots the exact eigensolvers (truth λ2, the oracle) go sparse.
