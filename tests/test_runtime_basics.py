@@ -73,3 +73,61 @@ def test_periodic_table_keeps_silent_neighbour_until_purge():
         cache, 5, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     )
     assert table.entries(cache, 5).count == 0
+
+
+def test_take_gathers_values_lazily_with_the_same_rows():
+    src = MessageBatch.concat([_batch(4, 2), _batch(3, 6, MessageKind.NEIGHBORS)])
+    rows = np.array([6, 0, 0, 5, -1, 3])
+    taken = src.take(rows)
+    again = taken.take(np.array([5, 1, 0]))
+    # value_columns reads the source without materialising the (n, w) values.
+    for width in (0, 1, 2, 6, 9):
+        sel = np.array([3, 0, 5])
+        got = taken.value_columns(sel, width)
+        assert got.dtype == np.float64 and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, src.values[rows][sel, :width])
+        mask = np.zeros(rows.size, dtype=bool)
+        mask[[1, 4]] = True
+        np.testing.assert_array_equal(
+            taken.value_columns(mask, width), src.values[rows][mask, :width]
+        )
+    np.testing.assert_array_equal(
+        again.value_columns(np.array([0, 2]), 4), src.values[[3, 6]][:, :4]
+    )
+    assert taken.width == 6 and taken.values.shape == (6, 6)
+    np.testing.assert_array_equal(taken.values, src.values.take(rows, axis=0))
+    np.testing.assert_array_equal(again.values, src.values[[3, 0, 6]])
+    np.testing.assert_array_equal(taken.ref, src.ref[rows])
+    # Materialised once, then the same array (and value_columns reads it).
+    assert taken.values is taken.values
+    np.testing.assert_array_equal(taken.value_columns(np.array([2]), 3), src.values[[0], :3])
+    # Masks gather eagerly; empty selections keep the width.
+    masked = src.take(src.kind == MessageKind.NEIGHBORS)
+    np.testing.assert_array_equal(masked.values, src.values[4:])
+    none = src.take(np.zeros(0, dtype=np.int64))
+    assert none.count == 0 and none.values.shape == (0, 6)
+    assert none.value_columns(np.zeros(0, dtype=np.int64), 3).shape == (0, 3)
+    with pytest.raises(IndexError):
+        src.take(np.array([7]))
+
+
+def test_message_batch_is_immutable_and_keeps_its_constructor():
+    b = _batch(3, 2)
+    with pytest.raises(AttributeError):
+        b.values = np.zeros((3, 2))
+    with pytest.raises(AttributeError):
+        b.sender = np.zeros(3, dtype=np.int64)
+    rebuilt = MessageBatch(
+        sender=b.sender,
+        kind=b.kind,
+        origin=b.origin,
+        epoch=b.epoch,
+        values=b.values,
+        n_values=b.n_values,
+        size=b.size,
+        ref=b.ref,
+    )
+    assert rebuilt.values is b.values and rebuilt.count == 3
+    refs = b.take(np.array([2, 1])).with_refs(10)
+    assert refs.ref.tolist() == [10, 11]
+    np.testing.assert_array_equal(refs.values, b.values[[2, 1]])

@@ -374,7 +374,7 @@ class LawProgram:
             estimates = state.estimates.merge(
                 inbox_receiver[est_rows],
                 inbox_sender_id[est_rows],
-                inbox.values[est_rows, :width],
+                inbox.value_columns(est_rows, width),
                 step_index,
             )
         else:
@@ -506,12 +506,12 @@ class LawProgram:
                 receiver=inbox_receiver[rows],
                 origin=inbox.origin[rows],
                 epoch=inbox.epoch[rows],
-                values=inbox.values[rows, :rec_width],
+                values=inbox.value_columns(rows, rec_width),
             )
         row_w = rec_width + 2
         per_msg = inbox.n_values[rows] // row_w
         most = int(per_msg.max())
-        flat = inbox.values[rows, : most * row_w].reshape(rows.size, most, row_w)
+        flat = inbox.value_columns(rows, most * row_w).reshape(rows.size, most, row_w)
         ok = np.arange(most)[None, :] < per_msg[:, None]
         packed = flat[ok]
         return FloodRecords(
@@ -535,7 +535,7 @@ class LawProgram:
             return self._merge_chunks(
                 state, reports, step_index, rows, inbox_receiver, inbox, inbox_sender_id
             )
-        triples = inbox.values[rows, : 3 * state.chunk_size].reshape(rows.size, -1, 3)
+        triples = inbox.value_columns(rows, 3 * state.chunk_size).reshape(rows.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         rec = np.repeat(inbox_receiver[rows], triples.shape[1])[valid.ravel()]
         relay = np.repeat(inbox_sender_id[rows], triples.shape[1])[valid.ravel()]
@@ -568,7 +568,7 @@ class LawProgram:
             _, first, which = np.unique(refs, return_index=True, return_inverse=True)
         else:  # messages not from a PayloadStore: no refs to share the decoding
             first, which = np.arange(rows.size), np.arange(rows.size)
-        triples = inbox.values[rows[first], : 3 * state.chunk_size].reshape(first.size, -1, 3)
+        triples = inbox.value_columns(rows[first], 3 * state.chunk_size).reshape(first.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
         if np.any(reported[valid] >= state.id_span) or np.any(reported[valid] < 0):

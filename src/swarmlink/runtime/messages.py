@@ -10,7 +10,7 @@ byte size is what the Buzz serialisation of that topic and value costs
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import FrozenInstanceError
 from enum import IntEnum
 
 import numpy as np
@@ -48,9 +48,8 @@ SUFFIX = {
 }
 
 
-@dataclass(frozen=True)
 class MessageBatch:
-    """Messages as parallel arrays.
+    """Messages as parallel arrays (immutable).
 
     Attributes:
         sender: (n,) local index of the robot that enqueued (or will send) the message.
@@ -62,16 +61,94 @@ class MessageBatch:
         n_values: (n,) how many of ``values`` are meaningful.
         size: (n,) serialized Buzz size in bytes (topic + value + 1).
         ref: (n,) global message id, unique over a run (assigned by :class:`PayloadStore`).
+
+    :meth:`take` does not copy ``values``: the result keeps the source rows and their
+    index, and ``values`` gathers them on first read (once). Deliveries repeat each sent
+    message once per receiver, up to 36 floats each, and the law program reads only a
+    few columns of some of them: :meth:`value_columns` gathers just those.
     """
+
+    __slots__ = ("_rows", "_src", "epoch", "kind", "n_values", "origin", "ref", "sender", "size")
 
     sender: NDArray[np.int64]
     kind: NDArray[np.int64]
     origin: NDArray[np.int64]
     epoch: NDArray[np.int64]
-    values: NDArray[np.float64]
     n_values: NDArray[np.int64]
     size: NDArray[np.int64]
     ref: NDArray[np.int64]
+
+    def __init__(
+        self,
+        sender: NDArray[np.int64],
+        kind: NDArray[np.int64],
+        origin: NDArray[np.int64],
+        epoch: NDArray[np.int64],
+        values: NDArray[np.float64],
+        n_values: NDArray[np.int64],
+        size: NDArray[np.int64],
+        ref: NDArray[np.int64],
+    ) -> None:
+        self._init(sender, kind, origin, epoch, values, None, n_values, size, ref)
+
+    def _init(self, sender, kind, origin, epoch, src, rows, n_values, size, ref) -> None:
+        # ``values`` is ``src`` when ``rows`` is None, else ``src.take(rows, axis=0)``.
+        for name, value in (
+            ("sender", sender),
+            ("kind", kind),
+            ("origin", origin),
+            ("epoch", epoch),
+            ("n_values", n_values),
+            ("size", size),
+            ("ref", ref),
+            ("_src", src),
+            ("_rows", rows),
+        ):
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def _gathered(cls, src, rows, sender, kind, origin, epoch, n_values, size, ref):
+        batch = cls.__new__(cls)
+        batch._init(sender, kind, origin, epoch, src, rows, n_values, size, ref)
+        return batch
+
+    def __setattr__(self, name: str, value) -> None:
+        raise FrozenInstanceError(f"cannot assign to field {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise FrozenInstanceError(f"cannot delete field {name!r}")
+
+    def __repr__(self) -> str:
+        return f"MessageBatch(count={self.count}, width={self.width})"
+
+    @property
+    def values(self) -> NDArray[np.float64]:
+        """(n, w) float payload, NaN-padded (gathered from the source on first read)."""
+        if self._rows is not None:
+            # Cache the gathered rows: same contents every read, the batch stays immutable.
+            object.__setattr__(self, "_src", self._src.take(self._rows, axis=0))
+            object.__setattr__(self, "_rows", None)
+        return self._src
+
+    @property
+    def width(self) -> int:
+        """w: the number of value columns (the batch's widest message)."""
+        return int(self._src.shape[1])
+
+    def value_columns(self, rows: NDArray[np.int64], width: int) -> NDArray[np.float64]:
+        """``values[rows, :width]`` ((len(rows), min(width, w)) floats), copying only those.
+
+        Args:
+            rows: (r,) message indices into this batch (or an (n,) mask).
+            width: how many leading value columns to read.
+        """
+        rows = np.asarray(rows)
+        if rows.dtype == bool:
+            rows = np.flatnonzero(rows)
+        src_rows = rows if self._rows is None else self._rows.take(rows)
+        # take() on the column-sliced view is ~3x faster than ``src[rows, :width]``
+        # (mixed fancy/slice indexing), with the same values.
+        return self._src[:, :width].take(src_rows, axis=0)
 
     @classmethod
     def empty(cls) -> MessageBatch:
@@ -113,12 +190,19 @@ class MessageBatch:
         return int(self.sender.size)
 
     def take(self, index: NDArray[np.int64] | NDArray[np.bool_]) -> MessageBatch:
-        """The messages at ``index`` (integer or boolean)."""
+        """The messages at ``index`` (integer or boolean); values are gathered lazily."""
         index = np.asarray(index)
         if index.dtype == bool or index.ndim != 1:
+            # Masks and odd shapes (rare): gather everything now.
             return MessageBatch(*(getattr(self, f)[index] for f in _FIELDS))
         # ndarray.take gathers rows faster than fancy indexing (same values, same errors).
-        return MessageBatch(*(getattr(self, f).take(index, axis=0) for f in _FIELDS))
+        cols = [getattr(self, f).take(index, axis=0) for f in _INT_FIELDS]
+        # A copy of the index: the caller may reuse its array.
+        rows = np.array(index, dtype=np.int64) if self._rows is None else self._rows.take(index)
+        sender, kind, origin, epoch, n_values, size, ref = cols
+        return MessageBatch._gathered(
+            self._src, rows, sender, kind, origin, epoch, n_values, size, ref
+        )
 
     @staticmethod
     def concat(batches: list[MessageBatch]) -> MessageBatch:
@@ -128,22 +212,33 @@ class MessageBatch:
             return MessageBatch.empty()
         if len(batches) == 1:
             return batches[0]
-        width = max(b.values.shape[1] for b in batches)
+        width = max(b.width for b in batches)
         values = np.full((sum(b.count for b in batches), width), np.nan)
         row = 0
         for b in batches:
-            values[row : row + b.count, : b.values.shape[1]] = b.values
+            values[row : row + b.count, : b.width] = b.values
             row += b.count
-        cols = {
-            f: np.concatenate([getattr(b, f) for b in batches]) for f in _FIELDS if f != "values"
-        }
+        cols = {f: np.concatenate([getattr(b, f) for b in batches]) for f in _INT_FIELDS}
         return MessageBatch(values=values, **cols)
 
     def with_refs(self, first_ref: int) -> MessageBatch:
-        return replace(self, ref=np.arange(first_ref, first_ref + self.count, dtype=np.int64))
+        """This batch with refs ``first_ref, first_ref + 1, …`` (values shared)."""
+        ref = np.arange(first_ref, first_ref + self.count, dtype=np.int64)
+        return MessageBatch._gathered(
+            self._src,
+            self._rows,
+            self.sender,
+            self.kind,
+            self.origin,
+            self.epoch,
+            self.n_values,
+            self.size,
+            ref,
+        )
 
 
 _FIELDS = ("sender", "kind", "origin", "epoch", "values", "n_values", "size", "ref")
+_INT_FIELDS = ("sender", "kind", "origin", "epoch", "n_values", "size", "ref")
 
 
 class PayloadStore:
