@@ -136,3 +136,27 @@ def test_matches_a_dictionary_model(batches, max_age) -> None:
         )
     )
     assert got == expect
+
+
+def test_sorted_positions_kernel_matches_searchsorted():
+    from swarmlink.runtime.cache import _sorted_positions, _sorted_positions_reference
+
+    rng = np.random.default_rng(11)
+    empty = np.zeros(0, dtype=np.int64)
+    cases = [(empty, empty), (empty, np.array([3, 3, 9])), (np.array([4]), empty)]
+    for _ in range(30):
+        key = np.unique(rng.integers(-50, 2**40, rng.integers(1, 300)))
+        want = np.sort(
+            np.concatenate(
+                [
+                    rng.choice(key, rng.integers(0, 200)),  # hits, with repeats
+                    rng.integers(-100, 2**40 + 100, rng.integers(0, 200)),  # misses
+                    [key[0] - 1, key[-1], key[-1] + 1],  # both ends
+                ]
+            )
+        ).astype(np.int64)
+        cases.append((key.astype(np.int64), want))
+    for key, want in cases:
+        got = _sorted_positions(key, want)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, _sorted_positions_reference(key, want))

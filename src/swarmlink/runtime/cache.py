@@ -117,6 +117,30 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no 
     return out_key, out_vals, out_arr
 
 
+def _sorted_positions_reference(
+    key: NDArray[np.int64], want: NDArray[np.int64]
+) -> NDArray[np.int64]:
+    """(W,) ``searchsorted(key, want)`` (left side) for sorted ``key`` (numpy reference)."""
+    return np.searchsorted(key, want).astype(np.int64)
+
+
+@numba.njit(cache=True)
+def _sorted_positions(key, want):  # pragma: no cover - compiled
+    """:func:`_sorted_positions_reference` for sorted ``want`` too: one two-pointer pass.
+
+    Binary searches of 150 000 sorted keys into a table as large cost ~5 ms (cache
+    misses); walking both sorted arrays together is linear.
+    """
+    out = np.empty(want.size, dtype=np.int64)
+    i = 0
+    m = key.size
+    for j in range(want.size):
+        while i < m and key[i] < want[j]:
+            i += 1
+        out[j] = i
+    return out
+
+
 @dataclass(frozen=True)
 class NeighborCache:
     """Latest delivered value per ``(receiver, sender)``.
@@ -271,9 +295,13 @@ class NeighborCache:
             raise ValueError(f"max_age_steps must be >= 0, got {max_age_steps}")
         policy = MissingPolicy(policy)
         want = _encode(rec, snd)
-        order = np.argsort(want, kind="stable")
-        want, w = want[order], w[order]
-        pos = np.searchsorted(self.key, want)
+        if want.size > 1 and not bool(np.all(want[1:] >= want[:-1])):
+            # Neighbour-table links come sorted already; a stable sort of sorted keys is
+            # the identity, so only unsorted input pays for it.
+            order = np.argsort(want, kind="stable")
+            want, w = want[order], w[order]
+        # ``want`` is sorted now: a linear walk finds the same slots as searchsorted.
+        pos = _sorted_positions(self.key, want)
         pos_c = np.minimum(pos, max(self.size - 1, 0))
         found = (pos < self.size) & (self.key[pos_c] == want) if self.size else pos < 0
         age = step - self.arrived[pos_c] if self.size else np.zeros(want.size, np.int64)
@@ -295,7 +323,7 @@ class NeighborCache:
             receiver=key >> _SHIFT,
             sender=key & np.int64(0xFFFFFFFF),
             weight=w[keep],
-            values=self.values[idx] if self.size else np.zeros((0, self.width)),
+            values=self.values.take(idx, axis=0) if self.size else np.zeros((0, self.width)),
             age=age[keep].astype(np.int64),
             n_receivers=int(n_receivers),
         )
