@@ -20,6 +20,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 from swarmlink.estimation.base import MissingPolicy, NeighborValues
 from swarmlink.graph import EdgeList
 
@@ -244,7 +245,12 @@ class NeighborCache:
             # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
             arrived = np.full(new_key.size, step, dtype=np.int64)
             return NeighborCache._sorted(new_key, new_vals, arrived)
-        key, values, arrived = _merge_sorted(
+        merge = (
+            _merge_sorted
+            if self.size + new_key.size >= COMPILE_MIN_ITEMS
+            else _merge_sorted_reference
+        )
+        key, values, arrived = merge(
             self.key,
             np.ascontiguousarray(self.values, dtype=np.float64),
             self.arrived,
@@ -301,7 +307,10 @@ class NeighborCache:
             order = np.argsort(want, kind="stable")
             want, w = want[order], w[order]
         # ``want`` is sorted now: a linear walk finds the same slots as searchsorted.
-        pos = _sorted_positions(self.key, want)
+        if self.size + want.size >= COMPILE_MIN_ITEMS:
+            pos = _sorted_positions(self.key, want)
+        else:
+            pos = _sorted_positions_reference(self.key, want)
         pos_c = np.minimum(pos, max(self.size - 1, 0))
         found = (pos < self.size) & (self.key[pos_c] == want) if self.size else pos < 0
         age = step - self.arrived[pos_c] if self.size else np.zeros(want.size, np.int64)

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from swarmlink import graph
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 from swarmlink.law import saturate
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import stack as radio_stack
@@ -72,6 +73,8 @@ def arrival_order(
     """
     if receiver.size == 0:
         return np.zeros(0, dtype=np.int64)
+    if receiver.size < COMPILE_MIN_ITEMS:
+        return arrival_order_reference(receiver, arrival_s)
     key = _arrival_key(receiver, arrival_s)
     return _bucket_order(np.ascontiguousarray(receiver, dtype=np.int64), key, int(n_robots))
 
