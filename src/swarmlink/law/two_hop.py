@@ -22,6 +22,7 @@ compiles them: a few seconds).
 from __future__ import annotations
 
 import itertools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -255,7 +256,7 @@ def _union(key, val, arr, dkey, dval, darr, cutoff):  # pragma: no cover
     return out_key[:m], out_val[:m], out_arr[:m]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _refresh_blocks(
     b0,
     b1,
@@ -344,54 +345,40 @@ def _refresh(
     return ins_key[:m].copy(), ins_val[:m].copy()
 
 
-@numba.njit(cache=True, parallel=True)
-def _refresh_parallel(
+def _refresh_threaded(
     key, val, arr, dkey, dval, darr, packed, row_start, block_lo, new_val, span, step, parts
-):  # pragma: no cover
-    """:func:`_refresh` with the blocks split in ``parts`` ranges, one per thread (they
-    touch disjoint rows); the new arrivals come back in key order as from _refresh."""
+):
+    """:func:`_refresh` with the blocks split in ``parts`` ranges, one per thread (the
+    kernel releases the GIL; the ranges touch disjoint rows); the new arrivals come
+    back in key order as from _refresh."""
     n_blocks = block_lo.size
-    cut = np.empty(parts + 1, dtype=np.int64)
-    for h in range(parts + 1):
-        cut[h] = n_blocks * h // parts
+    cut = [n_blocks * h // parts for h in range(parts + 1)]
     ins_key = np.empty(packed.size, dtype=np.int64)
     ins_val = np.empty((packed.size, 2))
-    found = np.zeros(parts, dtype=np.int64)
-    for h in numba.prange(parts):
-        first = row_start[cut[h]]
-        found[h] = _refresh_blocks(
-            cut[h],
-            cut[h + 1],
-            key,
-            val,
-            arr,
-            dkey,
-            dval,
-            darr,
-            packed,
-            row_start,
-            block_lo,
-            new_val,
-            span,
-            step,
-            ins_key[first:],
-            ins_val[first:],
-        )
-    total = found.sum()
-    out_key = np.empty(total, dtype=np.int64)
-    out_val = np.empty((total, 2))
-    m = 0
-    for h in range(parts):
-        first = row_start[cut[h]]
-        out_key[m : m + found[h]] = ins_key[first : first + found[h]]
-        out_val[m : m + found[h]] = ins_val[first : first + found[h]]
-        m += found[h]
-    return out_key, out_val
+    first = [int(row_start[c]) for c in cut]
+
+    def part(h: int) -> int:
+        return _refresh_blocks(
+            cut[h], cut[h + 1], key, val, arr, dkey, dval, darr, packed, row_start,
+            block_lo, new_val, span, step, ins_key[first[h]:], ins_val[first[h]:],
+        )  # fmt: skip
+
+    found = list(_pool(parts).map(part, range(parts)))
+    keys = [ins_key[first[h] : first[h] + found[h]] for h in range(parts)]
+    vals = [ins_val[first[h] : first[h] + found[h]] for h in range(parts)]
+    return np.concatenate(keys), np.concatenate(vals)
 
 
-def _use_threads(threads: int) -> None:
-    """Let numba's parallel kernels use ``threads`` threads (at most its pool's size)."""
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``threads`` workers (kept: starting threads every step
+    would cost more than a small step)."""
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="two-hop")
+    return pool
 
 
 def _blocks(
@@ -550,8 +537,7 @@ def merge_chunks(
         packed, row_start, lo, vals, span, step,
     )  # fmt: skip
     if threads > 1:
-        _use_threads(threads)
-        ins_key, ins_val = _refresh_parallel(*args, int(threads))
+        ins_key, ins_val = _refresh_threaded(*args, int(threads))
     else:
         ins_key, ins_val = _refresh(*args)
     dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
@@ -565,7 +551,7 @@ def merge_chunks(
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _robustness_rows(
     i0,
     i1,
@@ -795,8 +781,7 @@ def _robustness(
     return u_r, nu
 
 
-@numba.njit(cache=True, parallel=True)
-def _robustness_parallel(
+def _robustness_threaded(
     key,
     val,
     arrived,
@@ -817,38 +802,20 @@ def _robustness_parallel(
     single_rule,
     relay_fallback,
     parts,
-):  # pragma: no cover
+):
     """:func:`_robustness` with the receivers split in ``parts`` ranges, one per thread
-    (receivers are independent: the same numbers, whatever the split)."""
+    (the kernel releases the GIL; receivers are independent: the same numbers)."""
     u_r = np.zeros((n, dim))
     nu = np.zeros(n)
-    for h in numba.prange(parts):
-        mark = np.zeros(span, dtype=np.int64)
+
+    def part(h: int) -> None:
         _robustness_rows(
-            n * h // parts,
-            n * (h + 1) // parts,
-            key,
-            val,
-            arrived,
-            dkey,
-            dval,
-            darr,
-            cutoff,
-            span,
-            tab_rec,
-            tab_snd,
-            tab_off,
-            tab_in,
-            own,
-            dim,
-            beta,
-            thresholds,
-            single_rule,
-            relay_fallback,
-            mark,
-            u_r,
-            nu,
-        )
+            n * h // parts, n * (h + 1) // parts, key, val, arrived, dkey, dval, darr,
+            cutoff, span, tab_rec, tab_snd, tab_off, tab_in, own, dim, beta, thresholds,
+            single_rule, relay_fallback, np.zeros(span, dtype=np.int64), u_r, nu,
+        )  # fmt: skip
+
+    list(_pool(parts).map(part, range(parts)))
     return u_r, nu
 
 
@@ -915,6 +882,5 @@ def robustness_from_store(
         unknown_position == "relay",
     )
     if threads > 1:
-        _use_threads(threads)
-        return _robustness_parallel(*args, int(threads))
+        return _robustness_threaded(*args, int(threads))
     return _robustness(*args, np.zeros(store.span, dtype=np.int64))
