@@ -160,3 +160,21 @@ def test_sorted_positions_kernel_matches_searchsorted():
         got = _sorted_positions(key, want)
         assert got.dtype == np.int64
         np.testing.assert_array_equal(got, _sorted_positions_reference(key, want))
+
+
+def test_view_link_locates_each_entry_among_the_links_asked_for():
+    rng = np.random.default_rng(5)
+    cache = NeighborCache.empty(1)
+    rec = rng.integers(0, 30, 400)
+    snd = rng.integers(0, 50, 400)
+    cache = cache.merge(rec, snd, rng.random((400, 1)), 3)
+    for shuffled in (False, True):
+        q_rec = np.repeat(np.arange(30), 6)
+        q_snd = np.tile(np.arange(0, 60, 10), 30)
+        if shuffled:
+            perm = rng.permutation(q_rec.size)
+            q_rec, q_snd = q_rec[perm], q_snd[perm]
+        view = cache.view(5, q_rec, q_snd, n_receivers=30, max_age_steps=10)
+        assert view.link is not None and view.link.size == view.receiver.size > 0
+        np.testing.assert_array_equal(q_rec[view.link], view.receiver)
+        np.testing.assert_array_equal(q_snd[view.link], view.sender)

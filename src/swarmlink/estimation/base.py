@@ -60,6 +60,8 @@ class NeighborValues:
         values: (E, k) the neighbour's last broadcast estimator values (k per estimator).
         age: (E,) int, steps since that value arrived (0 = this step).
         n_receivers: number of local robots.
+        link: (E,) where each entry sits among the links the view was asked for (so a
+            caller can line up its own per-link data without a search), or None.
     """
 
     receiver: NDArray[np.int64]
@@ -68,6 +70,7 @@ class NeighborValues:
     values: NDArray[np.float64]
     age: NDArray[np.int64]
     n_receivers: int
+    link: NDArray[np.int64] | None = None
 
     @classmethod
     def from_edges(

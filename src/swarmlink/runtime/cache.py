@@ -301,6 +301,7 @@ class NeighborCache:
             raise ValueError(f"max_age_steps must be >= 0, got {max_age_steps}")
         policy = MissingPolicy(policy)
         want = _encode(rec, snd)
+        order = None
         if want.size > 1 and not bool(np.all(want[1:] >= want[:-1])):
             # Neighbour-table links come sorted already; a stable sort of sorted keys is
             # the identity, so only unsorted input pays for it.
@@ -328,7 +329,9 @@ class NeighborCache:
         keep &= ~dup
         key = want[keep]
         idx = pos_c[keep]
+        link = np.flatnonzero(keep)
         return NeighborValues(
+            link=link if order is None else order[link],
             receiver=key >> _SHIFT,
             sender=key & np.int64(0xFFFFFFFF),
             weight=w[keep],

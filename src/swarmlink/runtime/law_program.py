@@ -422,9 +422,12 @@ class LawProgram:
             tab_rec, tab_off, n, a=p.lj_a, b=p.lj_b, delta_m=p.lj_delta_m, iota=p.lj_iota
         )
         # u_c over the neighbours whose estimator values the robot holds.
-        key_tab = table.receiver[in_range] * (1 << 32) + table.sender[in_range]
-        key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
-        pos = np.searchsorted(key_tab, key_nb)  # neighbour-table rows are sorted by key
+        if neighbors.link is not None:  # the view says which in-range entry each is
+            pos = neighbors.link
+        else:
+            key_tab = table.receiver[in_range] * (1 << 32) + table.sender[in_range]
+            key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
+            pos = np.searchsorted(key_tab, key_nb)  # neighbour-table rows are sorted
         nb_off = tab_off[pos]
         # u_c needs only v_i − v_j per link, as the robot believes it.
         if hasattr(est, "edge_fiedler_diff"):
