@@ -465,10 +465,15 @@ def _pack_chunks(
     """Packed sort keys of every chunk entry, ``(local key << 16) | row in block`` (the
     low bits give the row back and order ties by input), and the rows' offsets (D, 2)
     in arrival order (consecutive rows share a chunk: read once, sequentially)."""
+    # Entries per chunk first (one pass over the chunks in order): counting per
+    # delivered message would read each chunk's row again at a random place.
+    per_chunk = np.zeros(reported.shape[0], dtype=np.int64)
+    for c in range(reported.shape[0]):
+        for j in range(reported.shape[1]):
+            per_chunk[c] += reported[c, j] >= 0
     n_out = 0
     for r in range(msg_rec.size):
-        for j in range(reported.shape[1]):
-            n_out += reported[msg_chunk[r], j] >= 0
+        n_out += per_chunk[msg_chunk[r]]
     packed = np.empty(n_out, dtype=np.int64)
     vals = np.empty((n_out, 2))
     row_start = np.empty(block_start.size, dtype=np.int64)
