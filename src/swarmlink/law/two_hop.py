@@ -181,6 +181,16 @@ def _unpack(packed, block_lo, block_start, span):  # pragma: no cover
 
 
 @numba.njit(cache=True)
+def _put(out_key, out_val, out_arr, m, key, v0, v1, arrived):  # pragma: no cover
+    """Write one row at ``m``; returns ``m + 1``."""
+    out_key[m] = key
+    out_val[m, 0] = v0
+    out_val[m, 1] = v1
+    out_arr[m] = arrived
+    return m + 1
+
+
+@numba.njit(cache=True)
 def _merge(old_key, old_val, old_arr, new_key, new_src, new_val, step, cutoff):  # pragma: no cover
     """Merge sorted arrivals into the sorted store, dropping rows that arrived before
     ``cutoff``; of equal arrival keys (sorted in input order) the last one wins."""
@@ -192,35 +202,22 @@ def _merge(old_key, old_val, old_arr, new_key, new_src, new_val, step, cutoff): 
     i = 0
     m = 0
     r = 0
-    while r < n_new:
-        key = new_key[r]
+    while r < n_new or i < n_old:
+        key = new_key[r] if r < n_new else np.iinfo(np.int64).max
         while r + 1 < n_new and new_key[r + 1] == key:
             r += 1
-        src = new_src[r]
         while i < n_old and old_key[i] < key:
             if old_arr[i] >= cutoff:
-                out_key[m] = old_key[i]
-                out_val[m, 0] = old_val[i, 0]
-                out_val[m, 1] = old_val[i, 1]
-                out_arr[m] = old_arr[i]
-                m += 1
+                m = _put(out_key, out_val, out_arr, m, old_key[i], old_val[i, 0],
+                         old_val[i, 1], old_arr[i])  # fmt: skip
             i += 1
+        if r >= n_new:
+            break
         if i < n_old and old_key[i] == key:
             i += 1  # replaced
-        out_key[m] = key
-        out_val[m, 0] = new_val[src, 0]
-        out_val[m, 1] = new_val[src, 1]
-        out_arr[m] = step
-        m += 1
+        src = new_src[r]
+        m = _put(out_key, out_val, out_arr, m, key, new_val[src, 0], new_val[src, 1], step)
         r += 1
-    while i < n_old:
-        if old_arr[i] >= cutoff:
-            out_key[m] = old_key[i]
-            out_val[m, 0] = old_val[i, 0]
-            out_val[m, 1] = old_val[i, 1]
-            out_arr[m] = old_arr[i]
-            m += 1
-        i += 1
     # Views: the spare tail (replaced rows) is cheaper to keep than to copy out.
     return out_key[:m], out_val[:m], out_arr[:m]
 
@@ -239,19 +236,11 @@ def _union(key, val, arr, dkey, dval, darr, cutoff):  # pragma: no cover
     while i < n_a or j < n_b:
         if j >= n_b or (i < n_a and key[i] < dkey[j]):
             if arr[i] >= cutoff:
-                out_key[m] = key[i]
-                out_val[m, 0] = val[i, 0]
-                out_val[m, 1] = val[i, 1]
-                out_arr[m] = arr[i]
-                m += 1
+                m = _put(out_key, out_val, out_arr, m, key[i], val[i, 0], val[i, 1], arr[i])
             i += 1
         else:
             if darr[j] >= cutoff:
-                out_key[m] = dkey[j]
-                out_val[m, 0] = dval[j, 0]
-                out_val[m, 1] = dval[j, 1]
-                out_arr[m] = darr[j]
-                m += 1
+                m = _put(out_key, out_val, out_arr, m, dkey[j], dval[j, 0], dval[j, 1], darr[j])
             j += 1
     return out_key[:m], out_val[:m], out_arr[:m]
 
@@ -317,53 +306,23 @@ def _refresh_blocks(
     return m
 
 
-@numba.njit(cache=True)
-def _refresh(
-    key, val, arr, dkey, dval, darr, packed, row_start, block_lo, new_val, span, step
-):  # pragma: no cover
-    """:func:`_refresh_blocks` over all blocks; returns the arrivals neither holds."""
-    ins_key = np.empty(packed.size, dtype=np.int64)
-    ins_val = np.empty((packed.size, 2))
-    m = _refresh_blocks(
-        0,
-        block_lo.size,
-        key,
-        val,
-        arr,
-        dkey,
-        dval,
-        darr,
-        packed,
-        row_start,
-        block_lo,
-        new_val,
-        span,
-        step,
-        ins_key,
-        ins_val,
-    )
-    return ins_key[:m].copy(), ins_val[:m].copy()
-
-
-def _refresh_threaded(
-    key, val, arr, dkey, dval, darr, packed, row_start, block_lo, new_val, span, step, parts
-):
-    """:func:`_refresh` with the blocks split in ``parts`` ranges, one per thread (the
-    kernel releases the GIL; the ranges touch disjoint rows); the new arrivals come
-    back in key order as from _refresh."""
+def _refresh(args: tuple, parts: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """:func:`_refresh_blocks` over all blocks, split in ``parts`` ranges run on that
+    many threads (the kernel releases the GIL; the ranges touch disjoint rows); returns
+    the arrivals neither table holds, in key order."""
+    packed, row_start, block_lo = args[6], args[7], args[8]
     n_blocks = block_lo.size
+    parts = max(1, min(parts, n_blocks))
     cut = [n_blocks * h // parts for h in range(parts + 1)]
+    first = [int(row_start[c]) for c in cut]
     ins_key = np.empty(packed.size, dtype=np.int64)
     ins_val = np.empty((packed.size, 2))
-    first = [int(row_start[c]) for c in cut]
 
     def part(h: int) -> int:
-        return _refresh_blocks(
-            cut[h], cut[h + 1], key, val, arr, dkey, dval, darr, packed, row_start,
-            block_lo, new_val, span, step, ins_key[first[h]:], ins_val[first[h]:],
-        )  # fmt: skip
+        out = ins_key[first[h] :], ins_val[first[h] :]
+        return _refresh_blocks(cut[h], cut[h + 1], *args, *out)
 
-    found = list(_pool(parts).map(part, range(parts)))
+    found = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
     keys = [ins_key[first[h] : first[h] + found[h]] for h in range(parts)]
     vals = [ins_val[first[h] : first[h] + found[h]] for h in range(parts)]
     return np.concatenate(keys), np.concatenate(vals)
@@ -541,10 +500,7 @@ def merge_chunks(
         store.delta_key, store.delta_values, store.delta_arrived,
         packed, row_start, lo, vals, span, step,
     )  # fmt: skip
-    if threads > 1:
-        ins_key, ins_val = _refresh_threaded(*args, int(threads))
-    else:
-        ins_key, ins_val = _refresh(*args)
+    ins_key, ins_val = _refresh(args, int(threads))
     dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
     if ins_key.size:
         dkey, dval, darr = _merge(
@@ -733,94 +689,21 @@ def _robustness_rows(
             u_r[i, d] = (q[d] / biggest) / norm
 
 
-@numba.njit(cache=True)
-def _robustness(
-    key,
-    val,
-    arrived,
-    dkey,
-    dval,
-    darr,
-    cutoff,
-    span,
-    tab_rec,
-    tab_snd,
-    tab_off,
-    tab_in,
-    own,
-    n,
-    dim,
-    beta,
-    thresholds,
-    single_rule,
-    relay_fallback,
-    mark,
-):  # pragma: no cover
-    u_r = np.zeros((n, dim))
-    nu = np.zeros(n)
-    _robustness_rows(
-        0,
-        n,
-        key,
-        val,
-        arrived,
-        dkey,
-        dval,
-        darr,
-        cutoff,
-        span,
-        tab_rec,
-        tab_snd,
-        tab_off,
-        tab_in,
-        own,
-        dim,
-        beta,
-        thresholds,
-        single_rule,
-        relay_fallback,
-        mark,
-        u_r,
-        nu,
-    )
-    return u_r, nu
-
-
-def _robustness_threaded(
-    key,
-    val,
-    arrived,
-    dkey,
-    dval,
-    darr,
-    cutoff,
-    span,
-    tab_rec,
-    tab_snd,
-    tab_off,
-    tab_in,
-    own,
-    n,
-    dim,
-    beta,
-    thresholds,
-    single_rule,
-    relay_fallback,
-    parts,
-):
-    """:func:`_robustness` with the receivers split in ``parts`` ranges, one per thread
-    (the kernel releases the GIL; receivers are independent: the same numbers)."""
+def _robustness(args: tuple, n: int, dim: int, span: int, parts: int):
+    """:func:`_robustness_rows` over every receiver, split in ``parts`` ranges run on
+    that many threads (the kernel releases the GIL; receivers are independent: the same
+    numbers); returns (u_r, ν)."""
     u_r = np.zeros((n, dim))
     nu = np.zeros(n)
 
     def part(h: int) -> None:
-        _robustness_rows(
-            n * h // parts, n * (h + 1) // parts, key, val, arrived, dkey, dval, darr,
-            cutoff, span, tab_rec, tab_snd, tab_off, tab_in, own, dim, beta, thresholds,
-            single_rule, relay_fallback, np.zeros(span, dtype=np.int64), u_r, nu,
-        )  # fmt: skip
+        mark = np.zeros(span, dtype=np.int64)
+        _robustness_rows(n * h // parts, n * (h + 1) // parts, *args, mark, u_r, nu)
 
-    list(_pool(parts).map(part, range(parts)))
+    if parts == 1:
+        part(0)
+    else:
+        list(_pool(parts).map(part, range(parts)))
     return u_r, nu
 
 
@@ -866,26 +749,11 @@ def robustness_from_store(
     if tab_off.shape[1] < 3:
         tab_off = np.column_stack([tab_off, np.zeros((tab_off.shape[0], 3 - tab_off.shape[1]))])
     args = (
-        store.key,
-        store.values,
-        store.arrived,
-        store.delta_key,
-        store.delta_values,
-        store.delta_arrived,
-        int(step) - int(max_age_steps),
-        store.span,
-        tab_rec,
-        tab_snd,
-        tab_off,
-        np.asarray(in_range, dtype=np.bool_),
-        np.asarray(own_id, dtype=np.int64),
-        n,
-        int(dim),
-        int(beta),
-        np.asarray(thresholds, dtype=np.float64),
-        bool(single_neighbor_vulnerable),
-        unknown_position == "relay",
-    )
-    if threads > 1:
-        return _robustness_threaded(*args, int(threads))
-    return _robustness(*args, np.zeros(store.span, dtype=np.int64))
+        store.key, store.values, store.arrived,
+        store.delta_key, store.delta_values, store.delta_arrived,
+        int(step) - int(max_age_steps), store.span, tab_rec, tab_snd, tab_off,
+        np.asarray(in_range, dtype=np.bool_), np.asarray(own_id, dtype=np.int64),
+        int(dim), int(beta), np.asarray(thresholds, dtype=np.float64),
+        bool(single_neighbor_vulnerable), unknown_position == "relay",
+    )  # fmt: skip
+    return _robustness(args, n, int(dim), store.span, max(1, int(threads)))
