@@ -451,3 +451,25 @@ def test_a_robot_one_epoch_behind_catches_up() -> None:
     assert after.epoch[0] == 1 and after.phase[0] == 0
     later = run_lossless(est, edges, steps=25, state=after)
     np.testing.assert_array_equal(later.minima, global_minima(later, np.zeros(5, np.int64)))
+
+
+def test_a_malformed_count_slot_is_ignored_not_an_index_error() -> None:
+    """A packed minimum whose slot field is ≥ K (no pack_minima makes one) is dropped,
+    for the last robot too (its row index would point past the table)."""
+    est = PIConsensus()
+    pair = est.init(np.arange(2), np.random.default_rng(1))
+    msg = est.outgoing(pair).values[[1]]
+    bad, dropped = msg.copy(), msg.copy()
+    bits = bad[:, MSG_COUNT:].astype(np.float32).view(np.uint32)
+    bits = (bits & ~np.uint32(63)) | np.uint32(63)
+    bad[:, MSG_COUNT:] = bits.view(np.float32).astype(np.float64)
+    dropped[:, MSG_COUNT:] = np.nan
+    assert est.params.count_samples < 64
+    out = []
+    for values in (bad, dropped):
+        robot = est.init(np.array([0]), np.random.default_rng(2))
+        cache = NeighborCache.empty(est.message_width).merge([0], [1], values, 0)
+        view = cache.view(0, [0], [1], n_receivers=1, max_age_steps=20)
+        out.append(est.step(robot, view, None))
+    np.testing.assert_array_equal(out[0].minima, out[1].minima)
+    np.testing.assert_array_equal(out[0].n_running, out[1].n_running)

@@ -700,7 +700,9 @@ class PIConsensus:
             flat_key = key.reshape(-1)
 
         # Merge the minima heard from robots in the same epoch that improve on ours.
-        flat = rec[:, None] * k + (tag & _SLOT_FIELD)
+        # A malformed slot (≥ K, only in a packet that is not ok) must not index another
+        # robot's row, or past the end for the last robot: clamp it (ok slots are < K).
+        flat = rec[:, None] * k + np.minimum(tag & _SLOT_FIELD, np.uint32(k - 1))
         heard = np.where(ok & (lag == 0), (bits ^ tag).view(np.float32), np.float32(np.inf))
         better = heard < minima.reshape(-1)[flat]
         if better.any():
