@@ -110,9 +110,9 @@ PHASES = {
     "channel draws": ("_channel",),
     "neighbour table": ("receive", "entries"),
     "estimate cache": ("merge<step",),
-    "2-hop reports": ("_store_reports",),  # includes its own cache merge
+    "2-hop reports": ("_store_reports@law_program",),  # sort, refresh, decode
     "estimator": ("step@estimation",),
-    "u_r": ("_robustness",),
+    "u_r": ("_robustness@law_program",),
     "u_LJ": ("coverage_control",),
     "u_c": ("connectivity_control",),
     "outgoing + pack": ("_outgoing", "pack", "enqueue"),
@@ -152,7 +152,7 @@ def phase_shares(engine, steps: int) -> dict[str, float]:
                 fn, _, where = want.partition("@")
                 if name != fn:
                     continue
-                if where == "estimation" and "/estimation/" not in path:
+                if where and f"/{where}" not in path:  # "step@estimation": that folder/file
                     continue
                 if not where and "swarmlink" not in path:
                     continue
