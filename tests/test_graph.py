@@ -13,8 +13,10 @@ A10S = load_a10s()
 
 
 def nx_lambda2(g: nx.Graph, weight: str | None = "weight") -> float:
+    # A fixed seed: networkx starts Lanczos from a random vector, and an unlucky start
+    # once missed rel=1e-8 (a flaky test, seen in a full-suite run).
     return nx.algebraic_connectivity(
-        g, weight=weight, normalized=False, tol=1e-12, method="lanczos"
+        g, weight=weight, normalized=False, tol=1e-12, method="lanczos", seed=0
     )
 
 
