@@ -11,8 +11,10 @@ plus the stack's 2-byte length prefix.
 Why this layout: ids and epochs fit 16 bits (robot ids < 65 536; epochs and stamps are
 sent modulo 2^16 and unwrapped by the receiver against its own counter, exact while they
 are less than 32 768 steps old — 55 min at 10 Hz); values are float32, the precision Buzz
-floats have anyway (a Buzz float is float32 too). A 2-D position record is 12 bytes
-instead of 2 × 9 + topic; a power-iteration record 20 instead of ~64.
+floats have anyway (a Buzz float is float32 too). A swarm with larger ids (beyond Buzz's
+16-bit robot ids, e.g. 100 000 robots) sends them as ``u4`` columns, 2 bytes more each.
+A 2-D position record is 12 bytes instead of 2 × 9 + topic; a power-iteration record 20
+instead of ~64.
 
 What the simulator does with it: a message's values are passed through
 :meth:`RecordLayout.quantize` — exactly what :meth:`RecordLayout.decode` of
