@@ -1,22 +1,26 @@
 """Incremental 2-hop knowledge and the robustness term over it (compiled kernels).
 
 The swarm engine's robots hold, each, the latest 2-hop report per (relay, reported
-robot) they heard in the last ``report_max_age_steps``: ~d² rows per robot (d ≈ 16
-neighbours: 250 000 rows at 1 000 robots, 25 M at 100 000), and about as many arrive
-every step (every neighbour's chunk). :class:`TwoHopStore` keeps them in one array
-sorted by ``(receiver, reported, relay)``, so that
+robot) they heard in the last ``report_max_age_steps``: ~1.1·d² rows per robot (d ≈ 16
+neighbours: 300 000 rows at 1 000 robots, 30 M at 100 000), and ~12·d arrive every step
+(every neighbour's chunk), most of them refreshing a row already held. :class:`TwoHopStore`
+keeps them in a table sorted by ``(receiver, reported, relay)``, so that per step
 
-* a step's arrivals are sorted once (``np.sort`` of packed keys, in blocks of whole
-  receivers) and merged in one linear pass (:func:`merge_reports`) that also drops the
-  rows that expired — O(held + arrived) per step, no re-sort of what did not change;
-* u_r reads each receiver's rows grouped by reported robot with relays ascending
-  (:func:`robustness_from_store`), exactly the order in which the reference kernel
-  :func:`swarmlink.law.robustness.robustness_control` adds them, so the two agree bit
-  for bit (``tests/test_two_hop.py`` binds them on random swarms with loss, failures,
-  stale reports, 3-D and the single-neighbour rule).
+* the arrivals are sorted once (``np.sort`` of packed keys, in blocks of whole
+  receivers) and one linear pass refreshes the rows they match *in place*; keys not
+  held go to a small sorted delta (:func:`merge_chunks`); rows older than the age limit
+  are dropped when the delta is folded in (every ``_COMPACT_EVERY`` steps) — nothing
+  that did not change is copied or re-sorted;
+* u_r reads each receiver's rows grouped by reported robot with relays ascending, main
+  and delta merged (:func:`robustness_from_store`): exactly the order in which the
+  reference kernel :func:`swarmlink.law.robustness.robustness_control` adds them, so
+  the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines both ways with
+  loss, failures, stale reports, stochastic thresholds and the single-neighbour rule).
 
-The kernels are numba-compiled with an on-disk cache (the first call on a machine
-compiles them: a few seconds).
+Both passes split the receivers over ``threads`` threads (the kernels release the GIL;
+same results). The kernels are numba-compiled with an on-disk cache (the first call on a
+machine compiles them: a few seconds). :func:`merge_reports` is the generic path (any
+arrival order, a stable argsort) for inputs the packed keys cannot carry.
 """
 
 from __future__ import annotations
