@@ -125,6 +125,15 @@ def _nonempty(rng, folder: Path, kinds=KINDS) -> Path | None:
     return _pick(rng, files) if files else None
 
 
+def _random_line(rng, folder: Path, kinds=KINDS) -> tuple[Path, list[bytes], int] | None:
+    """A non-empty log file of one of ``kinds``, its lines and a random line index."""
+    path = _nonempty(rng, folder, kinds)
+    if path is None:
+        return None
+    lines = _lines(path)
+    return path, lines, int(rng.integers(len(lines)))
+
+
 def byte_flip(rng, folder, run):
     path = _nonempty(rng, folder)
     if path is None:
@@ -137,22 +146,20 @@ def byte_flip(rng, folder, run):
 
 
 def delete_lines(rng, folder, run):
-    path = _nonempty(rng, folder)
-    if path is None:
+    picked = _random_line(rng, folder)
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     del lines[k : k + int(rng.integers(1, 4))]
     path.write_bytes(b"".join(lines))
     return None
 
 
 def duplicate_line(rng, folder, run):
-    path = _nonempty(rng, folder)
-    if path is None:
+    picked = _random_line(rng, folder)
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     lines.insert(k, lines[k] if lines[k].endswith(b"\n") else lines[k] + b"\n")
     path.write_bytes(b"".join(lines))
     return None
@@ -191,11 +198,10 @@ _HUGE = [
 
 def _edit_field(rng, folder, values, kinds=KINDS, numeric_only=True):
     """Replace one field of one line; (path, line number) of the edit."""
-    path = _nonempty(rng, folder, kinds)
-    if path is None:
+    picked = _random_line(rng, folder, kinds)
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     end = b"\n" if lines[k].endswith(b"\n") else b""
     fields = lines[k].rstrip(b"\r\n").split(b",")
     slots = [i for i, f in enumerate(fields) if f and (f[:1].isdigit() or f[:1] == b"-")]
@@ -223,11 +229,10 @@ def nan_inf(rng, folder, run):
 
 def counter_jump(rng, folder, run):
     """tel or rob: one counter jumps by a large amount (the line is surely rejected)."""
-    path = _nonempty(rng, folder, ("tel", "rob"))
-    if path is None:
+    picked = _random_line(rng, folder, ("tel", "rob"))
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     fields = lines[k].rstrip(b"\r\n").split(b",")
     slot = 1 if "-tel-" in path.name else 2
     if len(fields) <= slot:
@@ -245,11 +250,10 @@ def counter_jump(rng, folder, run):
 
 
 def non_utf8(rng, folder, run):
-    path = _nonempty(rng, folder)
-    if path is None:
+    picked = _random_line(rng, folder)
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     junk = bytes(int(x) for x in rng.integers(0x80, 0x100, int(rng.integers(1, 5))))
     pos = int(rng.integers(len(lines[k].rstrip(b"\r\n")) + 1))
     lines[k] = lines[k][:pos] + junk + lines[k][pos:]
@@ -258,11 +262,10 @@ def non_utf8(rng, folder, run):
 
 
 def nul_bytes(rng, folder, run):
-    path = _nonempty(rng, folder)
-    if path is None:
+    picked = _random_line(rng, folder)
+    if picked is None:
         return None
-    lines = _lines(path)
-    k = int(rng.integers(len(lines)))
+    path, lines, k = picked
     pos = int(rng.integers(len(lines[k].rstrip(b"\r\n")) + 1))
     lines[k] = lines[k][:pos] + b"\x00" * int(rng.integers(1, 4)) + lines[k][pos:]
     path.write_bytes(b"".join(lines))
