@@ -18,9 +18,7 @@ from swarmlink.law import robustness_control
 from swarmlink.law.two_hop import (
     TwoHopStore,
     _blocks,
-    expand_chunks,
     merge_chunks,
-    merge_reports,
     robustness_from_store,
 )
 from swarmlink.runtime.cache import NeighborCache
@@ -45,8 +43,13 @@ def _random_chunks(rng, n, span, m, n_msgs, nan_fraction=0.0):
 
 
 def _reference_merge(cache, span, receiver, relay, chunk, reported, offsets, step):
-    rec, rel, rep, vals = expand_chunks(receiver, relay, chunk, reported, offsets)
-    return cache.merge(rec, rel * span + rep, vals, step)
+    """The chunks as report rows (message, then entry order) merged into the cache."""
+    valid = reported[chunk] >= 0
+    m = reported.shape[1]
+    rec = np.repeat(receiver, m)[valid.ravel()]
+    rel = np.repeat(relay, m)[valid.ravel()]
+    rep = reported[chunk][valid]
+    return cache.merge(rec, rel * span + rep, offsets[chunk][valid], step)
 
 
 def _as_reference_rows(store: TwoHopStore, cutoff: int):
@@ -77,6 +80,19 @@ def test_merge_chunks_holds_what_the_reference_cache_holds(seed):
         np.testing.assert_array_equal(arrived, live.arrived)
 
 
+def test_a_receiver_with_more_entries_than_a_block_widens_the_row_bits():
+    """6 000 chunks of 12 entries to one robot in one step (72 000 rows > 2**16)."""
+    rng = np.random.default_rng(7)
+    receiver, relay, chunk, reported, offsets = _random_chunks(rng, 2, 9000, 12, 6000)
+    receiver[:] = 0
+    store = merge_chunks(TwoHopStore.empty(9000), receiver, relay, chunk, reported, offsets, 0, 5)
+    live = _reference_merge(NeighborCache.empty(2), 9000, receiver, relay, chunk, reported,
+                            offsets, 0)  # fmt: skip
+    _, rel, rep, vals, _ = _as_reference_rows(store, -5)
+    np.testing.assert_array_equal(rel * 9000 + rep, live.sender)
+    np.testing.assert_array_equal(vals, live.values)
+
+
 def test_repeated_arrival_in_one_step_last_wins():
     span = 10
     reported = np.array([[3, -1], [3, -1]])
@@ -88,12 +104,6 @@ def test_repeated_arrival_in_one_step_last_wins():
     )  # fmt: skip
     assert store.size == 1
     np.testing.assert_array_equal(store.compacted().values, [[5.0, 6.0]])
-    generic = merge_reports(
-        TwoHopStore.empty(span), *expand_chunks(
-            np.array([0, 0]), np.array([7, 7]), np.array([0, 1]), reported, offsets
-        ), 4, 30,
-    )  # fmt: skip
-    np.testing.assert_array_equal(generic.values, [[5.0, 6.0]])
 
 
 def test_blocks_cover_whole_receivers_within_the_key_budget():

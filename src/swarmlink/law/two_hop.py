@@ -19,8 +19,7 @@ keeps them in a table sorted by ``(receiver, reported, relay)``, so that per ste
 
 Both passes split the receivers over ``threads`` threads (the kernels release the GIL;
 same results). The kernels are numba-compiled with an on-disk cache (the first call on a
-machine compiles them: a few seconds). :func:`merge_reports` is the generic path (any
-arrival order, a stable argsort) for inputs the packed keys cannot carry.
+machine compiles them: a few seconds).
 """
 
 from __future__ import annotations
@@ -33,15 +32,10 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = [
-    "TwoHopStore",
-    "expand_chunks",
-    "merge_chunks",
-    "merge_reports",
-    "robustness_from_store",
-]
+__all__ = ["TwoHopStore", "merge_chunks", "robustness_from_store"]
 
-#: Rows per sort block: the local row index takes this many low bits of a packed key.
+#: Rows per sort block: the local row index takes this many low bits of a packed key
+#: (more when one receiver alone gets more entries in a step).
 _ROW_BITS = 16
 #: Fold the delta into main every this many steps (or when it passes 1/16 of main).
 _COMPACT_EVERY = 10
@@ -104,87 +98,6 @@ class TwoHopStore:
 
 
 @numba.njit(cache=True)
-def _expand(msg_rec, msg_relay, msg_chunk, reported, offsets):  # pragma: no cover
-    n_out = 0
-    for r in range(msg_rec.size):
-        for j in range(reported.shape[1]):
-            n_out += reported[msg_chunk[r], j] >= 0
-    rec = np.empty(n_out, dtype=np.int64)
-    relay = np.empty(n_out, dtype=np.int64)
-    rep = np.empty(n_out, dtype=np.int64)
-    vals = np.empty((n_out, 2))
-    m = 0
-    for r in range(msg_rec.size):
-        c = msg_chunk[r]
-        for j in range(reported.shape[1]):
-            if reported[c, j] >= 0:
-                rec[m] = msg_rec[r]
-                relay[m] = msg_relay[r]
-                rep[m] = reported[c, j]
-                vals[m, 0] = offsets[c, j, 0]
-                vals[m, 1] = offsets[c, j, 1]
-                m += 1
-    return rec, relay, rep, vals
-
-
-def expand_chunks(
-    message_receiver: NDArray[np.int64],
-    message_relay: NDArray[np.int64],
-    message_chunk: NDArray[np.int64],
-    reported: NDArray[np.int64],
-    offsets_m: NDArray[np.float64],
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-    """One report row per entry of each delivered chunk, in message then entry order.
-
-    Args:
-        message_receiver, message_relay: (R,) each delivered chunk's receiver and sender.
-        message_chunk: (R,) row of the chunk's decoded entries in ``reported``.
-        reported: (C, m) ids of the chunks' entries, −1 for empty slots.
-        offsets_m: (C, m, 2) the relay's east/north offset to each entry (m).
-
-    Returns:
-        (receiver, relay, reported, offsets) of the D report rows, for
-        :func:`merge_reports`.
-    """
-    return _expand(
-        np.asarray(message_receiver, dtype=np.int64),
-        np.asarray(message_relay, dtype=np.int64),
-        np.asarray(message_chunk, dtype=np.int64),
-        np.ascontiguousarray(reported, dtype=np.int64),
-        np.ascontiguousarray(offsets_m, dtype=np.float64),
-    )
-
-
-@numba.njit(cache=True)
-def _pack_blocks(receiver, relay, reported, block_lo, block_start, span):  # pragma: no cover
-    """Packed sort keys ``(local key << ROW_BITS) | local row`` per receiver block."""
-    packed = np.empty(receiver.size, dtype=np.int64)
-    for b in range(block_start.size - 1):
-        lo = block_lo[b]
-        a = block_start[b]
-        for r in range(a, block_start[b + 1]):
-            local = ((receiver[r] - lo) * span + reported[r]) * span + relay[r]
-            packed[r] = (local << _ROW_BITS) | (r - a)
-    return packed
-
-
-@numba.njit(cache=True)
-def _unpack(packed, block_lo, block_start, span):  # pragma: no cover
-    """Global keys and input rows of block-sorted packed keys."""
-    key = np.empty(packed.size, dtype=np.int64)
-    src = np.empty(packed.size, dtype=np.int64)
-    mask = (np.int64(1) << _ROW_BITS) - 1
-    span2 = span * span
-    for b in range(block_start.size - 1):
-        base = block_lo[b] * span2
-        a = block_start[b]
-        for r in range(a, block_start[b + 1]):
-            key[r] = (packed[r] >> _ROW_BITS) + base
-            src[r] = a + (packed[r] & mask)
-    return key, src
-
-
-@numba.njit(cache=True)
 def _put(out_key, out_val, out_arr, m, key, v0, v1, arrived):  # pragma: no cover
     """Write one row at ``m``; returns ``m + 1``."""
     out_key[m] = key
@@ -192,38 +105,6 @@ def _put(out_key, out_val, out_arr, m, key, v0, v1, arrived):  # pragma: no cove
     out_val[m, 1] = v1
     out_arr[m] = arrived
     return m + 1
-
-
-@numba.njit(cache=True)
-def _merge(old_key, old_val, old_arr, new_key, new_src, new_val, step, cutoff):  # pragma: no cover
-    """Merge sorted arrivals into the sorted store, dropping rows that arrived before
-    ``cutoff``; of equal arrival keys (sorted in input order) the last one wins."""
-    n_old = old_key.size
-    n_new = new_key.size
-    out_key = np.empty(n_old + n_new, dtype=np.int64)
-    out_val = np.empty((n_old + n_new, 2))
-    out_arr = np.empty(n_old + n_new, dtype=np.int64)
-    i = 0
-    m = 0
-    r = 0
-    while r < n_new or i < n_old:
-        key = new_key[r] if r < n_new else np.iinfo(np.int64).max
-        while r + 1 < n_new and new_key[r + 1] == key:
-            r += 1
-        while i < n_old and old_key[i] < key:
-            if old_arr[i] >= cutoff:
-                m = _put(out_key, out_val, out_arr, m, old_key[i], old_val[i, 0],
-                         old_val[i, 1], old_arr[i])  # fmt: skip
-            i += 1
-        if r >= n_new:
-            break
-        if i < n_old and old_key[i] == key:
-            i += 1  # replaced
-        src = new_src[r]
-        m = _put(out_key, out_val, out_arr, m, key, new_val[src, 0], new_val[src, 1], step)
-        r += 1
-    # Views: the spare tail (replaced rows) is cheaper to keep than to copy out.
-    return out_key[:m], out_val[:m], out_arr[:m]
 
 
 @numba.njit(cache=True)
@@ -265,6 +146,7 @@ def _refresh_blocks(
     new_val,
     span,
     step,
+    row_bits,
     ins_key,
     ins_val,
 ):  # pragma: no cover
@@ -273,7 +155,7 @@ def _refresh_blocks(
     neither holds go to ``ins_key``/``ins_val`` from row 0; returns how many."""
     n_main = key.size
     n_d = dkey.size
-    low = (np.int64(1) << _ROW_BITS) - 1
+    low = (np.int64(1) << row_bits) - 1
     span2 = span * span
     i = np.searchsorted(key, block_lo[b0] * span2) if b0 < b1 else 0
     d = np.searchsorted(dkey, block_lo[b0] * span2) if b0 < b1 else 0
@@ -284,8 +166,8 @@ def _refresh_blocks(
         end = row_start[b + 1]
         r = first
         while r < end:
-            kk = (packed[r] >> _ROW_BITS) + base
-            while r + 1 < end and (packed[r + 1] >> _ROW_BITS) + base == kk:
+            kk = (packed[r] >> row_bits) + base
+            while r + 1 < end and (packed[r + 1] >> row_bits) + base == kk:
                 r += 1
             src = first + (packed[r] & low)
             r += 1
@@ -345,14 +227,15 @@ def _pool(threads: int) -> ThreadPoolExecutor:
 
 
 def _blocks(
-    receiver: NDArray[np.int64], span: int, row_bits: int = _ROW_BITS
+    receiver: NDArray[np.int64], span: int, limit_bits: int, key_bits: int = _ROW_BITS
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
-    """Cut receiver-grouped rows into blocks of whole receivers whose packed keys fit
-    int64: (first receiver, first row) per block, the rows' end appended. None when one
-    receiver alone has too many rows (then a stable argsort is used)."""
+    """Cut receiver-grouped messages into blocks of whole receivers, at most
+    ``2**limit_bits`` messages each, whose packed keys (``key_bits`` low bits for the
+    row) fit int64: (first receiver, first message) per block, the end appended. None
+    when one receiver alone has more messages than a block holds."""
     n_rows = receiver.size
-    limit = 1 << row_bits
-    room = (1 << (63 - _ROW_BITS)) // (span * span)  # receiver indices per block
+    limit = 1 << limit_bits
+    room = (1 << (63 - key_bits)) // (span * span)  # receiver indices per block
     starts = np.flatnonzero(np.diff(receiver, prepend=-1))  # each receiver's first row
     run_end = np.append(starts[1:], n_rows)
     if room < 1 or np.any(run_end - starts > limit):
@@ -369,63 +252,11 @@ def _blocks(
     return np.asarray(firsts, dtype=np.int64), np.asarray(cuts, dtype=np.int64)
 
 
-def merge_reports(
-    store: TwoHopStore,
-    receiver: NDArray[np.int64],
-    relay: NDArray[np.int64],
-    reported: NDArray[np.int64],
-    values: NDArray[np.float64],
-    step: int,
-    max_age_steps: int,
-) -> TwoHopStore:
-    """Store the reports that arrived at ``step``; drop those older than the age limit.
-
-    Args:
-        receiver: (D,) local receiver index, grouped (non-decreasing), as delivered.
-        relay, reported: (D,) global ids in ``[0, span)``.
-        values: (D, 2) the relay's east/north offset to the reported robot (m).
-        step: this step; rows that arrived before ``step − max_age_steps`` are dropped
-            (they can never be used again).
-
-    Several arrivals on one ``(receiver, reported, relay)``: the last one (input order)
-    wins, as in :meth:`swarmlink.runtime.cache.NeighborCache.merge`.
-    """
-    span = store.span
-    cutoff = int(step) - int(max_age_steps)
-    receiver = np.asarray(receiver, dtype=np.int64)
-    vals = np.ascontiguousarray(values, dtype=np.float64).reshape(receiver.size, 2)
-    if receiver.size and np.any(np.diff(receiver) < 0):
-        raise ValueError("arrivals must be grouped by receiver (non-decreasing)")
-    relay = np.asarray(relay, dtype=np.int64)
-    reported = np.asarray(reported, dtype=np.int64)
-    if receiver.size and span * span * (int(receiver[-1]) + 1) >= 2**63:
-        raise ValueError(f"2-hop keys (receivers · {span}²) do not fit int64")
-    blocks = _blocks(receiver, span) if receiver.size else None
-    if blocks is not None:
-        # np.sort of keys carrying their row in the low bits is several times faster
-        # than a stable argsort; blocks of whole receivers keep the keys in 63 bits.
-        lo, start = blocks
-        packed = _pack_blocks(receiver, relay, reported, lo, start, span)
-        for a, b in itertools.pairwise(start.tolist()):
-            packed[a:b].sort()
-        new_key, new_src = _unpack(packed, lo, start, span)
-    else:
-        new_key = (receiver * span + reported) * span + relay
-        new_src = np.argsort(new_key, kind="stable")
-        new_key = new_key[new_src]
-    if store.delta_key.size:
-        store = store.compacted(cutoff)
-    key, val, arr = _merge(
-        store.key, store.values, store.arrived, new_key, new_src, vals, int(step), cutoff
-    )
-    return TwoHopStore(key, val, arr, span)
-
-
 @numba.njit(cache=True)
 def _pack_chunks(
-    msg_rec, msg_relay, msg_chunk, reported, offsets, block_lo, block_start, span
+    msg_rec, msg_relay, msg_chunk, reported, offsets, block_lo, block_start, span, row_bits
 ):  # pragma: no cover
-    """Packed sort keys of every chunk entry, ``(local key << 16) | row in block`` (the
+    """Packed sort keys of every chunk entry, ``(local key << row_bits) | row in block`` (the
     low bits give the row back and order ties by input), and the rows' offsets (D, 2)
     in arrival order (consecutive rows share a chunk: read once, sequentially)."""
     # Entries per chunk first (one pass over the chunks in order): counting per
@@ -452,7 +283,7 @@ def _pack_chunks(
                 k = reported[c, j]
                 if k >= 0:
                     local = (head + k) * span + msg_relay[r]
-                    packed[m] = (local << _ROW_BITS) | (m - row_start[b])
+                    packed[m] = (local << row_bits) | (m - row_start[b])
                     vals[m, 0] = offsets[c, j, 0]
                     vals[m, 1] = offsets[c, j, 1]
                     m += 1
@@ -471,30 +302,48 @@ def merge_chunks(
     max_age_steps: int,
     threads: int = 1,
 ) -> TwoHopStore:
-    """``merge_reports(store, *expand_chunks(...), step, max_age_steps)`` in two passes
-    over the arrivals and no per-arrival temporaries but one sort key (same result).
+    """Store the chunks delivered at ``step``: one report row per entry (last wins
+    among equal ``(receiver, reported, relay)``), main rows refreshed in place, new
+    keys into the delta; rows older than ``step − max_age_steps`` are dropped at the
+    next compaction (they are never read again).
 
-    ``message_receiver`` must be grouped (non-decreasing), as delivered. ``threads``:
-    the arrivals' blocks split over this many threads (same result).
+    Args:
+        message_receiver, message_relay: (R,) each delivered chunk's receiver (grouped,
+            non-decreasing, as delivered) and sender id.
+        message_chunk: (R,) row of the chunk's decoded entries in ``reported``.
+        reported: (C, m) ids of the chunks' entries, −1 for empty slots.
+        offsets_m: (C, m, 2) the relay's east/north offset to each entry (m).
+        threads: the arrivals' blocks split over this many threads (same result).
     """
     rec = np.asarray(message_receiver, dtype=np.int64)
-    relay = np.asarray(message_relay, dtype=np.int64)
-    chunk = np.asarray(message_chunk, dtype=np.int64)
-    rep = np.ascontiguousarray(reported, dtype=np.int64)
-    off = np.ascontiguousarray(offsets_m, dtype=np.float64)
+    if rec.size == 0:
+        return store
+    if np.any(np.diff(rec) < 0):
+        raise ValueError("messages must be grouped by receiver (non-decreasing)")
     span = store.span
-    slot_bits = max(int(rep.shape[1]) - 1, 0).bit_length() if rep.ndim == 2 else 0
-    blocks = None
-    if rec.size and slot_bits < _ROW_BITS and span * span * (int(rec.max()) + 1) < 2**63:
-        if np.any(np.diff(rec) < 0):
-            raise ValueError("messages must be grouped by receiver (non-decreasing)")
-        blocks = _blocks(rec, span, _ROW_BITS - slot_bits)
+    rep = np.ascontiguousarray(reported, dtype=np.int64)
+    slot_bits = max(int(rep.shape[1]) - 1, 0).bit_length()
+    # Low key bits carry the row in its block: 16, or enough for the busiest receiver.
+    busiest = int(np.bincount(rec - rec[0]).max())
+    row_bits = max(_ROW_BITS, busiest.bit_length() + slot_bits)
+    blocks = _blocks(rec, span, row_bits - slot_bits, row_bits)
     if blocks is None:
-        return merge_reports(
-            store, *expand_chunks(rec, relay, chunk, rep, off), step, max_age_steps
+        raise ValueError(
+            f"2-hop keys do not fit int64: {busiest} chunks to one robot in a step with "
+            f"ids below {span}"
         )
     lo, start = blocks
-    packed, row_start, vals = _pack_chunks(rec, relay, chunk, rep, off, lo, start, span)
+    packed, row_start, vals = _pack_chunks(
+        rec,
+        np.asarray(message_relay, dtype=np.int64),
+        np.asarray(message_chunk, dtype=np.int64),
+        rep,
+        np.ascontiguousarray(offsets_m, dtype=np.float64),
+        lo,
+        start,
+        span,
+        row_bits,
+    )
     for a, b in itertools.pairwise(row_start.tolist()):
         packed[a:b].sort()
     step = int(step)
@@ -502,14 +351,13 @@ def merge_chunks(
     args = (
         store.key, store.values, store.arrived,
         store.delta_key, store.delta_values, store.delta_arrived,
-        packed, row_start, lo, vals, span, step,
+        packed, row_start, lo, vals, span, step, row_bits,
     )  # fmt: skip
     ins_key, ins_val = _refresh(args, int(threads))
     dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
     if ins_key.size:
-        dkey, dval, darr = _merge(
-            dkey, dval, darr, ins_key, np.arange(ins_key.size), ins_val, step, cutoff
-        )
+        arrived = np.full(ins_key.size, step, dtype=np.int64)
+        dkey, dval, darr = _union(dkey, dval, darr, ins_key, ins_val, arrived, cutoff)
     out = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr)
     if step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024:
         out = out.compacted(cutoff)
