@@ -190,6 +190,9 @@ class LawProgram:
     ) -> None:
         if int(threads) < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
+        kernel = (params or LawParams()).two_hop_kernel
+        if kernel not in ("compiled", "reference"):
+            raise ValueError(f"two_hop_kernel must be 'compiled' or 'reference', got {kernel!r}")
         self.threads = int(threads)
         self.params = params or LawParams()
         self.chunk_layout = WIDE_CHUNK_LAYOUT if self.params.wide_ids else CHUNK_LAYOUT
