@@ -537,26 +537,33 @@ class LawProgram:
             reports = reports.purge(step_index - self.params.report_max_age_steps)
         if rows.size == 0:
             return reports
+        which, reported, relay_to_k = self._decode_chunks(state, rows, inbox)
         if compiled:
-            return self._merge_chunks(
-                state, reports, step_index, rows, inbox_receiver, inbox, inbox_sender_id
+            return merge_chunks(
+                reports,
+                inbox_receiver[rows],
+                inbox_sender_id[rows],
+                which,
+                reported,
+                relay_to_k,
+                step_index,
+                self.params.report_max_age_steps,
+                threads=self.threads,
             )
-        triples = inbox.value_columns(rows, 3 * state.chunk_size).reshape(rows.size, -1, 3)
-        valid = np.isfinite(triples[:, :, 0])
-        rec = np.repeat(inbox_receiver[rows], triples.shape[1])[valid.ravel()]
-        relay = np.repeat(inbox_sender_id[rows], triples.shape[1])[valid.ravel()]
-        flat = triples.reshape(-1, 3)[valid.ravel()]
-        reported = flat[:, 0].astype(np.int64)
-        # Stored as the relay's east/north offset to the reported robot (bearing from
-        # north toward east), converted once on receipt rather than every step.
-        rng_m, azimuth = flat[:, 1], flat[:, 2]
-        relay_to_k = np.column_stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)])
-        return reports.merge(rec, relay * state.id_span + reported, relay_to_k, step_index)
+        # The reference: one report row per entry (message, then entry order).
+        valid = (reported[which] >= 0).ravel()
+        m = reported.shape[1]
+        rec = np.repeat(inbox_receiver[rows], m)[valid]
+        relay = np.repeat(inbox_sender_id[rows], m)[valid]
+        rep = reported[which].ravel()[valid]
+        vals = relay_to_k[which].reshape(-1, 2)[valid]
+        return reports.merge(rec, relay * state.id_span + rep, vals, step_index)
 
-    def _merge_chunks(self, state, reports, step_index, rows, inbox_receiver, inbox, sender_id):
-        """The compiled path of :meth:`_store_reports`: the same reports, merged into a
-        :class:`TwoHopStore`. Every copy of one broadcast chunk (same ``ref``) carries
-        the same entries, so they are decoded once per chunk, not once per delivery."""
+    def _decode_chunks(self, state, rows, inbox):
+        """The distinct 2-hop chunks among the delivered messages ``rows``: each row's
+        chunk index (R,), the chunks' entry ids (C, m) (−1: empty slot) and the relay's
+        east/north offset to each entry (C, m, 2). Every copy of one broadcast chunk
+        (same ``ref``) carries the same entries: decoded once per chunk, not per copy."""
         refs = inbox.ref[rows]
         low = int(refs.min())
         window = int(refs.max()) - low + 1
@@ -583,17 +590,7 @@ class LawProgram:
         # north toward east), converted once on receipt rather than every step.
         rng_m, azimuth = triples[:, :, 1], triples[:, :, 2]
         relay_to_k = np.stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)], axis=-1)
-        return merge_chunks(
-            reports,
-            inbox_receiver[rows],
-            sender_id[rows],
-            which,
-            reported,
-            relay_to_k,
-            step_index,
-            self.params.report_max_age_steps,
-            threads=self.threads,
-        )
+        return which, reported, relay_to_k
 
     def _robustness(self, state, reports, step_index, table, in_range, rng):
         p = self.params
