@@ -61,6 +61,7 @@ __all__ = [
     "deliver_messages",
     "enqueue",
     "init_stack",
+    "message_rows",
     "pack",
 ]
 
@@ -518,6 +519,14 @@ class DeliveredMessages:
     message: NDArray[np.int64]
 
 
+def message_rows(counts: NDArray[np.int64], first_message: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(Σ counts,) message rows of delivered packets, packet by packet, FIFO order:
+    packet j carries ``counts[j]`` messages from row ``first_message[j]`` on."""
+    total = int(counts.sum())
+    start = first_message - (np.cumsum(counts) - counts)
+    return np.arange(total, dtype=np.int64) + np.repeat(start, counts)
+
+
 def deliver_messages(
     result: PackResult, link_sender: ArrayLike, link_receiver: ArrayLike
 ) -> DeliveredMessages:
@@ -537,12 +546,8 @@ def deliver_messages(
     if snd.size and (snd.min() < 0 or snd.max() >= n_robots):
         raise ValueError(f"link_sender must lie in [0, {n_robots})")
     counts = result.n_messages[snd]
-    total = int(counts.sum())
     link = np.repeat(np.arange(snd.size, dtype=np.int64), counts)
-    first = np.cumsum(counts) - counts
-    message = np.repeat(result.message_offsets[snd], counts) + (
-        np.arange(total, dtype=np.int64) - np.repeat(first, counts)
-    )
+    message = message_rows(counts, result.message_offsets[snd])
     return DeliveredMessages(
         link=link,
         receiver=rcv[link],

@@ -525,9 +525,7 @@ class Engine:
             offsets = np.concatenate([tr.result.message_offsets[:-1] for tr, _ in parts])
             first = offsets[flat] + base[part]
             payload = MessageBatch.concat(used) if used else MessageBatch.empty()
-        # Packet j's messages are rows first[j] .. first[j] + counts[j] - 1, in FIFO order.
-        start = first - (np.cumsum(counts) - counts)
-        rows = np.arange(msg_rx.size, dtype=np.int64) + np.repeat(start, counts)
+        rows = radio_stack.message_rows(counts, first)
         return (
             rx,
             tx,
