@@ -250,13 +250,126 @@ def analyze(
     ] = None,
     no_figures: Annotated[bool, typer.Option("--no-figures", help="Tables only (faster)")] = False,
 ) -> None:
-    """Analyse logs: Table I, message counts and recentness, distances, report files."""
+    """Analyse logs: Table I, message counts and recentness, distances, report files.
+
+    A sweep folder (``swarmlink sweep``) gets the sweep's report instead.
+    """
     from swarmlink.analysis import analyze as run_analysis
     from swarmlink.analysis import print_summary
+    from swarmlink.sweep.store import MANIFEST
+
+    if (directory / MANIFEST).is_file():
+        from swarmlink.sweep.report import write_sweep_report
+
+        _print_sweep_report(write_sweep_report(directory, out, figures=not no_figures))
+        return
 
     result = run_analysis(directory, out, make_figures=not no_figures)
     print_summary(result, console)
     console.print(f"report: [bold]{result.paths.get('report_html', result.out_dir)}[/bold]")
+
+
+def _print_sweep_report(report) -> None:
+    if report.tolerance is not None:
+        table = Table(title="Tolerated failed fraction", title_justify="left")
+        for col in report.tolerance.columns:
+            table.add_column(str(col), justify="right")
+        for _, row in report.tolerance.iterrows():
+            table.add_row(*(f"{v:.2g}" if isinstance(v, float) else str(v) for v in row))
+        console.print(table)
+    console.print(
+        f"{report.runs} of {report.total} runs ok, {report.failed} failed · report: "
+        f"[bold]{report.paths['report_html']}[/bold]"
+    )
+
+
+@app.command()
+def sweep(
+    spec: Annotated[
+        str, typer.Argument(help="Sweep spec: a TOML file or a shipped spec (failure-study)")
+    ],
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor", help="local (process pool), dask, or auto (dask when installed)"
+        ),
+    ] = "auto",
+    address: Annotated[
+        str | None,
+        typer.Option("--address", help="Dask scheduler address (default: a local cluster)"),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, max=4096, help="Worker processes (default: cores)"),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Sweep folder (default runs/sweeps/<name>)")
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Extra base override for every run (repeatable)"),
+    ] = None,
+    limit: Annotated[
+        int | None,
+        typer.Option("--limit", min=0, help="Run at most this many (resume to continue)"),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar or tables")] = False,
+    no_report: Annotated[
+        bool, typer.Option("--no-report", help="Do not write the report at the end")
+    ] = False,
+) -> None:
+    """Run a sweep: scenario fields × seeds, resumable, on a process pool or Dask."""
+    from swarmlink.sweep import SweepInterrupted, load_spec, run_sweep
+    from swarmlink.sweep.report import write_sweep_report
+
+    if executor not in ("auto", "local", "dask"):
+        raise SwarmlinkError(f"--executor {executor!r}: must be local, dask or auto")
+    spec_obj, path = load_spec(spec, set_)
+    text = path.read_text(encoding="utf-8")
+    if set_:
+        text += "\n# --set " + " --set ".join(set_) + "\n"
+    try:
+        result = run_sweep(
+            spec_obj,
+            spec_path=path,
+            spec_text=text,
+            out_dir=out,
+            executor=executor,  # type: ignore[arg-type]
+            workers=workers,
+            address=address,
+            progress=not quiet,
+            limit=limit,
+        )
+    except SweepInterrupted as exc:
+        err.print(escape(str(exc)), highlight=False, soft_wrap=True)
+        raise typer.Exit(130) from None
+    if result.ran:
+        line = (
+            f"{spec_obj.name}: {result.ran} runs in {result.wall_s:.1f} s "
+            f"({result.executor}, {result.workers} workers), {result.skipped} already done, "
+            f"{result.failed} failed · {result.done} of {result.total} stored in "
+            f"{result.out_dir}"
+        )
+    else:
+        line = (
+            f"{spec_obj.name}: nothing to run · {result.done} of {result.total} stored in "
+            f"{result.out_dir}"
+        )
+    if quiet:
+        typer.echo(
+            json.dumps(
+                {
+                    "out": str(result.out_dir),
+                    "done": result.done,
+                    "total": result.total,
+                    "failed": result.failed,
+                }
+            )
+        )
+        return
+    console.print(line)
+    if not no_report and result.done:
+        _print_sweep_report(write_sweep_report(result.out_dir))
 
 
 @app.command()

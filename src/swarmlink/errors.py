@@ -15,6 +15,7 @@ __all__ = [
     "ScriptError",
     "SwarmlinkError",
     "SwarmlinkWarning",
+    "SweepError",
     "describe_exception",
     "one_line",
 ]
@@ -34,6 +35,13 @@ class LogError(SwarmlinkError, ValueError):
 
 class RunDirError(SwarmlinkError, ValueError):
     """A run directory that cannot be written (it holds another run, it is a file, …)."""
+
+
+class SweepError(SwarmlinkError, ValueError):
+    """A sweep or tuning spec that cannot be loaded, or a sweep folder that cannot be used."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(one_line(message).split()))
 
 
 class SwarmlinkWarning(UserWarning):

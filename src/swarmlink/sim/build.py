@@ -297,7 +297,7 @@ def build_engine(scenario: Scenario, *, threads: int = 1) -> Engine:
         # them on the true graph of that moment.
         failures = np.full(n, np.inf)
         targeted = (
-            scenario.failures.targeted_count,
+            scenario.failures.failed_count(n),
             scenario.failures.targeted_time_s,
             true_graph_range_m(scenario),
         )

@@ -7,6 +7,8 @@ robustness term's motivation):
 * exponential: i.i.d. ``Exp(mean)``; a target fraction ``f`` failed by the horizon
   ``T`` gives ``mean = −T / ln(1 − f)`` (since ``P(t_f ≤ T) = 1 − e^{−T/mean}``);
 * scheduled: explicit ``(robot_index, time_s)`` pairs;
+* random: ``count`` robots drawn uniformly without replacement fail at one time (the
+  baseline the targeted failures are compared with);
 * targeted: the ``count`` robots of highest betweenness centrality in the graph at the
   given time (the relays whose loss hurts connectivity most) fail at that time.
 """
@@ -31,6 +33,7 @@ __all__ = [
     "failure_times_from_scenario",
     "mean_time_for_fraction",
     "most_central_robots",
+    "random_failure_times",
     "scheduled_failure_times",
     "targeted_failure_times",
 ]
@@ -91,6 +94,19 @@ def scheduled_failure_times(
             raise ValueError(f"failure time of robot {idx} must be finite and ≥ 0, got {time_s}")
         seen.add(idx)
         times[idx] = float(time_s)
+    return times
+
+
+def random_failure_times(
+    n_robots: int, count: int, time_s: float, rng: np.random.Generator
+) -> NDArray[np.float64]:
+    """(N,) ``time_s`` for ``count`` robots drawn uniformly without replacement, inf else."""
+    if not 0 <= count <= n_robots:
+        raise ValueError(f"count must lie in [0, {n_robots}], got {count}")
+    if not (time_s >= 0 and math.isfinite(time_s)):
+        raise ValueError(f"time_s must be finite and ≥ 0, got {time_s}")
+    times = np.full(int(n_robots), np.inf)
+    times[rng.choice(int(n_robots), size=int(count), replace=False)] = float(time_s)
     return times
 
 
@@ -185,12 +201,16 @@ def failure_times(
         )
     if config.kind == "scheduled":
         return scheduled_failure_times(n_robots, config.schedule)
+    if config.kind == "random":
+        return random_failure_times(
+            n_robots, config.failed_count(n_robots), config.targeted_time_s, rng
+        )
     if graph is None:
         raise ValueError("targeted failures need the graph at targeted_time_s")
     sample = _BETWEENNESS_SAMPLES if n_robots > EXACT_BETWEENNESS_MAX_NODES else None
     return targeted_failure_times(
         n_robots,
-        config.targeted_count,
+        config.failed_count(n_robots),
         config.targeted_time_s,
         graph,
         positions_m,

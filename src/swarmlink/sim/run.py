@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 import tracemalloc
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -360,6 +361,7 @@ def run_scenario(
     trace_memory: bool = False,
     force: bool = False,
     threads: int = 1,
+    observer: Callable[[StepRecord, Engine], None] | None = None,
 ) -> RunResult:
     """Build and run ``scenario``; write its run directory to ``out_dir`` (if given).
 
@@ -369,17 +371,24 @@ def run_scenario(
     before anything is written, so a scenario that cannot run leaves no folder behind.
     A rich progress bar appears once a run has taken more than a second. ``threads``:
     see :func:`swarmlink.sim.build.build_engine` (same results for any count).
+    ``observer(record, engine)`` is called after every step (metrics beyond the summary,
+    e.g. :mod:`swarmlink.sweep.metrics`); it must not change the engine.
     """
     engine = build_engine(scenario, threads=threads)
     if out_dir is None:
-        return _run(scenario, engine, None, progress, trace_memory)
+        return _run(scenario, engine, None, progress, trace_memory, observer)
     with run_directory(out_dir, force=force) as stage:
-        result = _run(scenario, engine, stage, progress, trace_memory)
+        result = _run(scenario, engine, stage, progress, trace_memory, observer)
     return RunResult(result.summary, Path(out_dir))
 
 
 def _run(
-    scenario: Scenario, engine: Engine, out: Path | None, progress: bool, trace_memory: bool
+    scenario: Scenario,
+    engine: Engine,
+    out: Path | None,
+    progress: bool,
+    trace_memory: bool,
+    observer: Callable[[StepRecord, Engine], None] | None = None,
 ) -> RunResult:
     if trace_memory:
         tracemalloc.start()
@@ -390,7 +399,10 @@ def _run(
     start = time.perf_counter()
     try:
         for k in range(total):
-            recorder.record(engine.step())
+            rec = engine.step()
+            recorder.record(rec)
+            if observer is not None:
+                observer(rec, engine)
             if progress and bar is None and time.perf_counter() - start > 1.0:
                 from rich.progress import Progress
 

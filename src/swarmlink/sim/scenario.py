@@ -66,6 +66,7 @@ __all__ = [
     "list_presets",
     "load_scenario",
     "max_frame_delay_s",
+    "override_string",
     "preset_path",
     "reference_path",
     "scenario_from_dict",
@@ -1181,9 +1182,10 @@ class TrafficConfig(_Section):
 class FailuresConfig(_Section):
     """Robot failures: a failed robot stops moving and sending for good (SPEC §11)."""
 
-    kind: Literal["none", "exponential", "scheduled", "targeted"] = _field(
+    kind: Literal["none", "exponential", "scheduled", "random", "targeted"] = _field(
         "none",
-        "none; exponential (i.i.d. times); scheduled (the schedule list); targeted (the "
+        "none; exponential (i.i.d. times); scheduled (the schedule list); random "
+        "(targeted_count robots drawn uniformly fail at targeted_time_s); targeted (the "
         "targeted_count most between-central robots fail at targeted_time_s)",
     )
     mean_time_s: float | None = _field(
@@ -1209,15 +1211,30 @@ class FailuresConfig(_Section):
     )
     targeted_count: int = _field(
         1,
-        "Targeted: how many robots fail",
+        "Random/targeted: how many robots fail (unless fraction is given)",
         "robots",
         ge=0,
         le=_MAX_ROBOTS,
         why="≤ robots.count",
     )
-    targeted_time_s: float = _field(
-        0.0, "Targeted: when they fail", "s", ge=0, le=_MAX_TIME_S, why=_WHY_TIME
+    fraction: float | None = _field(
+        None,
+        "Random/targeted: the fraction of robots that fail, rounded to the nearest count "
+        "(replaces targeted_count; what a sweep over failed fractions sets)",
+        "-",
+        ge=0,
+        le=1,
     )
+    targeted_time_s: float = _field(
+        0.0, "Random/targeted: when they fail", "s", ge=0, le=_MAX_TIME_S, why=_WHY_TIME
+    )
+
+    def failed_count(self, n_robots: int) -> int:
+        """How many robots a random/targeted failure takes down among ``n_robots``."""
+        if self.fraction is None:
+            return self.targeted_count
+        # Round half up: 0.25 of 10 robots is 3 (Python's round() would give 2).
+        return min(math.floor(self.fraction * n_robots + 0.5), n_robots)
 
     @field_validator("schedule")
     @classmethod
@@ -1602,7 +1619,7 @@ class Scenario(_Section):
                     f"failures.schedule[{k}]: robot index {index} out of range for "
                     f"robots.count = {n}"
                 )
-        if fail.kind == "targeted" and fail.targeted_count > n:
+        if fail.kind in ("random", "targeted") and fail.failed_count(n) > n:
             raise ValueError(
                 f"failures.targeted_count = {fail.targeted_count}: more than robots.count = {n}"
             )
@@ -2311,6 +2328,11 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} as a TOML value")
+
+
+def override_string(key: str, value: Any) -> str:
+    """The ``--set`` string that sets the dotted ``key`` to ``value`` (a TOML literal)."""
+    return f"{key}={_toml_value(value)}"
 
 
 def _emit_table(model: BaseModel, prefix: str, lines: list[str]) -> None:
