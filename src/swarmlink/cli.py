@@ -373,6 +373,69 @@ def sweep(
 
 
 @app.command()
+def tune(
+    spec: Annotated[
+        str,
+        typer.Argument(help="Tune spec: a TOML file with [tune], or a shipped one (tune-gains)"),
+    ],
+    executor: Annotated[
+        str, typer.Option("--executor", help="local (process pool), dask, or auto")
+    ] = "auto",
+    address: Annotated[str | None, typer.Option("--address", help="Dask scheduler address")] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, max=4096, help="Worker processes (default: cores)"),
+    ] = None,
+    trials: Annotated[
+        int | None,
+        typer.Option(
+            "--trials", min=1, max=100_000, help="Complete trials wanted (default: the spec's)"
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Study folder (default runs/tune/<name>)")
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Extra base override for every run (repeatable)"),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar")] = False,
+) -> None:
+    """Tune gains with Optuna (multi-objective), resumable; writes trials and a Pareto plot."""
+    from swarmlink.sweep import load_spec
+    from swarmlink.sweep.tune import run_tune
+
+    if executor not in ("auto", "local", "dask"):
+        raise SwarmlinkError(f"--executor {executor!r}: must be local, dask or auto")
+    spec_obj, path = load_spec(spec, set_)
+    result = run_tune(
+        spec_obj,
+        spec_path=path,
+        out_dir=out,
+        executor=executor,  # type: ignore[arg-type]
+        workers=workers,
+        address=address,
+        trials=trials,
+        progress=not quiet,
+    )
+    if len(result.pareto):
+        table = Table(title=f"{spec_obj.name}: Pareto-optimal trials", title_justify="left")
+        cols = [c for c in result.pareto.columns if c not in ("state", "pareto")]
+        for col in cols:
+            table.add_column(str(col), justify="right")
+        for _, row in result.pareto.iterrows():
+            table.add_row(
+                *(f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c]) for c in cols)
+            )
+        console.print(table)
+    complete = int((result.trials["state"] == "COMPLETE").sum()) if len(result.trials) else 0
+    console.print(
+        f"{result.ran} trials run in {result.wall_s:.1f} s, {complete} complete · "
+        f"[bold]{result.paths['pareto_png']}[/bold], {result.paths['trials_csv']}"
+    )
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Where to write the run and report")] = Path(
         "runs/demo"

@@ -31,7 +31,7 @@ import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -46,9 +46,11 @@ from swarmlink.sim.scenario import (
 )
 
 __all__ = [
+    "Objective",
     "RandomRange",
     "RunPoint",
     "SweepSpec",
+    "TuneSettings",
     "expand",
     "list_shipped_specs",
     "load_spec",
@@ -106,6 +108,31 @@ class RandomSpec(_Strict):
     fields: dict[str, RandomRange] = Field(..., description="Field → range or choices")
 
 
+class Objective(_Strict):
+    """One objective of ``swarmlink tune``: a run metric, averaged over the trial's runs."""
+
+    metric: str = Field(..., description="A metric column (swarmlink.sweep.runner.METRIC_NAMES)")
+    direction: Literal["maximize", "minimize"] = Field(..., description="Which way is better")
+
+
+class TuneSettings(_Strict):
+    """The ``[tune]`` table: what ``swarmlink tune`` searches and optimises."""
+
+    trials: int = Field(40, ge=1, le=100_000, description="Trials in the study (in total)")
+    batch: int | None = Field(
+        None, ge=1, le=4096, description="Trials asked at once (default: the workers)"
+    )
+    sampler: Literal["tpe", "nsga2", "random"] = Field("tpe", description="Optuna sampler")
+    sampler_seed: int = Field(0, ge=0, le=2**32 - 1, description="Seed of the sampler")
+    storage: str | None = Field(
+        None,
+        description="Optuna storage URL (e.g. sqlite:///study.db); default: a journal file "
+        "in the output folder",
+    )
+    params: dict[str, RandomRange] = Field(..., description="Field → range or choices")
+    objectives: list[Objective] = Field(..., min_length=1, max_length=4)
+
+
 class SweepSpec(_Strict):
     """A validated sweep spec (see the module docstring for the TOML layout)."""
 
@@ -128,6 +155,9 @@ class SweepSpec(_Strict):
     grid: dict[str, list[Any]] | None = Field(None, description="Axes of a grid")
     points: list[dict[str, Any]] | None = Field(None, description="An explicit list of points")
     random: RandomSpec | None = Field(None, description="Random points")
+    tune: TuneSettings | None = Field(
+        None, description="Tuning (swarmlink tune): the points are each trial's conditions"
+    )
     report: dict[str, Any] | None = Field(
         None,
         description="Report hints: x (the axis on x), panel, survival_threshold (default 0.9)",
@@ -312,9 +342,14 @@ def _point_error(
     return SweepError(f"{spec.name}: point {p} ({label}): {exc}")
 
 
-def expand(spec: SweepSpec, spec_path: Path | None = None) -> list[RunPoint]:
-    """Every run of ``spec``: points × seeds, point-major; each scenario validated."""
-    param_sets = spec.parameter_sets()
+def expand(
+    spec: SweepSpec, spec_path: Path | None = None, extra_params: dict[str, Any] | None = None
+) -> list[RunPoint]:
+    """Every run of ``spec``: points × seeds, point-major; each scenario validated.
+
+    ``extra_params`` are set on every point (a tuning trial's parameters).
+    """
+    param_sets = [{**p, **(extra_params or {})} for p in spec.parameter_sets()]
     seeds = spec.seed_values()
     if len(param_sets) * len(seeds) > MAX_RUNS:
         raise SweepError(
