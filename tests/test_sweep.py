@@ -444,3 +444,27 @@ def test_cli_sweep_errors_are_one_line(tmp_path):
     assert result.output.strip().startswith("error: unknown spec 'no-such-spec'")
     result = cli.invoke(app, ["sweep", "failure-study", "--executor", "spark"])
     assert result.exit_code == 2 and "must be local, dask or auto" in result.output
+
+
+def test_final_estimate_error_is_zero_for_the_oracle_and_the_estimator_spec_expands():
+    sc = load_scenario(
+        "ghedini-2017",
+        [
+            "estimator.kind='oracle'",
+            "duration_s=0.5",
+            "law.sigma=0.0",
+            "law.psi=0.0",
+            "law.zeta=0.0",
+        ],
+    )
+    metrics = RunMetrics(sc)
+    run_scenario(sc, progress=False, observer=metrics)
+    assert metrics.result()["estimate_final_rel_error"] == pytest.approx(0.0, abs=1e-9)
+    spec, path = load_spec("estimator-study")
+    runs = expand(spec, path)
+    assert len(runs) == 3 * 6 * 10
+    assert {r.params["estimator.kind"] for r in runs} == {
+        "flooded_state",
+        "power_iteration",
+        "pi_consensus",
+    }

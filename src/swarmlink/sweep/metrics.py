@@ -18,6 +18,8 @@ Scalars (one value per run):
 ``articulation_points_final``  articulation points at the last sample
 ``coverage_m2_mean``           mean over samples of the area covered (see below), m²
 ``coverage_m2_final``          covered area at the last sample, m²
+``estimate_final_rel_error``   median over alive robots of |λ̂2 − λ2| / λ2 at the last step
+                               (robots' own estimates; NaN without estimates or when λ2 = 0)
 ``energy_m2_per_s``            mean over robots of ∫|v|² dt, m²/s (control effort)
 ``path_length_m``              mean over robots of the distance flown, m
 =============================  =========================================================
@@ -55,6 +57,7 @@ SCALAR_METRICS = (
     "articulation_points_final",
     "coverage_m2_mean",
     "coverage_m2_final",
+    "estimate_final_rel_error",
     "energy_m2_per_s",
     "path_length_m",
 )
@@ -113,6 +116,8 @@ class RunMetrics:
         self.path = None
         self.prev = None
         self.series: dict[str, list[float]] = {name: [] for name in SERIES_METRICS}
+        self.last_alive: NDArray[np.bool_] | None = None
+        self.last_estimate: NDArray[np.float64] | None = None
 
     def _connected(self, pos: NDArray[np.float64]) -> tuple[bool, graph.EdgeList]:
         edges = graph.range_edges(pos, self.range_m)
@@ -131,6 +136,8 @@ class RunMetrics:
             self.path += step
             self.energy += step**2 / self.dt_s  # |v|² dt with v = Δp / dt
         self.prev = pos.copy()
+        self.last_alive = alive.copy()
+        self.last_estimate = rec.lambda2_estimate
         alive_pos = pos[alive]
         connected, edges = self._connected(alive_pos)
         self.steps += 1
@@ -146,6 +153,16 @@ class RunMetrics:
             s["series_connected"].append(float(connected))
             s["series_articulation_points"].append(float(graph.articulation_points(edges).size))
             s["series_coverage_m2"].append(covered_area_m2(alive_pos, self.radius_m))
+
+    def _final_estimate_error(self) -> float:
+        if self.last_estimate is None or self.prev is None or self.last_alive is None:
+            return math.nan
+        lam, _ = true_lambda2(self.prev, self.last_alive, self.range_m, self.width_m)
+        est = np.asarray(self.last_estimate, dtype=np.float64)[self.last_alive]
+        est = est[np.isfinite(est)]
+        if lam <= 0 or est.size == 0:
+            return math.nan
+        return float(np.median(np.abs(est - lam) / lam))
 
     def result(self) -> dict[str, float | list[float]]:
         """The run's scalars and series (see the module docstring)."""
@@ -173,6 +190,7 @@ class RunMetrics:
             "articulation_points_final": last(arts),
             "coverage_m2_mean": mean(cover),
             "coverage_m2_final": last(cover),
+            "estimate_final_rel_error": self._final_estimate_error(),
             "energy_m2_per_s": float(self.energy.mean()) if self.energy is not None else math.nan,
             "path_length_m": float(self.path.mean()) if self.path is not None else math.nan,
         }

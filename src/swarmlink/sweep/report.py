@@ -102,7 +102,9 @@ def _axes(spec_report: dict[str, Any], params: list[str], table: pd.DataFrame):
     x = spec_report.get("x") or next((p for p in params if numeric(p)), None)
     rest = [p for p in params if p != x]
     panel = spec_report.get("panel")
-    if panel is None:
+    if panel == "none":  # the spec asks for one panel: every other axis is a line
+        panel = None
+    elif panel is None:
         panel = next((p for p in rest if table[p].nunique() <= 4 and not numeric(p)), None)
     lines = [p for p in rest if p != panel]
     return x, panel, lines
@@ -157,9 +159,10 @@ class SweepReport:
     failed: int = 0
     total: int = 0
     name: str = ""
+    extra_metrics: tuple[str, ...] = ()
 
 
-def _plot_metrics(table, x, panel, lines, out: Path) -> dict[str, Path]:
+def _plot_metrics(table, x, panel, lines, out: Path, plotted=_PLOTTED) -> dict[str, Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -167,7 +170,7 @@ def _plot_metrics(table, x, panel, lines, out: Path) -> dict[str, Path]:
 
     figures: dict[str, Path] = {}
     panels = sorted(table[panel].unique()) if panel else [None]
-    metrics = [(m, t) for m, t in _PLOTTED if m in table]
+    metrics = [(m, t) for m, t in plotted if m in table]
     if not metrics or x is None:
         return figures
     fig, axes = plt.subplots(
@@ -333,8 +336,12 @@ def write_sweep_report(
         total=int(manifest.get("total", len(frame))),
         name=str(manifest.get("name", "")),
     )
+    plotted = _PLOTTED
+    if spec_report.get("metrics"):
+        plotted = tuple((m, m) for m in spec_report["metrics"])
+        report.extra_metrics = tuple(m for m in spec_report["metrics"] if m in table)
     if figures:
-        report.figures.update(_plot_metrics(table, x, panel, lines, out))
+        report.figures.update(_plot_metrics(table, x, panel, lines, out, plotted))
         report.figures.update(_plot_series(frame, x, panel, lines, out))
     report.paths["summary_csv"] = out / "summary.csv"
     table.to_csv(report.paths["summary_csv"], index=False)
@@ -354,6 +361,7 @@ def _spec_report(manifest: dict[str, Any]) -> dict[str, Any]:
 def _compact_table(report: SweepReport) -> pd.DataFrame:
     keep = ["label", "runs", "failed_runs"]
     for m in (
+        *report.extra_metrics,
         "survived",
         "time_to_first_split_s",
         "lambda2_final",
@@ -363,7 +371,7 @@ def _compact_table(report: SweepReport) -> pd.DataFrame:
     ):
         if m in report.table:
             keep.append(m)
-    return report.table[keep]
+    return report.table[list(dict.fromkeys(keep))]
 
 
 def _write_documents(report: SweepReport, manifest: dict[str, Any], x: str | None) -> None:

@@ -66,7 +66,9 @@ def read_results(out_dir: Path, *, current_only: bool = True):
     if not parts:
         return pd.DataFrame()
     try:
-        table = ds.dataset([str(p) for p in parts], format="parquet").to_table()
+        # Parts written by different versions may differ in columns: read their union.
+        schema = pa.unify_schemas([pq.read_schema(p) for p in parts])
+        table = ds.dataset([str(p) for p in parts], schema=schema, format="parquet").to_table()
     except (OSError, pa.ArrowInvalid) as exc:
         raise SweepError(f"{folder}: unreadable results ({exc})") from None
     frame = table.to_pandas()
