@@ -468,3 +468,45 @@ def test_final_estimate_error_is_zero_for_the_oracle_and_the_estimator_spec_expa
         "power_iteration",
         "pi_consensus",
     }
+
+
+def test_a_dask_scheduler_address_runs_the_sweep_on_that_cluster(tmp_path):
+    from distributed import LocalCluster
+
+    spec, path = load_spec(write_spec(tmp_path, SMALL))
+    serial = run_sweep(
+        spec,
+        spec_path=path,
+        out_dir=tmp_path / "serial",
+        executor="local",
+        workers=1,
+        progress=False,
+        limit=3,
+    )
+    assert serial.ran == 3
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0"
+    ) as cluster:
+        remote = run_sweep(
+            spec,
+            spec_path=path,
+            out_dir=tmp_path / "remote",
+            address=cluster.scheduler_address,
+            progress=False,
+            limit=3,
+        )
+    assert remote.executor == "dask" and remote.workers == 1 and remote.ran == 3
+    pd.testing.assert_frame_equal(
+        comparable(read_results(tmp_path / "remote")),
+        comparable(read_results(tmp_path / "serial")),
+    )
+    with pytest.raises(SweepError, match="--address names a Dask scheduler"):
+        run_sweep(
+            spec,
+            spec_path=path,
+            out_dir=tmp_path / "x",
+            executor="local",
+            address="tcp://127.0.0.1:1",
+            progress=False,
+        )
+    assert not (tmp_path / "x").exists()

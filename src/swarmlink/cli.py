@@ -188,7 +188,7 @@ def version() -> None:
 
 @app.command()
 def scenarios() -> None:
-    """List the scenario presets shipped with swarmlink."""
+    """List the scenario presets and the sweep specs shipped with swarmlink."""
     from swarmlink.sim.scenario import list_presets
 
     table = Table(title="Scenario presets (swarmlink run NAME)", title_justify="left")
@@ -197,6 +197,14 @@ def scenarios() -> None:
     for name, description in list_presets():
         table.add_row(name, description)
     console.print(table)
+    from swarmlink.sweep.spec import list_shipped_specs
+
+    specs = Table(title="Sweep and tune specs (swarmlink sweep / tune NAME)", title_justify="left")
+    specs.add_column("name", style="cyan", no_wrap=True)
+    specs.add_column("description")
+    for name, description in list_shipped_specs():
+        specs.add_row(name, description)
+    console.print(specs)
 
 
 @app.command()
@@ -322,8 +330,6 @@ def sweep(
     from swarmlink.sweep import SweepInterrupted, load_spec, run_sweep
     from swarmlink.sweep.report import write_sweep_report
 
-    if executor not in ("auto", "local", "dask"):
-        raise SwarmlinkError(f"--executor {executor!r}: must be local, dask or auto")
     spec_obj, path = load_spec(spec, set_)
     text = path.read_text(encoding="utf-8")
     if set_:
@@ -405,8 +411,6 @@ def tune(
     from swarmlink.sweep import load_spec
     from swarmlink.sweep.tune import run_tune
 
-    if executor not in ("auto", "local", "dask"):
-        raise SwarmlinkError(f"--executor {executor!r}: must be local, dask or auto")
     spec_obj, path = load_spec(spec, set_)
     result = run_tune(
         spec_obj,

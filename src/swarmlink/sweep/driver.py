@@ -13,7 +13,7 @@ from typing import Any
 
 from swarmlink import __version__
 from swarmlink.errors import SwarmlinkWarning, SweepError, describe_exception
-from swarmlink.sweep.executors import ExecutorKind, make_executor
+from swarmlink.sweep.executors import ExecutorKind, check_executor, make_executor
 from swarmlink.sweep.runner import METRIC_NAMES, SERIES_METRICS, result_schema, run_point
 from swarmlink.sweep.spec import RunPoint, SweepSpec, expand
 from swarmlink.sweep.store import MANIFEST, ResultStore, read_manifest
@@ -155,6 +155,7 @@ def run_sweep(
     interrupted one). Ctrl-C raises :class:`SweepInterrupted` after storing every
     finished row.
     """
+    check_executor(executor, address)
     out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
     points = plan(spec, spec_path)
     earlier = _check_folder(out, spec)

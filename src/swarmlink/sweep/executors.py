@@ -29,7 +29,14 @@ from typing import Any, Literal
 
 from swarmlink.errors import SweepError
 
-__all__ = ["DaskExecutor", "Executor", "LocalExecutor", "dask_available", "make_executor"]
+__all__ = [
+    "DaskExecutor",
+    "Executor",
+    "LocalExecutor",
+    "check_executor",
+    "dask_available",
+    "make_executor",
+]
 
 ExecutorKind = Literal["auto", "local", "dask"]
 
@@ -182,12 +189,19 @@ class DaskExecutor(Executor):
                 self._cluster.close()
 
 
+def check_executor(kind: str, address: str | None) -> None:
+    """SweepError for executor arguments that cannot work (before anything is written)."""
+    if kind not in ("auto", "local", "dask"):
+        raise AssertionError(kind)  # check_executor refused it
+    if address is not None and kind == "local":
+        raise SweepError("--address names a Dask scheduler: use it with --executor dask")
+
+
 def make_executor(
     kind: ExecutorKind = "auto", workers: int | None = None, address: str | None = None
 ) -> Executor:
     """The executor ``kind`` names (``auto``: Dask if installed, else the process pool)."""
-    if address is not None and kind == "local":
-        raise SweepError("--address names a Dask scheduler: use it with --executor dask")
+    check_executor(kind, address)
     if kind == "auto":
         kind = "dask" if (address is not None or dask_available()) else "local"
     if kind == "dask":

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from swarmlink.errors import SwarmlinkWarning, SweepError
-from swarmlink.sweep.executors import ExecutorKind, make_executor
+from swarmlink.sweep.executors import ExecutorKind, check_executor, make_executor
 from swarmlink.sweep.runner import METRIC_NAMES, run_point
 from swarmlink.sweep.spec import RandomRange, SweepSpec, TuneSettings, expand
 
@@ -120,6 +120,7 @@ def run_tune(
     """Run (or resume) the study of ``spec`` until it holds ``trials`` complete trials."""
     optuna = _optuna()
     settings = _check(spec)
+    check_executor(executor, address)
     total = trials if trials is not None else settings.trials
     out = Path(out_dir) if out_dir is not None else Path("runs") / "tune" / spec.name
     out.mkdir(parents=True, exist_ok=True)
