@@ -192,7 +192,7 @@ class DaskExecutor(Executor):
 def check_executor(kind: str, address: str | None) -> None:
     """SweepError for executor arguments that cannot work (before anything is written)."""
     if kind not in ("auto", "local", "dask"):
-        raise AssertionError(kind)  # check_executor refused it
+        raise SweepError(f"--executor {kind!r}: must be local, dask or auto")
     if address is not None and kind == "local":
         raise SweepError("--address names a Dask scheduler: use it with --executor dask")
 
@@ -208,4 +208,4 @@ def make_executor(
         return DaskExecutor(workers, address)
     if kind == "local":
         return LocalExecutor(workers)
-    raise SweepError(f"--executor {kind!r}: must be local, dask or auto")
+    raise AssertionError(kind)  # check_executor refused it
