@@ -40,7 +40,32 @@ from swarmlink.runtime.messages import MessageBatch, PayloadStore
 from swarmlink.runtime.neighbors import NeighborEntries, NeighborTable
 from swarmlink.sim.failures import most_central_robots
 
-__all__ = ["Engine", "StepRecord"]
+__all__ = ["Engine", "StepRecord", "integrate_positions"]
+
+
+def integrate_positions(
+    positions_m: NDArray[np.float64],
+    velocity_mps: NDArray[np.float64],
+    dt_s: float,
+    moving: NDArray[np.bool_],
+) -> NDArray[np.float64]:
+    """One single-integrator step ``p + u·dt`` of the robots that move (the engine's rule).
+
+    Args:
+        positions_m: (N, 3) ENU positions.
+        velocity_mps: (N, m) commands, m ≤ 3 (already saturated: the caller applies
+            :func:`swarmlink.law.saturate`); they fill the first m coordinates, the others
+            stay (2-D robots keep their altitude).
+        dt_s: step length.
+        moving: (N,) which robots move; the others keep their position.
+
+    Returns:
+        (N, 3) new positions (a new array). :mod:`swarmlink.fleet` flies its vehicles with
+        this same function.
+    """
+    step = np.zeros((positions_m.shape[0], 3))
+    step[:, : velocity_mps.shape[1]] = velocity_mps * dt_s
+    return positions_m + np.where(moving[:, None], step, 0.0)
 
 
 def arrival_order_reference(
@@ -572,9 +597,7 @@ class Engine:
             self.positions = np.where(alive[:, None], nxt, self.positions)
             return
         if velocity is not None:
-            step = np.zeros((self.n, 3))
-            step[:, : velocity.shape[1]] = velocity * self.period_s
-            self.positions = self.positions + np.where(alive[:, None], step, 0.0)
+            self.positions = integrate_positions(self.positions, velocity, self.period_s, alive)
 
     # -- oracle views (metrics only) ---------------------------------------------------
 
