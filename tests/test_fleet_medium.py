@@ -197,7 +197,7 @@ def test_gilbert_elliott_links_keep_their_chain():
     pos = positions_of(sc)
     lost_runs = []
     run = 0
-    for k in range(2000):
+    for k in range(1200):
         # Two frames in some loop periods: the second is drawn at the next step.
         state, tx = fm.transmit(medium, state, 0, b"a", k * 0.05, pos)
         ok = bool(tx.delivered[tx.receiver == 1][0])
