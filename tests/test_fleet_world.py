@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from swarmlink.fleet import flight_controller as fc
 from swarmlink.fleet import world as fw
 from swarmlink.fleet.vehicle import FlightState
-from swarmlink.logs.rundir import TRUTH_SCHEMA
+from swarmlink.logs.rundir import LINKS_SCHEMA, TRUTH_SCHEMA
 from swarmlink.sim.scenario import load_scenario
 
 TIMEOUT_S = 5.0  # a bound for a loaded machine, never a synchronisation
@@ -187,6 +187,7 @@ def test_arm_take_off_velocity_land_over_udp(world):
     assert np.array_equal(alive, np.isin(flight, [2, 3, 4]))
     assert np.all(np.isnan(rows["lambda2_est"]))
     assert world.truth_table(extra_columns=False).schema == TRUTH_SCHEMA
+    assert world.links_table().num_rows == 0  # no node sent a frame
 
 
 def test_failsafe_lands_when_the_companion_falls_silent():
@@ -246,6 +247,18 @@ def test_nodes_register_and_frames_cross_the_air(world):
     assert b2.recv(100) == b"frame three"
     handled(b, b"old socket")  # no longer registered
     assert world.counters["air_unregistered"] == 2
+    # Every link tried, in the simulator's links.parquet schema.
+    links = world.links_table()
+    assert links.schema == LINKS_SCHEMA
+    rows = links.to_pydict()
+    steps = rows.pop("step")  # each frame's channel step: the loop step it was sent in
+    assert steps == sorted(steps)
+    assert rows == {
+        "sender": [7, 24, 7],
+        "receiver": [24, 7, 24],
+        "distance_m": [5.0, 5.0, 5.0],
+        "delivered": [True, True, True],
+    }
 
 
 def test_malformed_datagrams_are_counted_not_fatal(world):

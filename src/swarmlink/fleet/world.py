@@ -40,6 +40,8 @@ the simulator has not (``vx_mps``, ``vy_mps``, ``vz_mps``, ``flight_state``,
 ``failsafe``). ``alive`` is "airborne"; ``lambda2_true`` and ``components`` are the
 simulator's (:func:`swarmlink.sim.engine.true_lambda2` over the airborne vehicles);
 ``lambda2_est`` is NaN and ``estimate_valid`` False: estimates live in the nodes' logs.
+:meth:`World.links_table` gives every link the medium tried in the simulator's
+``links.parquet`` schema (``step`` is the frame's channel step).
 
 Nothing a datagram holds can stop the world: malformed or unexpected datagrams are
 counted in :attr:`World.counters`.
@@ -67,7 +69,7 @@ from swarmlink.fleet import medium as fleet_medium
 from swarmlink.fleet import vehicle as fleet_vehicle
 from swarmlink.fleet.medium import Medium
 from swarmlink.fleet.vehicle import VehicleParams
-from swarmlink.logs.rundir import TRUTH_SCHEMA
+from swarmlink.logs.rundir import LINKS_SCHEMA, TRUTH_SCHEMA
 from swarmlink.sim.build import true_graph_range_m
 from swarmlink.sim.engine import true_lambda2
 from swarmlink.sim.scenario import Scenario
@@ -243,6 +245,8 @@ class World:
         }
         self.outcomes: dict[str, int] = {}
         self._truth = _Truth()
+        # Per frame: (channel step, sender index, receivers, distances, delivered).
+        self._links: list[tuple[int, int, NDArray, NDArray, NDArray]] = []
         self._pending: list[tuple[float, int, int, bytes]] = []  # (at, seq, receiver, data)
         self._pending_seq = 0
         self._peers: list[dict[tuple, float]] = [{} for _ in range(n)]
@@ -401,6 +405,8 @@ class World:
         for d in tx.deliveries:
             heapq.heappush(self._pending, (d.deliver_at_s, self._pending_seq, d.receiver, d.data))
             self._pending_seq += 1
+        if tx.receiver.size:
+            self._links.append((tx.step, sender, tx.receiver, tx.distance_m, tx.delivered))
 
     def _on_hello(self, robot_id: int, address) -> None:
         self.counters["hellos"] += 1
@@ -590,6 +596,30 @@ class World:
         schema = pa.schema(fields)
         return pa.table(
             {f.name: pa.array(columns[f.name], type=f.type) for f in schema}, schema=schema
+        )
+
+    def links_table(self) -> pa.Table:
+        """Every link the medium tried, as rows of the simulator's ``links.parquet``
+        (:data:`~swarmlink.logs.rundir.LINKS_SCHEMA`: channel step, sender and receiver
+        robot ids, true distance, delivered), in send order."""
+        steps, senders, receivers, distances, delivered = (
+            zip(*self._links, strict=True) if self._links else ((),) * 5
+        )
+        count = np.array([len(rx) for rx in receivers], dtype=np.int64)
+
+        def joined(parts, dtype) -> NDArray:
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+        columns = {
+            "step": np.repeat(np.asarray(steps, dtype=np.int64), count),
+            "sender": self.ids[np.repeat(np.asarray(senders, dtype=np.int64), count)],
+            "receiver": self.ids[joined(receivers, np.int64)],
+            "distance_m": joined(distances, np.float64),
+            "delivered": joined(delivered, bool),
+        }
+        return pa.table(
+            {f.name: pa.array(columns[f.name], type=f.type) for f in LINKS_SCHEMA},
+            schema=LINKS_SCHEMA,
         )
 
 
