@@ -424,37 +424,9 @@ class Engine:
         self.store.release_below(int(self.stack_state.ref.min()) if queued else self.store.next_ref)
 
         # 4. channel and latency.
-        header = self.positions.copy()
-        if self.position_noise_m > 0:
-            header = header + self.rng.normal(0.0, self.position_noise_m, header.shape)
-            if self.dimension == 2:
-                header[:, 2] = self.positions[:, 2]
-        attempt_tx, attempt_rx, attempt_d, delivered = self._channel(k, packed, alive)
-        tx_d, rx_d = attempt_tx[delivered], attempt_rx[delivered]
-        # Delay depends on the sender's packet only: computed per robot, read per link.
-        sender_delay = self.latency.link_delay_s(packed.frame_bytes, packed.n_frames)
-        delay, send_tick = sender_delay[tx_d], tick[tx_d]
-        arrival = send_tick + delay
-        deliver_at = radio_latency.delivery_step(
-            send_tick, delay, self.phase_s[rx_d], self.period_s
+        attempt_tx, attempt_rx, attempt_d, delivered = self._transmit(
+            k, packed, sent_payload, tick, alive
         )
-        deliver_at = np.maximum(deliver_at, k + 1)
-        if tx_d.size or packed.n_sent:
-            self.inflight.append(
-                _Transmission(
-                    packed,
-                    sent_payload,
-                    header,
-                    tick,
-                    tx_d,
-                    rx_d,
-                    deliver_at,
-                    arrival,
-                    self.stack_state.counters.packets_sent.copy(),
-                )
-            )
-        self.counters["channel_attempts"] += int(attempt_tx.size)
-        self.counters["channel_delivered"] += int(tx_d.size)
 
         # 5. move.
         record = StepRecord(
@@ -487,6 +459,53 @@ class Engine:
         return record
 
     # -- pieces ---------------------------------------------------------------------
+
+    def _transmit(
+        self,
+        k: int,
+        packed: radio_stack.PackResult,
+        sent_payload: MessageBatch,
+        tick: NDArray[np.float64],
+        alive: NDArray[np.bool_],
+    ):
+        """Put this step's packets on the air: channel draws, latency, in flight.
+
+        Returns the links tried: (sender, receiver, distance m, delivered). A robot process
+        (:mod:`swarmlink.fleet.node`) replaces this and :meth:`_collect_deliveries` with
+        its network transport; everything else in :meth:`step` is the same code.
+        """
+        header = self.positions.copy()
+        if self.position_noise_m > 0:
+            header = header + self.rng.normal(0.0, self.position_noise_m, header.shape)
+            if self.dimension == 2:
+                header[:, 2] = self.positions[:, 2]
+        attempt_tx, attempt_rx, attempt_d, delivered = self._channel(k, packed, alive)
+        tx_d, rx_d = attempt_tx[delivered], attempt_rx[delivered]
+        # Delay depends on the sender's packet only: computed per robot, read per link.
+        sender_delay = self.latency.link_delay_s(packed.frame_bytes, packed.n_frames)
+        delay, send_tick = sender_delay[tx_d], tick[tx_d]
+        arrival = send_tick + delay
+        deliver_at = radio_latency.delivery_step(
+            send_tick, delay, self.phase_s[rx_d], self.period_s
+        )
+        deliver_at = np.maximum(deliver_at, k + 1)
+        if tx_d.size or packed.n_sent:
+            self.inflight.append(
+                _Transmission(
+                    packed,
+                    sent_payload,
+                    header,
+                    tick,
+                    tx_d,
+                    rx_d,
+                    deliver_at,
+                    arrival,
+                    self.stack_state.counters.packets_sent.copy(),
+                )
+            )
+        self.counters["channel_attempts"] += int(attempt_tx.size)
+        self.counters["channel_delivered"] += int(tx_d.size)
+        return attempt_tx, attempt_rx, attempt_d, delivered
 
     def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
         """This step's deliveries: packets (receiver, arrival, sender order) and messages.
