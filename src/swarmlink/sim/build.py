@@ -262,11 +262,16 @@ def goal_positions(scenario: Scenario, start_m: np.ndarray) -> np.ndarray | None
     return centre + goals.spread_m * unit
 
 
-def build_engine(scenario: Scenario, *, threads: int = 1) -> Engine:
+def build_engine(
+    scenario: Scenario, *, threads: int = 1, engine_cls: type[Engine] = Engine
+) -> Engine:
     """Everything the scenario describes, wired into an engine at step 0.
 
     ``threads``: threads for the law program's compiled 2-hop kernels (an execution
     setting, not part of the scenario: results are the same for any count).
+    ``engine_cls``: an :class:`Engine` subclass to build (a robot process's
+    :class:`swarmlink.fleet.node.NodeEngine`, which swaps the simulated air for a
+    network transport).
     """
     robots = scenario.robots
     n = robots.count
@@ -338,7 +343,7 @@ def build_engine(scenario: Scenario, *, threads: int = 1) -> Engine:
     # The engine initialises every program (script init included: its errors are
     # ScriptErrors); what it still rejects is a combination of the scenario's values.
     with _scenario_error("scenario"):
-        return Engine(
+        return engine_cls(
             ids=ids,
             positions_m=positions,
             period_s=period,

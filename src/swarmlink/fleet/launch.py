@@ -1,0 +1,382 @@
+"""Processes of a fleet: ``world``, ``node`` and the ``fleet`` that starts them all.
+
+* :func:`world_main` — the world process (vehicles, autopilots, the air) until SIGTERM
+  or its duration; it writes ``truth.parquet`` and ``links.parquet`` on the way out.
+* :func:`node_main` — one robot process: registers with the world's air socket, opens
+  its autopilot and control links, runs :class:`~swarmlink.fleet.node.Node`.
+* :func:`run_fleet` — world + one node process per robot + the ground station (in this
+  process), for the scenario's duration once every vehicle is airborne; then it lands
+  them, stops the processes and assembles a run directory in the simulator's format
+  (truth from the world, field logs and radio rows from the nodes), so
+  ``swarmlink analyze`` reads it unchanged.
+
+The swarm key: a fleet makes a fresh one per run, hands it to its processes through a
+private file named in ``$SWARMLINK_SWARM_KEY_FILE`` (mode 0600, outside the run
+directory, deleted at the end) — it never appears on a command line, in a log or in the
+run directory. ``swarmlink node``/``world`` run alone read the key the same way
+(:func:`swarmlink.transport.load_swarm_key`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from swarmlink.errors import SwarmlinkError
+from swarmlink.sim.scenario import Scenario, load_scenario, scenario_to_toml
+
+__all__ = ["FleetResult", "node_main", "run_fleet", "world_main"]
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise SwarmlinkError(f"{text!r}: expected host:port")
+    return host, int(port)
+
+
+def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct UDP ports free right now (bound, read, released)."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+# ------------------------------------------------------------------------------ world
+
+
+def world_main(
+    scenario: Scenario, *, air_port: int, mavlink_base_port: int, out: Path | None,
+    duration_s: float | None = None, physics_hz: float = 50.0,
+) -> dict[str, Any]:
+    """Run the world until SIGTERM (or ``duration_s``); write its tables to ``out``."""
+    from swarmlink.fleet.world import World
+
+    world = World(
+        scenario, air_port=air_port, mavlink_base_port=mavlink_base_port, physics_hz=physics_hz
+    )
+    stop = {"now": False}
+
+    def on_term(*_: Any) -> None:
+        stop["now"] = True
+        world.stop()
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        world.run(duration_s if duration_s is not None else 1e9)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            pq.write_table(world.truth_table(), out / "truth.parquet")
+            pq.write_table(world.links_table(), out / "links.parquet")
+            (out / "world.json").write_text(
+                json.dumps({"counters": dict(world.counters), "time_s": world.time_s}, indent=1,
+                           default=str),
+                encoding="utf-8",
+            )
+        world.close()
+    return {"time_s": world.time_s}
+
+
+# ------------------------------------------------------------------------------- node
+
+
+def node_main(
+    scenario: Scenario, *, robot_id: int, air: tuple[str, int], out: Path | None,
+    duration_s: float, control_port: int = 0, ground: tuple[str, int] | None = None,
+    autostart: bool = True, key_file: Path | None = None,
+) -> dict[str, Any]:
+    """One robot process (see the module docstring)."""
+    from swarmlink.fleet.node import AirFilter, Autopilot, Node, register
+    from swarmlink.transport import PacketLink, load_swarm_key
+    from swarmlink.transport.udp import UdpTransport
+
+    key = load_swarm_key(key_file)
+    air_udp = UdpTransport(port=0, peers=[air])
+    welcome = register(air_udp, robot_id)
+    autopilot = Autopilot((air[0], welcome.mavlink_port), welcome.sysid)
+    link = PacketLink(AirFilter(air_udp), key, robot_id)
+    control = None
+    if ground is not None or control_port:
+        control = PacketLink(
+            UdpTransport(port=control_port, peers=[ground] if ground else []), key, robot_id
+        )
+    node = Node(
+        scenario, robot_id, link, autopilot, out_dir=out, autostart=autostart,
+        control_link=control, air_transport=air_udp,
+    )
+    return node.run(duration_s)
+
+
+# ------------------------------------------------------------------------------ fleet
+
+
+@dataclass
+class FleetResult:
+    out_dir: Path
+    summary: dict[str, Any]
+    nodes: dict[int, dict[str, Any]] = field(default_factory=dict)
+
+
+def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    handle = open(log, "wb")  # noqa: SIM115 - closed with the process
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmlink.fleet.launch", *args],
+        env=env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+
+
+class FleetProcesses:
+    """The world and node processes of a fleet, which tests may kill and restart."""
+
+    def __init__(self, scenario_path: Path, scenario: Scenario, out: Path, env: dict[str, str],
+                 ground_port: int, autostart: bool = True) -> None:
+        self.scenario_path = scenario_path
+        self.scenario = scenario
+        self.out = out
+        self.env = env
+        self.ids = [int(r) for r in scenario.robot_ids]
+        self.air_port, self.mav_base = free_ports(1)[0], 0
+        ports = free_ports(len(scenario.robot_ids) + 1)
+        self.mav_base = _contiguous_base(len(self.ids))
+        self.control_ports = dict(zip(self.ids, ports[1:], strict=True))
+        self.ground_port = ground_port
+        self.autostart = autostart
+        self.world: subprocess.Popen | None = None
+        self.nodes: dict[int, subprocess.Popen] = {}
+        self.restarts: dict[int, int] = {}
+
+    def start_world(self) -> None:
+        self.world = _spawn(
+            ["world", str(self.scenario_path), "--air-port", str(self.air_port),
+             "--mavlink-base-port", str(self.mav_base), "--out", str(self.out / "world")],
+            self.env, self.out / "logs" / "world.log",
+        )
+
+    def start_node(self, robot_id: int) -> None:
+        n = self.restarts.get(robot_id, 0)
+        suffix = "" if n == 0 else f"-{n}"
+        args = ["node", str(self.scenario_path), "--id", str(robot_id),
+                "--air", f"127.0.0.1:{self.air_port}",
+                "--out", str(self.out / "nodes" / f"{robot_id}{suffix}"),
+                "--control-port", str(self.control_ports[robot_id]),
+                "--ground", f"127.0.0.1:{self.ground_port}", "--duration", "1e6"]
+        if not self.autostart:
+            args.append("--no-autostart")
+        self.nodes[robot_id] = _spawn(args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log")
+
+    def kill_node(self, robot_id: int) -> None:
+        """SIGKILL: the process dies without writing anything more."""
+        self.nodes[robot_id].kill()
+        self.nodes[robot_id].wait()
+        self.restarts[robot_id] = self.restarts.get(robot_id, 0) + 1
+
+    def kill_world(self) -> None:
+        if self.world is not None:
+            self.world.kill()
+            self.world.wait()
+
+    def stop(self, grace_s: float = 15.0) -> None:
+        procs = [p for p in self.nodes.values() if p.poll() is None]
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        _wait_all(procs, grace_s)
+        if self.world is not None and self.world.poll() is None:
+            self.world.send_signal(signal.SIGTERM)
+            _wait_all([self.world], grace_s)
+
+
+def _contiguous_base(count: int) -> int:
+    # The world binds base + index for every vehicle: find a run of free ports.
+    for _ in range(50):
+        base = free_ports(1)[0]
+        if base + count >= 65535:
+            continue
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("127.0.0.1", base + k))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise SwarmlinkError("no run of free UDP ports on 127.0.0.1 for the autopilots")
+
+
+def _wait_all(procs: list[subprocess.Popen], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def fleet_key_env(tmp: Path) -> dict[str, str]:
+    """Environment with a fresh swarm key in a private file under ``tmp``."""
+    from swarmlink.transport import SwarmKey
+
+    key_path = tmp / "swarm.key"
+    SwarmKey.generate().save(key_path)
+    env = dict(os.environ)
+    env.pop("SWARMLINK_SWARM_KEY", None)
+    env["SWARMLINK_SWARM_KEY_FILE"] = str(key_path)
+    return env
+
+
+def assemble_run_directory(out: Path, scenario: Scenario, summary: dict[str, Any]) -> None:
+    """Truth and links from the world, field logs and radio rows from the nodes."""
+    from swarmlink.logs.rundir import RADIO_SCHEMA, write_summary
+
+    world = out / "world"
+    for name in ("truth.parquet", "links.parquet"):
+        if (world / name).is_file():
+            shutil.copyfile(world / name, out / name)
+    field_dir = out / "field"
+    radio_parts = []
+    for node_dir in sorted((out / "nodes").glob("*")):
+        robot = int(node_dir.name.split("-")[0])
+        for log in sorted((node_dir / "field").glob("*")):
+            field_dir.mkdir(exist_ok=True)
+            target = field_dir / log.name
+            if target.exists():  # a restarted node continues the same robot's log
+                with open(target, "ab") as dst:
+                    dst.write(log.read_bytes())
+            else:
+                shutil.copyfile(log, target)
+        radio = node_dir / "radio.parquet"
+        if radio.is_file():
+            table = pq.read_table(radio)
+            mask = pa.compute.equal(table["robot"], robot)
+            radio_parts.append(table.filter(mask))
+    if radio_parts:
+        pq.write_table(pa.concat_tables(radio_parts).cast(RADIO_SCHEMA), out / "radio.parquet")
+    write_summary(out / "summary.json", summary)
+
+
+def run_fleet(
+    scenario: Scenario, out_dir: Path, *, duration_s: float | None = None,
+    takeoff_timeout_s: float = 60.0, progress: bool = True, live: bool = False,
+    on_airborne=None,
+) -> FleetResult:
+    """World + nodes + ground for ``duration_s`` (default the scenario's) of flight."""
+    from swarmlink.fleet.ground import GroundStation
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    scenario_path.write_text(scenario_to_toml(scenario), encoding="utf-8")
+    flight_s = scenario.duration_s if duration_s is None else duration_s
+    start = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
+        env = fleet_key_env(Path(tmp))
+        ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
+        procs = FleetProcesses(scenario_path, scenario, out, env, ground.port)
+        ground.set_nodes(procs.control_ports)
+        try:
+            procs.start_world()
+            for robot_id in procs.ids:
+                procs.start_node(robot_id)
+            airborne_at = ground.wait_until(lambda s: all(v.get("in_air") for v in s.values())
+                                            and len(s) == len(procs.ids), takeoff_timeout_s)
+            if airborne_at is None:
+                raise SwarmlinkError(
+                    f"fleet: not every vehicle was airborne after {takeoff_timeout_s:g} s "
+                    f"(logs in {out / 'logs'})"
+                )
+            if on_airborne is not None:
+                on_airborne(procs, ground)
+            ground.watch(flight_s, live=live)
+            ground.send("land")
+            ground.wait_until(lambda s: not any(v.get("in_air") for v in s.values()), 30.0)
+        finally:
+            procs.stop()
+            ground.close()
+    nodes = {}
+    for robot_id in procs.ids:
+        for path in sorted((out / "nodes").glob(f"{robot_id}*/node.json")):
+            nodes.setdefault(robot_id, json.loads(path.read_text()))
+    summary = {
+        "scenario": scenario.name,
+        "kind": "fleet",
+        "robots": len(procs.ids),
+        "flight_s": flight_s,
+        "wall_s": time.monotonic() - start,
+        "robot_ids": procs.ids,
+        "nodes": nodes,
+        "ground": ground.summary(),
+    }
+    assemble_run_directory(out, scenario, summary)
+    return FleetResult(out, summary, nodes)
+
+
+# ------------------------------------------------------------------------- entry point
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m swarmlink.fleet.launch world|node …`` (what a fleet spawns)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="swarmlink.fleet.launch")
+    sub = parser.add_subparsers(dest="what", required=True)
+    w = sub.add_parser("world")
+    w.add_argument("scenario")
+    w.add_argument("--air-port", type=int, default=14550)
+    w.add_argument("--mavlink-base-port", type=int, default=14600)
+    w.add_argument("--out", type=Path)
+    w.add_argument("--duration", type=float)
+    n = sub.add_parser("node")
+    n.add_argument("scenario")
+    n.add_argument("--id", type=int, required=True)
+    n.add_argument("--air", default="127.0.0.1:14550")
+    n.add_argument("--out", type=Path)
+    n.add_argument("--duration", type=float, default=1e6)
+    n.add_argument("--control-port", type=int, default=0)
+    n.add_argument("--ground")
+    n.add_argument("--no-autostart", action="store_true")
+    args = parser.parse_args(argv)
+    sc = load_scenario(args.scenario)
+    if args.what == "world":
+        world_main(sc, air_port=args.air_port, mavlink_base_port=args.mavlink_base_port,
+                   out=args.out, duration_s=args.duration)
+    else:
+        node_main(sc, robot_id=args.id, air=_address(args.air), out=args.out,
+                  duration_s=args.duration, control_port=args.control_port,
+                  ground=_address(args.ground) if args.ground else None,
+                  autostart=not args.no_autostart)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+_ = np  # numpy is used by callers through this module's types

@@ -1,0 +1,562 @@
+"""One robot as its own process: the simulator's programs over a real transport.
+
+A node runs **the simulator's engine** (:class:`NodeEngine`, built by
+:func:`swarmlink.sim.build.build_engine` from the same scenario) with two changes, and
+nothing else: its air is a network transport, and its body is a flight controller.
+
+* The engine holds every robot of the scenario, so ids, indices and array shapes are
+  the simulator's, but only this node's robot is alive in it: the others' rows send
+  nothing, receive nothing and never move. The law program, the field traffic and user
+  scripts therefore run exactly the code of the simulator — on this robot's own state
+  and what it received, which is what decentralized means.
+* :meth:`NodeEngine._transmit` encodes the robot's packet of the step to bytes
+  (:mod:`swarmlink.radio.wire`: 40-byte field header + Buzz buffer, the bytes the
+  stack charged) and sends it through a :class:`~swarmlink.transport.PacketLink`
+  (signed MAVLink 2); :meth:`NodeEngine._collect_deliveries` decodes the packets that
+  arrived since the last step, in arrival order, into the step's deliveries.
+* Its position is the autopilot's GLOBAL_POSITION_INT (:class:`Autopilot`, MAVLink over
+  UDP); the velocity the law commands goes back as SET_POSITION_TARGET_LOCAL_NED.
+
+The loop runs at the scenario's rate on a monotonic clock (:class:`Node`). It writes
+the simulator's logs for its robot (field CSV logs, ``radio.parquet``) and a
+``node.json`` with its loop timing, transport counters and rejections by reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from swarmlink import geo
+from swarmlink.fleet import flight_controller as fc
+from swarmlink.fleet.world import decode_welcome, encode_hello
+from swarmlink.radio import stack as radio_stack
+from swarmlink.radio import wire
+from swarmlink.runtime.messages import MessageBatch
+from swarmlink.sim.build import build_engine
+from swarmlink.sim.engine import Engine
+from swarmlink.sim.scenario import Scenario
+
+__all__ = ["Autopilot", "Node", "NodeEngine", "NodeStats", "ReceivedPacket"]
+
+#: MAVLink component id of the companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
+COMPANION_COMPONENT = 191
+
+
+@dataclass(frozen=True)
+class ReceivedPacket:
+    """A verified, decoded packet waiting for the next step."""
+
+    sender_index: int
+    arrival_s: float  #: node time it arrived
+    send_time_s: float  #: sender's send time (its header)
+    frame_bytes: int
+    number: int
+    header_position_m: NDArray[np.float64]  #: (3,) sender's position, ENU
+    messages: MessageBatch  #: sender = sender_index
+
+
+class NodeEngine(Engine):
+    """The simulator's engine for one robot of the swarm (see the module docstring).
+
+    Call :meth:`attach` once after :func:`build_engine` (``engine_cls=NodeEngine``).
+    """
+
+    def attach(self, index: int, send: Callable[[bytes], Any], origin: tuple[float, float]) -> None:
+        """Make robot ``index`` the only live one; ``send(packet_bytes)`` transmits."""
+        self.me = int(index)
+        self.send_packet = send
+        self.geo_origin = origin
+        self.pending: list[ReceivedPacket] = []
+        self.clock_s = 0.0
+        self.failure_time_s = np.zeros(self.n)
+        self.failure_time_s[self.me] = np.inf
+        self.alive = self.failure_time_s > 0.0
+        self.targeted_failures = None  # failures happen to processes, not in the program
+        self.jitter_s = 0.0
+        self.phase_s = np.zeros(self.n)
+        self.last_velocity: NDArray[np.float64] | None = None
+        self.packets_sent = 0
+        self.bytes_sent = 0
+
+    def _tick_times(self, step: int) -> NDArray[np.float64]:
+        return np.full(self.n, self.clock_s)
+
+    def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
+        got = sorted(self.pending, key=lambda p: p.arrival_s)
+        self.pending = []
+        if not got:
+            z = np.zeros(0, dtype=np.int64)
+            return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, MessageBatch.empty()
+        rx = np.full(len(got), self.me, dtype=np.int64)
+        tx = np.array([p.sender_index for p in got], dtype=np.int64)
+        batches = [p.messages for p in got]
+        counts = np.array([b.count for b in batches], dtype=np.int64)
+        return (
+            rx,
+            tx,
+            np.array([p.send_time_s for p in got]),
+            np.array([p.arrival_s for p in got]),
+            np.array([p.frame_bytes for p in got], dtype=np.int64),
+            np.array([p.number for p in got], dtype=np.int64),
+            np.stack([p.header_position_m for p in got]),
+            np.repeat(rx, counts),
+            MessageBatch.concat(batches),
+        )
+
+    def _transmit(self, k, packed: radio_stack.PackResult, sent_payload, tick, alive):
+        me = self.me
+        if packed.transmitted[me]:
+            lo, hi = packed.message_offsets[me], packed.message_offsets[me + 1]
+            rows = sent_payload.take(np.arange(lo, hi))
+            lat, lon, alt = geo.enu_to_geodetic(self.positions[me], *self.geo_origin)
+            data = wire.encode_packet_bytes(
+                sender_id=int(self.ids[me]),
+                number=int(self.stack_state.counters.packets_sent[me]),
+                send_time_s=float(self.clock_s),
+                lat_deg=float(lat),
+                lon_deg=float(lon),
+                alt_m=float(alt),
+                batch=rows,
+            )
+            self.send_packet(data)
+            self.packets_sent += 1
+            self.bytes_sent += len(data)
+        z = np.zeros(0, dtype=np.int64)
+        return z, z, np.zeros(0), np.zeros(0, dtype=bool)
+
+    def _move(self, k: int, velocity, alive) -> None:
+        # The body moves in the world; the node only commands it.
+        self.last_velocity = None if velocity is None else np.asarray(velocity)[self.me]
+
+
+class Autopilot:
+    """The companion's MAVLink link to its flight controller (UDP)."""
+
+    def __init__(self, address: tuple[str, int], sysid: int) -> None:
+        self.address = address
+        self.sysid = int(sysid)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION_COMPONENT)
+        self.lat_lon_alt: tuple[float, float, float] | None = None
+        self.armed = False
+        self.in_air = False
+        self.last_heard_s = -math.inf
+        self.acks: list[tuple[int, int]] = []
+
+    def send(self, msg) -> None:
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.address)
+        except OSError:
+            pass  # the world is down: the next heartbeat tries again
+
+    def heartbeat(self) -> None:
+        self.send(
+            mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                mavlink.MAV_STATE_ACTIVE, 3,
+            )
+        )
+
+    def command(self, command: int, *params: float) -> None:
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.send(mavlink.MAVLink_command_long_message(self.sysid, 1, command, 0, *p))
+
+    def arm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def take_off(self, altitude_m: float) -> None:
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
+
+    def land(self) -> None:
+        self.command(mavlink.MAV_CMD_NAV_LAND)
+
+    def velocity(self, enu_mps: NDArray[np.float64]) -> None:
+        v = np.zeros(3)
+        v[: len(enu_mps)] = enu_mps
+        self.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                0, self.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, fc.VELOCITY_ONLY_TYPE_MASK,
+                0, 0, 0, float(v[1]), float(v[0]), float(-v[2]), 0, 0, 0, 0, 0,
+            )
+        )
+
+    def poll(self, now_s: float) -> None:
+        while True:
+            try:
+                data = self.sock.recv(4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            msgs, _ = fc.decode_datagram(data)
+            for m in msgs:
+                self.last_heard_s = now_s
+                kind = m.get_type()
+                if kind == "GLOBAL_POSITION_INT":
+                    self.lat_lon_alt = (m.lat * 1e-7, m.lon * 1e-7, m.relative_alt * 1e-3)
+                elif kind == "HEARTBEAT":
+                    self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                elif kind == "EXTENDED_SYS_STATE":
+                    self.in_air = m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+                elif kind == "COMMAND_ACK":
+                    self.acks.append((m.command, m.result))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@dataclass
+class NodeStats:
+    """What a node measured about itself (``node.json``)."""
+
+    robot_id: int
+    steps: int = 0
+    loop_periods_s: list[float] = field(default_factory=list)
+    late_steps: int = 0
+    packets_sent: int = 0
+    bytes_sent: int = 0
+    packets_received: int = 0
+    latency_s: list[float] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+    def summary(self, period_s: float) -> dict[str, Any]:
+        p = np.asarray(self.loop_periods_s)
+        dev = np.abs(p - period_s) / period_s if p.size else np.zeros(0)
+        lat = np.asarray(self.latency_s)
+        return {
+            "robot_id": self.robot_id,
+            "steps": self.steps,
+            "late_steps": self.late_steps,
+            "loop_period_median_s": float(np.median(p)) if p.size else None,
+            "loop_deviation_median": float(np.median(dev)) if dev.size else None,
+            "loop_deviation_p99": float(np.quantile(dev, 0.99)) if dev.size else None,
+            "packets_sent": self.packets_sent,
+            "bytes_sent": self.bytes_sent,
+            "packets_received": self.packets_received,
+            "latency_median_s": float(np.median(lat)) if lat.size else None,
+            "latency_p99_s": float(np.quantile(lat, 0.99)) if lat.size else None,
+            "rejected": self.rejected,
+            "cpu_s": self.cpu_s,
+            "wall_s": self.wall_s,
+            "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else None,
+        }
+
+
+class Node:
+    """A robot process: registers with the air, flies its vehicle, runs the programs.
+
+    Args:
+        scenario: the swarm's scenario (every node loads the same one).
+        robot_id: which robot this process is.
+        link: a :class:`~swarmlink.transport.PacketLink` (signed frames) on the air.
+        autopilot: the flight controller link.
+        out_dir: where this node writes its logs (None: nothing written).
+        autostart: arm, take off and run the law without waiting for a ground station.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot_id: int,
+        link,
+        autopilot: Autopilot,
+        *,
+        out_dir: Path | None = None,
+        autostart: bool = True,
+        control_link=None,
+        air_transport=None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        from swarmlink.sim.run import _Recorder
+
+        self.scenario = scenario
+        ids = list(scenario.robot_ids)
+        if robot_id not in ids:
+            raise ValueError(f"robot id {robot_id} is not in the scenario (ids {ids[:8]}…)")
+        self.index = ids.index(robot_id)
+        self.index_of_id = {int(r): i for i, r in enumerate(ids)}
+        self.link = link
+        self.autopilot = autopilot
+        self.clock = clock
+        self.period_s = 1.0 / scenario.loop_rate_hz
+        self.origin = scenario.robots.geo_origin
+        self.engine: NodeEngine = build_engine(scenario, engine_cls=NodeEngine)  # type: ignore[assignment]
+        self.engine.attach(self.index, link.send_packet, self.origin)
+        self.dim = scenario.robots.dimension
+        self.altitude_m = float(scenario.robots.altitude_m)
+        self.stats = NodeStats(robot_id)
+        self.out_dir = out_dir
+        self.recorder = None
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            quiet = scenario.model_copy(deep=True)
+            quiet.logging.truth = False  # the world records the truth
+            quiet.logging.every_n_steps = 1_000_000_000  # no oracle λ2 in a node
+            self.recorder = _Recorder(quiet, self.engine, out_dir)
+        self.control = "running" if autostart else "idle"
+        self.control_link = control_link
+        self.air_transport = air_transport  # re-registers with a restarted world
+        self.override: NDArray[np.float64] | None = None
+        self.next_command_s = 0.0
+        self.next_status_s = 0.0
+        self.next_hello_s = 0.0
+        self.last_rec = None
+        self._rx_window: list[int] = []
+        self.stop_requested = False
+        self.t0 = clock()
+
+    def now_s(self) -> float:
+        return self.clock() - self.t0
+
+    def _receive(self, now_s: float) -> None:
+        for got in self.link.receive_packets(0.0):
+            index = self.index_of_id.get(int(got.sender_id))
+            if index is None or index == self.index:
+                continue
+            try:
+                header, rows = wire.decode_packet_bytes(got.packet, self.index_of_id)
+            except Exception:  # a genuine sender with a packet we cannot read: skip it
+                self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
+                continue
+            pos = geo.geodetic_to_enu(
+                np.array([header.latitude_deg, header.longitude_deg, header.altitude_m]),
+                *self.origin,
+            )
+            self.engine.pending.append(
+                ReceivedPacket(index, now_s, header.send_time_s, len(got.packet),
+                               header.number, pos, rows)
+            )
+            self.stats.packets_received += 1
+            self.stats.latency_s.append(time.time() - got.timestamp_unix_s)
+
+    def _reregister(self, now_s: float) -> None:
+        # A world that restarted forgot this node: while the autopilot is silent, say
+        # hello again (the welcome that answers is dropped by the air filter).
+        if self.air_transport is None or now_s - self.autopilot.last_heard_s < 2.0:
+            return
+        if now_s >= self.next_hello_s:
+            self.air_transport.send(encode_hello(int(self.scenario.robot_ids[self.index])))
+            self.next_hello_s = now_s + 1.0
+
+    def _update_position(self) -> None:
+        fix = self.autopilot.lat_lon_alt
+        if fix is None:
+            return
+        enu = geo.geodetic_to_enu(np.array(fix), *self.origin)
+        pos = self.engine.positions.copy()
+        pos[self.index, :3] = enu[:3]
+        self.engine.positions = pos
+
+    def _fly(self, now_s: float) -> None:
+        ap = self.autopilot
+        wants_air = self.control in ("running", "takeoff", "stopped")
+        if self.control == "landing":
+            if ap.in_air and now_s >= self.next_command_s:
+                ap.land()
+                self.next_command_s = now_s + 1.0
+            return
+        if wants_air and not ap.in_air:
+            if now_s >= self.next_command_s:
+                # Arm, then take off: repeated (acks may be lost) at most twice a second.
+                ap.arm() if not ap.armed else ap.take_off(self.altitude_m)
+                self.next_command_s = now_s + 0.5
+            return
+        if not ap.in_air:
+            return
+        if self.override is not None:
+            ap.velocity(self.override)
+        elif self.control == "running" and self.engine.last_velocity is not None:
+            ap.velocity(np.asarray(self.engine.last_velocity)[: self.dim])
+        else:
+            ap.velocity(np.zeros(self.dim))
+
+    def _commands(self) -> None:
+        from swarmlink.fleet import control
+
+        if self.control_link is None:
+            return
+        robot_id = int(self.scenario.robot_ids[self.index])
+        for got in self.control_link.receive_packets(0.0):
+            if got.sender_id != control.GROUND_ID:
+                continue
+            doc = control.decode(got.packet)
+            if doc is None or doc.get("target") not in ("all", robot_id):
+                continue
+            cmd = doc.get("cmd")
+            if cmd == "takeoff":
+                self.control = "takeoff"
+            elif cmd == "start":
+                self.control = "running"
+            elif cmd == "stop":
+                self.control = "stopped"
+            elif cmd == "land":
+                self.control, self.override = "landing", None
+            elif cmd == "override":
+                v = doc.get("v")
+                if isinstance(v, list) and 1 <= len(v) <= 3 and all(
+                    isinstance(c, int | float) and math.isfinite(c) for c in v
+                ):
+                    vel = np.zeros(self.dim)
+                    vel[: min(len(v), self.dim)] = v[: self.dim]
+                    self.override = vel
+            elif cmd == "release":
+                self.override = None
+            elif cmd == "status":
+                self.next_status_s = 0.0
+
+    def status(self, now_s: float) -> dict[str, Any]:
+        """What the ground station shows for this robot."""
+        me = self.index
+        out = self.engine.last_law_output
+        lam = valid = None
+        if out is not None and out.lambda2_estimate is not None:
+            value = float(out.lambda2_estimate[me])
+            lam = value if math.isfinite(value) else None
+            valid = bool(out.estimate_valid[me]) if out.estimate_valid is not None else None
+        rec = self.last_rec
+        neighbors = int(np.count_nonzero(rec.table.receiver == me)) if rec is not None else 0
+        periods = self.stats.loop_periods_s[-20:]
+        loop_hz = 1.0 / float(np.mean(periods)) if periods else None
+        recent = self._rx_window
+        expected = max(neighbors, 1) * len(recent) if recent else 0
+        return {
+            "id": int(self.scenario.robot_ids[me]),
+            "t_s": round(now_s, 2),
+            "mode": self.control if self.override is None else "override",
+            "armed": self.autopilot.armed,
+            "in_air": self.autopilot.in_air,
+            "neighbors": neighbors,
+            "lambda2": lam,
+            "valid": valid,
+            "queue": int(self.engine.stack_state.queue_length()[me]),
+            "loop_hz": loop_hz,
+            "link_quality": (sum(recent) / expected) if expected else None,
+            "rejected": int(self.link.counters.total_rejected),
+        }
+
+    def step(self) -> None:
+        now = self.now_s()
+        self.autopilot.poll(now)
+        self._reregister(now)
+        self._commands()
+        before = self.stats.packets_received
+        self._receive(now)
+        self._rx_window = [*self._rx_window[-19:], self.stats.packets_received - before]
+        self._update_position()
+        self.engine.clock_s = now
+        rec = self.engine.step()
+        self.last_rec = rec
+        if self.recorder is not None:
+            self.recorder.record(rec)
+        self._fly(now)
+        if self.control_link is not None and now >= self.next_status_s:
+            from swarmlink.fleet import control
+
+            self.control_link.send_packet(control.encode(self.status(now)))
+            self.next_status_s = now + 0.5
+        if self.stats.steps % max(int(round(1.0 / self.period_s)), 1) == 0:
+            self.autopilot.heartbeat()
+        self.stats.steps += 1
+
+    def run(self, duration_s: float) -> dict[str, Any]:
+        """Loop at the scenario's rate for ``duration_s`` (or until SIGTERM/stop)."""
+        cpu0, wall0 = time.process_time(), self.clock()
+        next_tick = self.clock()
+        last = None
+        old = signal.signal(signal.SIGTERM, self._on_term) if _main_thread() else None
+        try:
+            while not self.stop_requested and self.now_s() < duration_s:
+                delay = next_tick - self.clock()
+                if delay > 0:
+                    time.sleep(delay)
+                tick = self.clock()
+                if last is not None:
+                    self.stats.loop_periods_s.append(tick - last)
+                last = tick
+                self.step()
+                next_tick += self.period_s
+                if self.clock() > next_tick:
+                    # Buzz does not catch up lost ticks: it starts the next loop late.
+                    self.stats.late_steps += 1
+                    next_tick = self.clock()
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGTERM, old)
+            self.stats.cpu_s = time.process_time() - cpu0
+            self.stats.wall_s = self.clock() - wall0
+            self.close()
+        return self.stats.summary(self.period_s)
+
+    def _on_term(self, *_: Any) -> None:
+        self.stop_requested = True
+
+    def close(self) -> None:
+        self.stats.packets_sent = self.engine.packets_sent
+        self.stats.bytes_sent = self.engine.bytes_sent
+        self.stats.rejected.update(
+            {k: v for k, v in self.link.counters.as_dict().items() if v}
+        )
+        if self.recorder is not None:
+            self.recorder.close()
+        if self.control_link is not None:
+            self.control_link.close()
+        self.link.close()
+        self.autopilot.close()
+        if self.out_dir is not None:
+            summary = self.stats.summary(self.period_s)
+            (self.out_dir / "node.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread() and os.name == "posix"
+
+
+def register(transport, robot_id: int, *, timeout_s: float = 30.0, retry_s: float = 0.2):
+    """Send hellos on ``transport`` until the world's welcome arrives; returns it."""
+    deadline = time.monotonic() + timeout_s
+    hello = encode_hello(robot_id)
+    while time.monotonic() < deadline:
+        transport.send(hello)
+        for data in transport.receive(retry_s):
+            welcome = decode_welcome(data)
+            if welcome is not None and welcome.robot_id == robot_id:
+                return welcome
+    raise TimeoutError(f"robot {robot_id}: no welcome from the world in {timeout_s:g} s")
+
+
+class AirFilter:
+    """The air transport without the world's welcomes (re-registration answers)."""
+
+    def __init__(self, transport) -> None:
+        self.transport = transport
+
+    def send(self, frame: bytes) -> None:
+        self.transport.send(frame)
+
+    def receive(self, timeout_s: float = 0.0) -> list[bytes]:
+        return [d for d in self.transport.receive(timeout_s) if decode_welcome(d) is None]
+
+    def fileno(self) -> int:
+        return self.transport.fileno()
+
+    def close(self) -> None:
+        self.transport.close()
