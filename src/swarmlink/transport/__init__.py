@@ -149,6 +149,7 @@ __all__ = [
     "UdpTransport",
     "Verifier",
     "VerifierCounters",
+    "ZenohTransport",
     "framed_size_max",
     "load_swarm_key",
     "make_transport",
@@ -158,8 +159,9 @@ __all__ = [
 #: ``kind`` → (module, class) of :func:`make_transport`.
 TRANSPORT_KINDS: dict[str, tuple[str, str]] = {
     "udp": ("swarmlink.transport.udp", "UdpTransport"),
+    "zenoh": ("swarmlink.transport.zenoh_transport", "ZenohTransport"),
 }
-_LAZY: dict[str, str] = {}
+_LAZY = {"ZenohTransport": "zenoh"}
 
 
 def _transport_class(kind: str) -> type[Transport]:
@@ -168,7 +170,7 @@ def _transport_class(kind: str) -> type[Transport]:
 
 
 def __getattr__(name: str) -> Any:
-    # Zenoh and XBee load on first use (digi-xbee takes a tenth of a second to import).
+    # Optional media load on first use.
     if name in _LAZY:
         return _transport_class(_LAZY[name])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
