@@ -196,6 +196,7 @@ def test_bad_options_are_one_line_errors() -> None:
         dict(node="a", publish_key="a//b"),
         dict(node="a", subscribe_key=""),
         dict(node="a", max_frame_bytes=0),
+        dict(node="a", congestion_control="never"),
         dict(node="a", config={"mode": "nonsense"}),
         dict(node="a", lisen=["tcp/127.0.0.1:0"]),
         dict(listen=["tcp/127.0.0.1:0"]),

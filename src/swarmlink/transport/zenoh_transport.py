@@ -19,8 +19,11 @@ of each other through the peers they connect to (Zenoh's gossip over those links
 robots that all connect to one of them end up fully connected; a peer that does not
 listen (``listen=[]``) is reached only through the peers it connects to, which do not
 forward between peers. Publications are
-``express`` (not batched) and reliable over TCP; samples over ``max_frame_bytes`` are
-dropped and counted.
+``express`` (not batched) and reliable over TCP. By default a publication waits for
+room in Zenoh's transmit queue (``congestion_control="block"``), so a busy machine
+slows robots down instead of losing frames (loss is the simulated air's business);
+``"drop"`` is Zenoh's default, a frame that finds the queue full for a millisecond is
+lost without a trace. Samples over ``max_frame_bytes`` are dropped and counted.
 """
 
 from __future__ import annotations
@@ -93,6 +96,7 @@ class ZenohTransport(Transport):
         publish_key: key expression to publish on (default ``{prefix}/{node}``).
         subscribe_key: key expression to subscribe to (default ``{prefix}/*``).
         mode: Zenoh mode, ``"peer"`` or ``"client"``.
+        congestion_control: ``"block"`` (wait for queue room) or ``"drop"``.
         max_frame_bytes: largest frame sent or delivered, bytes.
         max_queue_frames: received frames held until :meth:`receive`; more are dropped.
         config: extra Zenoh configuration, ``{"path/in/config": value}`` (JSON values).
@@ -108,6 +112,7 @@ class ZenohTransport(Transport):
         publish_key: str | None = None,
         subscribe_key: str | None = None,
         mode: str = "peer",
+        congestion_control: str = "block",
         max_frame_bytes: int = MAX_FRAME_BYTES,
         max_queue_frames: int = 1024,
         config: Mapping[str, Any] | None = None,
@@ -131,6 +136,11 @@ class ZenohTransport(Transport):
         ):
             raise TransportConfigError(
                 f"zenoh transport: max_frame_bytes must be an int ≥ 1, got {max_frame_bytes!r}"
+            )
+        if congestion_control not in ("block", "drop"):
+            raise TransportConfigError(
+                "zenoh transport: congestion_control must be 'block' or 'drop', "
+                f"got {congestion_control!r}"
             )
         connect_eps = _endpoints(connect, "connect")
         listen_eps = _endpoints(listen, "listen")
@@ -171,7 +181,13 @@ class ZenohTransport(Transport):
                 f"connect {connect_eps}): {_why(err)}"
             ) from None
         try:
-            self._publisher = self._session.declare_publisher(pub_ke, express=True)
+            congestion = {
+                "block": zenoh.CongestionControl.BLOCK,
+                "drop": zenoh.CongestionControl.DROP,
+            }[congestion_control]
+            self._publisher = self._session.declare_publisher(
+                pub_ke, express=True, congestion_control=congestion
+            )
             self._matching = self._publisher.declare_matching_listener(self._on_matching)
             if self._publisher.matching_status.matching:
                 self._matched.set()
