@@ -149,6 +149,7 @@ __all__ = [
     "UdpTransport",
     "Verifier",
     "VerifierCounters",
+    "XBeeTransport",
     "ZenohTransport",
     "framed_size_max",
     "load_swarm_key",
@@ -160,8 +161,9 @@ __all__ = [
 TRANSPORT_KINDS: dict[str, tuple[str, str]] = {
     "udp": ("swarmlink.transport.udp", "UdpTransport"),
     "zenoh": ("swarmlink.transport.zenoh_transport", "ZenohTransport"),
+    "xbee": ("swarmlink.transport.xbee", "XBeeTransport"),
 }
-_LAZY = {"ZenohTransport": "zenoh"}
+_LAZY = {"ZenohTransport": "zenoh", "XBeeTransport": "xbee"}
 
 
 def _transport_class(kind: str) -> type[Transport]:
@@ -170,7 +172,7 @@ def _transport_class(kind: str) -> type[Transport]:
 
 
 def __getattr__(name: str) -> Any:
-    # Optional media load on first use.
+    # Zenoh and XBee load on first use (digi-xbee takes a tenth of a second to import).
     if name in _LAZY:
         return _transport_class(_LAZY[name])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
