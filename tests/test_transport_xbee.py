@@ -246,6 +246,16 @@ def test_bad_options_are_one_line_errors(tmp_path) -> None:
         make_transport("xbee", port=missing, baudrate=9600)
 
 
+def test_missing_digi_xbee_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    from swarmlink.transport import xbee
+
+    monkeypatch.setattr(xbee, "XBeeDevice", None)
+    assert not xbee.xbee_available()
+    with pytest.raises(TransportConfigError) as info:
+        make_transport("xbee", port="/dev/ttyUSB0")
+    assert str(info.value) == "xbee transport needs digi-xbee: pip install 'swarmlink[xbee]'"
+
+
 # --- fragments and reassembly on their own --------------------------------------------------
 
 

@@ -209,3 +209,15 @@ def test_bad_options_are_one_line_errors() -> None:
         assert text.startswith("zenoh transport:"), text
     with pytest.raises(TransportConfigError, match="did you mean listen"):
         make_transport("zenoh", node="a", lisen=[])
+
+
+def test_missing_eclipse_zenoh_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    from swarmlink.transport import zenoh_transport
+
+    monkeypatch.setattr(zenoh_transport, "zenoh", None)
+    assert not zenoh_transport.zenoh_available()
+    with pytest.raises(TransportConfigError) as info:
+        make_transport("zenoh", node="a")
+    assert str(info.value) == (
+        "zenoh transport needs eclipse-zenoh: pip install 'swarmlink[zenoh]'"
+    )

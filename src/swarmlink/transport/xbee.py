@@ -269,7 +269,7 @@ class XBeeTransport(Transport):
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         super().__init__()
-        if XBeeDevice is None:  # pragma: no cover
+        if XBeeDevice is None:
             raise TransportConfigError(_MISSING)
         if not isinstance(port, str) or not port:
             raise TransportConfigError(

@@ -118,7 +118,7 @@ class ZenohTransport(Transport):
         config: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        if zenoh is None:  # pragma: no cover
+        if zenoh is None:
             raise TransportConfigError(_MISSING)
         node_name = str(node)
         if not node_name or any(c in node_name for c in "/*$?#"):
