@@ -148,7 +148,8 @@ def test_pymavlink_decodes_our_frames() -> None:
     mav.signing.secret_key = KEY.secret_bytes()
     msg = mav.decode(bytearray(frame))
     assert msg.get_type() == "V2_EXTENSION"
-    assert msg.message_type == len(packet) and bytes(msg.payload[: len(packet)]) == packet
+    assert msg.message_type == 0x8000 | len(packet)  # MAVLink's local-experiment range
+    assert bytes(msg.payload[: len(packet)]) == packet
     assert msg.get_srcSystem() == 24 and msg.get_srcComponent() == ml.DEFAULT_COMPONENT_ID
     assert mav.signing.goodsig_count == 1
 
@@ -293,10 +294,16 @@ def test_forged_frames_are_rejected() -> None:
     mav.signing.timestamp = mavlink_timestamp(T0)
     heartbeat = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav)
     assert reason(v.verify(heartbeat)) is Reject.WRONG_MESSAGE
+    # A V2_EXTENSION signed with the right key but not in swarmlink's layout (message_type
+    # in the registered range, or addressed to a target).
+    p = packet_of_size(100)
+    for fields in ((0, 0, 0, len(p)), (0, 7, 0, 0x8000 | len(p))):
+        msg = mavlink.MAVLink_v2_extension_message(*fields, p.ljust(249, b"\0"))
+        assert reason(v.verify(msg.pack(mav))) is Reject.BAD_PAYLOAD
     # Signed by a genuine key holder, but claiming another robot's packet.
     liar = Framer(KEY, 24, clock=clock, check_sender=False).frame(packet_of_size(230, 25))
     assert reason(v.verify(liar)) is Reject.SENDER_MISMATCH
-    assert v.counters.total_rejected == 4 and v.counters.accepted == 0
+    assert v.counters.total_rejected == 6 and v.counters.accepted == 0
 
 
 def test_replays_are_rejected_per_stream() -> None:

@@ -20,7 +20,7 @@ Layers: :mod:`~swarmlink.transport.mavlink` (:class:`Framer`, :class:`Verifier`,
 
 Wire format
 -----------
-One packet of ``n`` bytes → ``k = ⌈n / 249⌉`` (≤ 16) signed MAVLink 2 V2_EXTENSION
+One packet of ``n`` bytes → ``k = ⌈n / 249⌉`` (≤ 8) signed MAVLink 2 V2_EXTENSION
 frames, concatenated into one transport frame (one UDP datagram, one Zenoh sample,
 one XBee frame that is cut into fragments). Each MAVLink frame:
 
@@ -36,7 +36,8 @@ sysid         1      robot id & 0xFF
 compid        1      sender's component (191 = onboard computer)
 msgid         3      248 (V2_EXTENSION)
 payload       ≤ 254  message_type u16 (bits 0–7: packet bytes in this part, 8–11: part
-                     index, 12–15: part count − 1), target network/system/component
+                     index, 12–14: part count − 1, 15: set — MAVLink's local range),
+                     target network/system/component
                      (0, 0, 0 = broadcast), then the packet bytes (≤ 249)
 checksum      2      CRC-16/MCRF4XX with CRC_EXTRA 8
 link_id       1      robot id >> 8

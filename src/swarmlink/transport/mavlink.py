@@ -3,7 +3,8 @@
 A robot's packet (:func:`swarmlink.radio.codec.encode_packet`: 40-byte field header +
 Buzz buffer) travels as one *transport frame*: one signed MAVLink 2 ``V2_EXTENSION``
 message (id 248) per 249 bytes of packet — one for the field stack's 190-byte budget
-(a 230-byte packet), ``⌈n / 249⌉`` (at most :data:`MAX_PARTS`) for bigger budgets.
+(a 230-byte packet), ``⌈n / 249⌉`` (at most :data:`MAX_PARTS` = 8, so packets up to
+1992 bytes) for bigger budgets.
 
 Each MAVLink frame (little-endian, as MAVLink)::
 
@@ -18,8 +19,10 @@ Each MAVLink frame (little-endian, as MAVLink)::
 
 ``message_type`` carries the part layout, so no byte of the packet is trusted to be
 padding (``decode_packet`` rejects trailing zeros): bits 0–7 the number of packet bytes
-in this part (1–249), bits 8–11 the part index, bits 12–15 the part count − 1. Parts
-other than the last hold 249 bytes; the parts of one packet are consecutive frames of
+in this part (1–249), bits 8–11 the part index, bits 12–14 the part count − 1 (1–8
+parts), bit 15 set — the range MAVLink leaves to local experiments (< 32768 is for
+registered extensions), so ``message_type = 0x8000 | bytes`` for a one-part packet.
+Parts other than the last hold 249 bytes; the parts of one packet are consecutive frames of
 one transport frame with consecutive signing timestamps (which binds them together).
 
 Robot ids are the field header's uint16 sender id: ``sysid = id & 0xFF`` and
@@ -108,16 +111,17 @@ _CRC_BYTES = 2
 _SIGNATURE_BLOCK_BYTES = 13
 _EXT_FIELD_BYTES = 5  # message_type u16 + three u8 targets
 _FULL_PAYLOAD_BYTES = 254
+_LOCAL_TYPE = 0x8000  # message_type bit 15: MAVLink's range for local experiments
 
 #: Packet bytes one V2_EXTENSION frame carries.
 PART_PAYLOAD_BYTES = 249
 #: Most V2_EXTENSION frames one packet may take.
-MAX_PARTS = 16
-#: Largest packet a transport frame carries, bytes (16 × 249).
+MAX_PARTS = 8
+#: Largest packet a transport frame carries, bytes (8 × 249).
 MAX_PACKET_BYTES = MAX_PARTS * PART_PAYLOAD_BYTES
 #: Bytes each MAVLink frame adds to the packet bytes it carries (at most).
 FRAME_OVERHEAD_BYTES = _HEADER_BYTES + _EXT_FIELD_BYTES + _CRC_BYTES + _SIGNATURE_BLOCK_BYTES
-#: Largest transport frame, bytes (16 × 279).
+#: Largest transport frame, bytes (8 × 279).
 MAX_FRAME_BYTES = MAX_PARTS * (PART_PAYLOAD_BYTES + FRAME_OVERHEAD_BYTES)
 #: MAV_COMP_ID_ONBOARD_COMPUTER: the robot process that runs Buzz.
 DEFAULT_COMPONENT_ID = 191
@@ -399,7 +403,7 @@ class Framer:
         out = bytearray()
         for index in range(count):
             part = data[index * PART_PAYLOAD_BYTES : (index + 1) * PART_PAYLOAD_BYTES]
-            message_type = ((count - 1) << 12) | (index << 8) | len(part)
+            message_type = _LOCAL_TYPE | ((count - 1) << 12) | (index << 8) | len(part)
             msg = _mavlink.MAVLink_v2_extension_message(
                 0, 0, 0, message_type, part.ljust(PART_PAYLOAD_BYTES, b"\x00")
             )
@@ -671,11 +675,15 @@ class Verifier:
             raise _Refused(Reject.BAD_PAYLOAD, f"payload of {plen} bytes")
         body = data[pos + _HEADER_BYTES : crc_at].ljust(_FULL_PAYLOAD_BYTES, b"\x00")
         message_type = int.from_bytes(body[:2], "little")
-        length, index, count = message_type & 0xFF, (message_type >> 8) & 0xF, message_type >> 12
-        count += 1
+        length, index = message_type & 0xFF, (message_type >> 8) & 0xF
+        count = ((message_type >> 12) & 0x7) + 1
         if body[2:5] != b"\x00\x00\x00":
             raise _Refused(Reject.BAD_PAYLOAD, "frame addressed to a target (swarmlink broadcasts)")
-        if not 1 <= length <= PART_PAYLOAD_BYTES or index >= count:
+        if (
+            not message_type & _LOCAL_TYPE
+            or not 1 <= length <= PART_PAYLOAD_BYTES
+            or index >= count
+        ):
             raise _Refused(Reject.BAD_PAYLOAD, f"message_type 0x{message_type:04x}")
         packet_part = body[_EXT_FIELD_BYTES : _EXT_FIELD_BYTES + length]
         if any(body[_EXT_FIELD_BYTES + length :]):

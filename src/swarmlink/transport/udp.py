@@ -65,7 +65,7 @@ class UdpTransport(Transport):
         port: port to bind; 0 = an ephemeral port (see :attr:`port`).
         peers: where :meth:`send` sends, ``(host, port)`` or ``"host:port"``.
         max_frame_bytes: largest datagram sent or accepted, bytes (default: the largest
-            MAVLink transport frame, 4464).
+            MAVLink transport frame, 2232).
         receive_buffer_bytes: the socket's receive buffer (SO_RCVBUF), bytes; ``None``
             keeps the system default.
         max_frames_per_receive: most frames one :meth:`receive` returns (the rest wait
