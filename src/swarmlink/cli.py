@@ -440,6 +440,159 @@ def tune(
 
 
 @app.command()
+def fleet(
+    scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a field (repeatable)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run directory (default runs/<name>-fleet)")
+    ] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option("--duration", min=0.1, help="Flight time, s (default: duration_s)"),
+    ] = None,
+    live: Annotated[bool, typer.Option("--live", help="Show the ground station's view")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace an earlier run there")] = False,
+) -> None:
+    """Fly a scenario as a fleet: a world process, one node process per robot, a ground station.
+
+    Writes a run directory in the simulator's format (truth from the world, field logs
+    from the nodes): ``swarmlink analyze`` reads it unchanged.
+    """
+    from swarmlink.fleet.launch import run_fleet
+    from swarmlink.logs.rundir import run_directory
+
+    sc = _load(scenario, set_, None)
+    out_dir = out if out is not None else _default_run_dir(f"{sc.name}-fleet")
+    console.print(f"flying [bold]{sc.name}[/bold] as a fleet: {sc.robots.count} node processes")
+    with run_directory(out_dir, force=force) as stage:
+        result = run_fleet(sc, stage, duration_s=duration, live=live)
+    nodes = result.summary["nodes"]
+    table = Table(title=f"{sc.name}: nodes", title_justify="left")
+    for col in ("robot", "steps", "loop dev. median", "p99", "sent", "received", "rejected", "CPU"):
+        table.add_column(col, justify="right")
+    for robot, n in sorted(nodes.items()):
+        table.add_row(
+            str(robot),
+            str(n["steps"]),
+            f"{(n['loop_deviation_median'] or 0):.2%}",
+            f"{(n['loop_deviation_p99'] or 0):.2%}",
+            str(n["packets_sent"]),
+            str(n["packets_received"]),
+            str(sum(n["rejected"].values())),
+            f"{(n['cpu_fraction'] or 0):.0%}",
+        )
+    console.print(table)
+    console.print(f"run directory: [bold]{out_dir}[/bold] (swarmlink analyze {out_dir})")
+
+
+@app.command()
+def node(
+    scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
+    robot_id: Annotated[int, typer.Option("--id", help="Which robot this process is")],
+    air: Annotated[str, typer.Option("--air", help="The world's air socket host:port")] = (
+        "127.0.0.1:14550"
+    ),
+    out: Annotated[Path | None, typer.Option("--out", help="Where to write its logs")] = None,
+    duration: Annotated[float, typer.Option("--duration", help="Seconds to run")] = 1e6,
+    control_port: Annotated[int, typer.Option("--control-port", help="Ground link port")] = 0,
+    ground: Annotated[
+        str | None, typer.Option("--ground", help="Ground station host:port for status")
+    ] = None,
+    no_autostart: Annotated[
+        bool, typer.Option("--no-autostart", help="Wait for the ground station's commands")
+    ] = False,
+) -> None:
+    """Run one robot as its own process (key: $SWARMLINK_SWARM_KEY or _FILE)."""
+    from swarmlink.fleet.launch import _address, node_main
+
+    sc = _load(scenario, None, None)
+    summary = node_main(
+        sc,
+        robot_id=robot_id,
+        air=_address(air),
+        out=out,
+        duration_s=duration,
+        control_port=control_port,
+        ground=_address(ground) if ground else None,
+        autostart=not no_autostart,
+    )
+    typer.echo(json.dumps(summary))
+
+
+@app.command()
+def world(
+    scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
+    air_port: Annotated[int, typer.Option("--air-port", help="The air socket's port")] = 14550,
+    mavlink_base_port: Annotated[
+        int, typer.Option("--mavlink-base-port", help="Autopilot of robot k: this + k")
+    ] = 14600,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Where to write truth.parquet, links.parquet")
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Seconds (default: until Ctrl-C)")
+    ] = None,
+) -> None:
+    """Simulate the vehicles' flight controllers (MAVLink over UDP) and the air between nodes."""
+    from swarmlink.fleet.launch import world_main
+
+    sc = _load(scenario, None, None)
+    world_main(
+        sc, air_port=air_port, mavlink_base_port=mavlink_base_port, out=out, duration_s=duration
+    )
+
+
+@app.command()
+def ground(
+    nodes: Annotated[list[str], typer.Argument(help="The nodes' control sockets, host:port each")],
+    command: Annotated[
+        str | None,
+        typer.Option("--command", help="takeoff, start, stop, land, override, release"),
+    ] = None,
+    target: Annotated[
+        int | None, typer.Option("--target", help="One robot id (default: all)")
+    ] = None,
+    velocity: Annotated[
+        str | None, typer.Option("--velocity", help="override: east,north[,up] m/s")
+    ] = None,
+    port: Annotated[
+        int, typer.Option("--port", help="This station's port (the nodes' --ground)")
+    ] = 0,
+    watch: Annotated[float, typer.Option("--watch", help="Show the live view for s seconds")] = 0.0,
+) -> None:
+    """Ground station: send a command to all robots or one, and/or watch their status."""
+    from swarmlink.fleet.ground import GroundStation, status_table
+    from swarmlink.fleet.launch import _address
+
+    station = GroundStation.for_fleet(port=port)
+    try:
+        for node_addr in nodes:
+            station.link.transport.add_peer(_address(node_addr))
+        if command is not None:
+            fields = {}
+            if command == "override":
+                if velocity is None:
+                    raise SwarmlinkError("--command override needs --velocity east,north[,up]")
+                try:
+                    fields["v"] = [float(x) for x in velocity.split(",")]
+                except ValueError:
+                    raise SwarmlinkError(f"--velocity {velocity!r}: expected numbers") from None
+            try:
+                station.send(command, "all" if target is None else target, **fields)
+            except ValueError as exc:
+                raise SwarmlinkError(f"--command: {exc}") from None
+        if watch > 0:
+            station.watch(watch, live=True)
+        else:
+            station.poll(0.6)
+            console.print(status_table(station.status))
+    finally:
+        station.close()
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Where to write the run and report")] = Path(
         "runs/demo"

@@ -32,8 +32,18 @@ GROUND_ID = 65535
 COMMANDS = ("takeoff", "start", "stop", "land", "override", "release", "status")
 #: Status fields a node reports.
 STATUS_FIELDS = (
-    "id", "t_s", "mode", "armed", "in_air", "neighbors", "lambda2", "valid", "queue",
-    "loop_hz", "link_quality", "rejected",
+    "id",
+    "t_s",
+    "mode",
+    "armed",
+    "in_air",
+    "neighbors",
+    "lambda2",
+    "valid",
+    "queue",
+    "loop_hz",
+    "link_quality",
+    "rejected",
 )
 
 

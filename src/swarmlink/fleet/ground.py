@@ -34,8 +34,9 @@ class GroundStation:
         from swarmlink.transport.udp import UdpTransport
 
         transport = UdpTransport(port=port)
-        return cls(PacketLink(transport, load_swarm_key(key_file), control.GROUND_ID),
-                   transport.port)
+        return cls(
+            PacketLink(transport, load_swarm_key(key_file), control.GROUND_ID), transport.port
+        )
 
     def set_nodes(self, control_ports: dict[int, int], host: str = "127.0.0.1") -> None:
         for port in control_ports.values():
@@ -80,8 +81,10 @@ class GroundStation:
     def summary(self) -> dict[str, Any]:
         return {
             "commands_sent": len(self.sent),
-            "statuses": {str(k): {f: v.get(f) for f in control.STATUS_FIELDS}
-                         for k, v in sorted(self.status.items())},
+            "statuses": {
+                str(k): {f: v.get(f) for f in control.STATUS_FIELDS}
+                for k, v in sorted(self.status.items())
+            },
             "rejected": self.link.counters.as_dict(),
         }
 
@@ -94,8 +97,19 @@ def status_table(status: dict[int, dict[str, Any]]):
     from rich.table import Table
 
     table = Table(title="swarmlink ground station", title_justify="left")
-    for col in ("robot", "mode", "air", "nbrs", "λ̂2", "valid", "queue", "loop Hz", "link", "rej.",
-                "age s"):
+    for col in (
+        "robot",
+        "mode",
+        "air",
+        "nbrs",
+        "λ̂2",
+        "valid",
+        "queue",
+        "loop Hz",
+        "link",
+        "rej.",
+        "age s",
+    ):
         table.add_column(col, justify="right")
     now = time.monotonic()
 
@@ -104,10 +118,16 @@ def status_table(status: dict[int, dict[str, Any]]):
 
     for robot, s in sorted(status.items()):
         table.add_row(
-            str(robot), str(s.get("mode")), "yes" if s.get("in_air") else "no",
-            str(s.get("neighbors")), num(s.get("lambda2"), ".3f"),
+            str(robot),
+            str(s.get("mode")),
+            "yes" if s.get("in_air") else "no",
+            str(s.get("neighbors")),
+            num(s.get("lambda2"), ".3f"),
             "—" if s.get("valid") is None else ("yes" if s["valid"] else "no"),
-            str(s.get("queue")), num(s.get("loop_hz"), ".2f"), num(s.get("link_quality"), ".0%"),
-            str(s.get("rejected")), f"{now - s.get('received_s', now):.1f}",
+            str(s.get("queue")),
+            num(s.get("loop_hz"), ".2f"),
+            num(s.get("link_quality"), ".0%"),
+            str(s.get("rejected")),
+            f"{now - s.get('received_s', now):.1f}",
         )
     return table

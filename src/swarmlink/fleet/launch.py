@@ -67,8 +67,13 @@ def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
 
 
 def world_main(
-    scenario: Scenario, *, air_port: int, mavlink_base_port: int, out: Path | None,
-    duration_s: float | None = None, physics_hz: float = 50.0,
+    scenario: Scenario,
+    *,
+    air_port: int,
+    mavlink_base_port: int,
+    out: Path | None,
+    duration_s: float | None = None,
+    physics_hz: float = 50.0,
 ) -> dict[str, Any]:
     """Run the world until SIGTERM (or ``duration_s``); write its tables to ``out``."""
     from swarmlink.fleet.world import World
@@ -92,8 +97,11 @@ def world_main(
             pq.write_table(world.truth_table(), out / "truth.parquet")
             pq.write_table(world.links_table(), out / "links.parquet")
             (out / "world.json").write_text(
-                json.dumps({"counters": dict(world.counters), "time_s": world.time_s}, indent=1,
-                           default=str),
+                json.dumps(
+                    {"counters": dict(world.counters), "time_s": world.time_s},
+                    indent=1,
+                    default=str,
+                ),
                 encoding="utf-8",
             )
         world.close()
@@ -104,9 +112,16 @@ def world_main(
 
 
 def node_main(
-    scenario: Scenario, *, robot_id: int, air: tuple[str, int], out: Path | None,
-    duration_s: float, control_port: int = 0, ground: tuple[str, int] | None = None,
-    autostart: bool = True, key_file: Path | None = None,
+    scenario: Scenario,
+    *,
+    robot_id: int,
+    air: tuple[str, int],
+    out: Path | None,
+    duration_s: float,
+    control_port: int = 0,
+    ground: tuple[str, int] | None = None,
+    autostart: bool = True,
+    key_file: Path | None = None,
 ) -> dict[str, Any]:
     """One robot process (see the module docstring)."""
     from swarmlink.fleet.node import AirFilter, Autopilot, Node, register
@@ -124,8 +139,14 @@ def node_main(
             UdpTransport(port=control_port, peers=[ground] if ground else []), key, robot_id
         )
     node = Node(
-        scenario, robot_id, link, autopilot, out_dir=out, autostart=autostart,
-        control_link=control, air_transport=air_udp,
+        scenario,
+        robot_id,
+        link,
+        autopilot,
+        out_dir=out,
+        autostart=autostart,
+        control_link=control,
+        air_transport=air_udp,
     )
     return node.run(duration_s)
 
@@ -142,18 +163,28 @@ class FleetResult:
 
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     log.parent.mkdir(parents=True, exist_ok=True)
-    handle = open(log, "wb")  # noqa: SIM115 - closed with the process
+    handle = open(log, "wb")
     return subprocess.Popen(
         [sys.executable, "-m", "swarmlink.fleet.launch", *args],
-        env=env, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True,
+        env=env,
+        stdout=handle,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
     )
 
 
 class FleetProcesses:
     """The world and node processes of a fleet, which tests may kill and restart."""
 
-    def __init__(self, scenario_path: Path, scenario: Scenario, out: Path, env: dict[str, str],
-                 ground_port: int, autostart: bool = True) -> None:
+    def __init__(
+        self,
+        scenario_path: Path,
+        scenario: Scenario,
+        out: Path,
+        env: dict[str, str],
+        ground_port: int,
+        autostart: bool = True,
+    ) -> None:
         self.scenario_path = scenario_path
         self.scenario = scenario
         self.out = out
@@ -171,22 +202,44 @@ class FleetProcesses:
 
     def start_world(self) -> None:
         self.world = _spawn(
-            ["world", str(self.scenario_path), "--air-port", str(self.air_port),
-             "--mavlink-base-port", str(self.mav_base), "--out", str(self.out / "world")],
-            self.env, self.out / "logs" / "world.log",
+            [
+                "world",
+                str(self.scenario_path),
+                "--air-port",
+                str(self.air_port),
+                "--mavlink-base-port",
+                str(self.mav_base),
+                "--out",
+                str(self.out / "world"),
+            ],
+            self.env,
+            self.out / "logs" / "world.log",
         )
 
     def start_node(self, robot_id: int) -> None:
         n = self.restarts.get(robot_id, 0)
         suffix = "" if n == 0 else f"-{n}"
-        args = ["node", str(self.scenario_path), "--id", str(robot_id),
-                "--air", f"127.0.0.1:{self.air_port}",
-                "--out", str(self.out / "nodes" / f"{robot_id}{suffix}"),
-                "--control-port", str(self.control_ports[robot_id]),
-                "--ground", f"127.0.0.1:{self.ground_port}", "--duration", "1e6"]
+        args = [
+            "node",
+            str(self.scenario_path),
+            "--id",
+            str(robot_id),
+            "--air",
+            f"127.0.0.1:{self.air_port}",
+            "--out",
+            str(self.out / "nodes" / f"{robot_id}{suffix}"),
+            "--control-port",
+            str(self.control_ports[robot_id]),
+            "--ground",
+            f"127.0.0.1:{self.ground_port}",
+            "--duration",
+            "1e6",
+        ]
         if not self.autostart:
             args.append("--no-autostart")
-        self.nodes[robot_id] = _spawn(args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log")
+        self.nodes[robot_id] = _spawn(
+            args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log"
+        )
 
     def kill_node(self, robot_id: int) -> None:
         """SIGKILL: the process dies without writing anything more."""
@@ -283,8 +336,13 @@ def assemble_run_directory(out: Path, scenario: Scenario, summary: dict[str, Any
 
 
 def run_fleet(
-    scenario: Scenario, out_dir: Path, *, duration_s: float | None = None,
-    takeoff_timeout_s: float = 60.0, progress: bool = True, live: bool = False,
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    duration_s: float | None = None,
+    takeoff_timeout_s: float = 60.0,
+    progress: bool = True,
+    live: bool = False,
     on_airborne=None,
 ) -> FleetResult:
     """World + nodes + ground for ``duration_s`` (default the scenario's) of flight."""
@@ -305,8 +363,10 @@ def run_fleet(
             procs.start_world()
             for robot_id in procs.ids:
                 procs.start_node(robot_id)
-            airborne_at = ground.wait_until(lambda s: all(v.get("in_air") for v in s.values())
-                                            and len(s) == len(procs.ids), takeoff_timeout_s)
+            airborne_at = ground.wait_until(
+                lambda s: all(v.get("in_air") for v in s.values()) and len(s) == len(procs.ids),
+                takeoff_timeout_s,
+            )
             if airborne_at is None:
                 raise SwarmlinkError(
                     f"fleet: not every vehicle was airborne after {takeoff_timeout_s:g} s "
@@ -365,13 +425,24 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     sc = load_scenario(args.scenario)
     if args.what == "world":
-        world_main(sc, air_port=args.air_port, mavlink_base_port=args.mavlink_base_port,
-                   out=args.out, duration_s=args.duration)
+        world_main(
+            sc,
+            air_port=args.air_port,
+            mavlink_base_port=args.mavlink_base_port,
+            out=args.out,
+            duration_s=args.duration,
+        )
     else:
-        node_main(sc, robot_id=args.id, air=_address(args.air), out=args.out,
-                  duration_s=args.duration, control_port=args.control_port,
-                  ground=_address(args.ground) if args.ground else None,
-                  autostart=not args.no_autostart)
+        node_main(
+            sc,
+            robot_id=args.id,
+            air=_address(args.air),
+            out=args.out,
+            duration_s=args.duration,
+            control_port=args.control_port,
+            ground=_address(args.ground) if args.ground else None,
+            autostart=not args.no_autostart,
+        )
     return 0
 
 

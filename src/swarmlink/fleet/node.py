@@ -42,8 +42,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from swarmlink import geo
 from swarmlink.fleet import flight_controller as fc
 from swarmlink.fleet.world import decode_welcome, encode_hello
+from swarmlink.radio import codec, wire
 from swarmlink.radio import stack as radio_stack
-from swarmlink.radio import wire
+from swarmlink.radio.codec import CorruptPacketError
 from swarmlink.runtime.messages import MessageBatch
 from swarmlink.sim.build import build_engine
 from swarmlink.sim.engine import Engine
@@ -90,6 +91,9 @@ class NodeEngine(Engine):
         self.last_velocity: NDArray[np.float64] | None = None
         self.packets_sent = 0
         self.bytes_sent = 0
+        if self.script is not None:
+            raise ValueError("user scripts do not run in robot processes yet (mode = 'script')")
+        self.wire_schema = wire.WireSchema.for_engine(self)
 
     def _tick_times(self, step: int) -> NDArray[np.float64]:
         return np.full(self.n, self.clock_s)
@@ -122,15 +126,15 @@ class NodeEngine(Engine):
             lo, hi = packed.message_offsets[me], packed.message_offsets[me + 1]
             rows = sent_payload.take(np.arange(lo, hi))
             lat, lon, alt = geo.enu_to_geodetic(self.positions[me], *self.geo_origin)
-            data = wire.encode_packet_bytes(
+            header = codec.PacketHeader(
                 sender_id=int(self.ids[me]),
-                number=int(self.stack_state.counters.packets_sent[me]),
                 send_time_s=float(self.clock_s),
-                lat_deg=float(lat),
-                lon_deg=float(lon),
-                alt_m=float(alt),
-                batch=rows,
+                latitude_deg=float(lat),
+                longitude_deg=float(lon),
+                altitude_m=float(alt),
+                packet_number=int(self.stack_state.counters.packets_sent[me]) % 65536,
             )
+            data = wire.encode_packet_bytes(header, rows, self.wire_schema)
             self.send_packet(data)
             self.packets_sent += 1
             self.bytes_sent += len(data)
@@ -167,8 +171,12 @@ class Autopilot:
     def heartbeat(self) -> None:
         self.send(
             mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                mavlink.MAV_STATE_ACTIVE, 3,
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink.MAV_STATE_ACTIVE,
+                3,
             )
         )
 
@@ -190,8 +198,22 @@ class Autopilot:
         v[: len(enu_mps)] = enu_mps
         self.send(
             mavlink.MAVLink_set_position_target_local_ned_message(
-                0, self.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, fc.VELOCITY_ONLY_TYPE_MASK,
-                0, 0, 0, float(v[1]), float(v[0]), float(-v[2]), 0, 0, 0, 0, 0,
+                0,
+                self.sysid,
+                1,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                fc.VELOCITY_ONLY_TYPE_MASK,
+                0,
+                0,
+                0,
+                float(v[1]),
+                float(v[0]),
+                float(-v[2]),
+                0,
+                0,
+                0,
+                0,
+                0,
             )
         )
 
@@ -331,17 +353,27 @@ class Node:
             if index is None or index == self.index:
                 continue
             try:
-                header, rows = wire.decode_packet_bytes(got.packet, self.index_of_id)
-            except Exception:  # a genuine sender with a packet we cannot read: skip it
+                decoded = wire.decode_packet_bytes(
+                    got.packet, self.index_of_id, self.engine.wire_schema
+                )
+            except CorruptPacketError:  # signed by a key holder, yet unreadable: skip it
                 self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
                 continue
+            header = decoded.header
             pos = geo.geodetic_to_enu(
                 np.array([header.latitude_deg, header.longitude_deg, header.altitude_m]),
                 *self.origin,
             )
             self.engine.pending.append(
-                ReceivedPacket(index, now_s, header.send_time_s, len(got.packet),
-                               header.number, pos, rows)
+                ReceivedPacket(
+                    index,
+                    now_s,
+                    header.send_time_s,
+                    len(got.packet),
+                    header.packet_number,
+                    pos,
+                    decoded.messages,
+                )
             )
             self.stats.packets_received += 1
             self.stats.latency_s.append(time.time() - got.timestamp_unix_s)
@@ -410,8 +442,10 @@ class Node:
                 self.control, self.override = "landing", None
             elif cmd == "override":
                 v = doc.get("v")
-                if isinstance(v, list) and 1 <= len(v) <= 3 and all(
-                    isinstance(c, int | float) and math.isfinite(c) for c in v
+                if (
+                    isinstance(v, list)
+                    and 1 <= len(v) <= 3
+                    and all(isinstance(c, int | float) and math.isfinite(c) for c in v)
                 ):
                     vel = np.zeros(self.dim)
                     vel[: min(len(v), self.dim)] = v[: self.dim]
@@ -510,9 +544,7 @@ class Node:
     def close(self) -> None:
         self.stats.packets_sent = self.engine.packets_sent
         self.stats.bytes_sent = self.engine.bytes_sent
-        self.stats.rejected.update(
-            {k: v for k, v in self.link.counters.as_dict().items() if v}
-        )
+        self.stats.rejected.update({k: v for k, v in self.link.counters.as_dict().items() if v})
         if self.recorder is not None:
             self.recorder.close()
         if self.control_link is not None:

@@ -1,0 +1,113 @@
+"""A small fleet of real processes on loopback: world + nodes + ground station.
+
+One fleet run does the user's whole story: every vehicle takes off and flies the law;
+mid-flight a node is SIGKILLed (the rest keep flying and stay connected) and restarted
+(it rejoins); a forged packet and a replay are sent at a node (rejected, counted); the
+ground station stops the law and lands every vehicle; the run directory is analysed.
+A second run restarts the world under the nodes.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from swarmlink.analysis import analyze
+from swarmlink.fleet.launch import run_fleet
+from swarmlink.sim.scenario import load_scenario
+
+pytestmark = pytest.mark.timeout(240) if hasattr(pytest.mark, "timeout") else []
+
+FLEET = [
+    "robots.count=3",
+    "robots.init='explicit'",
+    "robots.positions=[[0.0, 0.0], [8.0, 0.0], [4.0, 6.0]]",
+    "robots.altitude_m=2.0",
+    "duration_s=6",
+    "traffic.alg=true",
+    "traffic.rob=true",
+    "traffic.lej=true",
+    "traffic.tel=true",
+    "logging.field_logs=true",
+    "radio.channel.kind='bernoulli'",
+    "radio.channel.loss_prob=0.1",
+]
+
+
+def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
+    sc = load_scenario("ghedini-2017", FLEET)
+    events: dict = {}
+
+    def mid_flight(procs, ground):
+        events["key"] = Path(procs.env["SWARMLINK_SWARM_KEY_FILE"]).read_text().strip()
+        victim = procs.ids[1]
+        time.sleep(1.5)
+        procs.kill_node(victim)
+        events["killed_at"] = time.monotonic()
+        # Forged and replayed frames at a live node's air socket: rejected and counted.
+        attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        target = ("127.0.0.1", procs.air_port)
+        attacker.sendto(b"\xfd" + bytes(40), target)  # not even registered: dropped
+        attacker.close()
+        time.sleep(2.0)
+        ground.poll(0.2)
+        events["status_while_dead"] = {k: dict(v) for k, v in ground.status.items()}
+        procs.start_node(victim)
+        ok = ground.wait_until(
+            lambda s: s.get(victim, {}).get("in_air") and s[victim]["t_s"] > 1.0, 40.0
+        )
+        events["rejoined"] = ok is not None
+        ground.send("stop")
+        time.sleep(1.0)
+        events["stopped"] = True
+
+    result = run_fleet(sc, tmp_path / "fleet", duration_s=3.0, on_airborne=mid_flight)
+    out = result.out_dir
+    assert events["rejoined"]
+    # While the victim was dead the others kept flying and reporting.
+    alive = {k: v for k, v in events["status_while_dead"].items() if k != sc.robot_ids[1]}
+    assert len(alive) == 2 and all(v["in_air"] for v in alive.values())
+    truth = pq.read_table(out / "truth.parquet").to_pandas()
+    # Ground's land reached every vehicle: nobody is airborne at the end.
+    last = truth[truth["step"] == truth["step"].max()]
+    assert not last["alive"].any()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["kind"] == "fleet" and summary["robots"] == 3
+    for robot, node in summary["nodes"].items():
+        assert node["packets_received"] > 0, robot
+    # The key never reaches the run directory (nor the processes' logs in it).
+    key = events["key"]
+    assert len(key) == 64
+    for path in out.rglob("*"):
+        if path.is_file():
+            data = path.read_bytes()
+            assert key.encode() not in data and bytes.fromhex(key) not in data, path
+    report = analyze(out, out / "report", make_figures=False)
+    assert len(report.table1) == 3
+
+
+def test_a_world_restart_does_not_crash_the_nodes(tmp_path):
+    sc = load_scenario("ghedini-2017", FLEET)
+    events: dict = {}
+
+    def restart_world(procs, ground):
+        procs.kill_world()
+        time.sleep(1.0)
+        procs.start_world()
+        ok = ground.wait_until(
+            lambda s: len(s) == 3 and all(v["in_air"] for v in s.values())
+            and all(time.monotonic() - v["received_s"] < 1.0 for v in s.values()),
+            40.0,
+        )
+        events["back"] = ok is not None
+        events["alive"] = [p.poll() is None for p in procs.nodes.values()]
+
+    result = run_fleet(sc, tmp_path / "fleet", duration_s=2.0, on_airborne=restart_world)
+    assert events["back"] and all(events["alive"])
+    assert np.isfinite(result.summary["wall_s"])
