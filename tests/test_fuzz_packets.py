@@ -9,8 +9,10 @@ with shrinking; this file is the high-volume, seeded run.
 
 Found while writing it: the compact rows of :mod:`swarmlink.radio.compact` contain NUL
 bytes, and Buzz strings are C strings, so ``encode_packet`` refuses a raw compact row
-("NUL characters are not allowed"). The simulator only charges their size, so runs are
-unaffected; a real transport must escape them (issue 10).
+("NUL characters are not allowed"). The codec has since gained a binary string value
+(``bytes``, type code 16, the same ``3 + n`` bytes a string costs), which is how
+:mod:`swarmlink.radio.wire` carries them (issue 10); the hex-coded row below still
+exercises long strings.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ texts = st.text(
 )
 floats32 = st.floats(min_value=-FLT_MAX, max_value=FLT_MAX, allow_nan=False, width=32)
 int32s = st.integers(-(2**31), 2**31 - 1)
-scalars = st.one_of(st.none(), int32s, floats32, texts)
+scalars = st.one_of(st.none(), int32s, floats32, texts, st.binary(max_size=12))
 values = st.recursive(
     scalars,
     lambda inner: st.dictionaries(st.one_of(int32s, texts), inner, max_size=5),
@@ -75,6 +75,21 @@ def test_value_sizes_match_buzz_layout():
     assert codec.value_size(state) == 2 + 5 * (5 + 9) == 72
     assert codec.float_table_size(5) == 72
     assert codec.float_table_message_size("24lambda", 5) == codec.message_size("24lambda", state)
+
+
+def test_binary_strings_cost_what_a_string_costs_and_carry_nul_bytes():
+    raw = b"\x00\x01\xff\x00"  # a compact row: NUL and non-UTF-8 bytes
+    assert codec.value_size(raw) == codec.value_size("abcd") == 3 + 4
+    assert codec.encode_value(raw) == b"\x10\x00\x04" + raw
+    assert codec.decode_value(codec.encode_value(raw)) == raw
+    assert codec.decode_value(codec.encode_value(bytearray(raw))) == raw
+    assert codec.string_message_size("lflood", 4) == codec.message_size("lflood", raw)
+    with pytest.raises(ValueError, match="NUL"):
+        codec.encode_value(raw.decode("latin-1"))  # a Buzz (C) string cannot
+    with pytest.raises(ValueError, match="uint16"):
+        codec.value_size(bytes(70_000))
+    with pytest.raises(CorruptPacketError, match="truncated"):
+        codec.decode_value(codec.encode_value(raw)[:-1])
 
 
 def test_float_encoding_is_bit_compatible_with_buzz():

@@ -11,6 +11,7 @@ Python     code  layout after the type byte                             size (by
 ``float``  2     int32 mantissa, int32 exponent (Buzz ``frexpf`` form)  9
 ``str``    3     uint16 length ``n`` + ``n`` UTF-8 bytes (no NUL)       3 + n
 ``dict``   4     uint8 count + count × (key object, value object)      2 + Σ pairs
+``bytes``  16    uint16 length ``n`` + ``n`` raw bytes                  3 + n
 =========  ====  =====================================================  =============
 
 Floats are 32-bit in Buzz: a Python float is first rounded to float32, then split as
@@ -18,6 +19,13 @@ Floats are 32-bit in Buzz: a Python float is first rounded to float32, then spli
 (0 for zero) and ``e``, bit-compatible with ``buzzmsg_serialize_float``. Decoding is exact
 for what was encoded, so a round trip has relative error ≤ 2^-24 (float32 rounding).
 Table keys are ``int`` or ``str`` (serialised in ``dict`` order; at most 255 entries).
+
+``bytes`` is not a Buzz type (Buzz has codes 0–6; 5 and 6 are closures and userdata,
+never sent): Buzz strings are C strings, so they cannot hold the NUL bytes every
+compact binary row (:mod:`swarmlink.radio.compact`) contains, and no NUL-free encoding
+of ``n`` arbitrary bytes fits in ``n`` bytes. The binary string costs exactly what the
+simulator charges a compact payload (``3 + n``, a string's cost) and is what
+:mod:`swarmlink.radio.wire` puts on the wire for those payloads.
 
 A *broadcast message* (``neighbors.broadcast(topic, value)``) is the message-type byte
 (0 = broadcast) + the topic as a string object + the value object:
@@ -93,13 +101,14 @@ __all__ = [
     "value_size",
 ]
 
-BuzzValue = Union[None, int, float, str, "dict[int | str, BuzzValue]"]
+BuzzValue = Union[None, int, float, str, bytes, "dict[int | str, BuzzValue]"]
 
 TYPE_NIL = 0
 TYPE_INT = 1
 TYPE_FLOAT = 2
 TYPE_STRING = 3
 TYPE_TABLE = 4
+TYPE_BYTES = 16  # swarmlink's binary string (not a Buzz type; see the module docstring)
 MSG_BROADCAST = 0
 
 #: Serialized sizes of Buzz objects (type byte included).
@@ -194,6 +203,13 @@ def _string_bytes(text: str) -> bytes:
     return raw
 
 
+def _blob_bytes(value: bytes | bytearray) -> bytes:
+    raw = bytes(value)
+    if len(raw) > _MAX_STRING_BYTES:
+        raise ValueError(f"binary string of {len(raw)} bytes exceeds its uint16 length")
+    return raw
+
+
 def _value_size(value: object, depth: int) -> int:
     _check_depth(depth)
     if value is None:
@@ -209,6 +225,8 @@ def _value_size(value: object, depth: int) -> int:
         return FLOAT_SIZE
     if isinstance(value, str):
         return STRING_OVERHEAD + len(_string_bytes(value))
+    if isinstance(value, (bytes, bytearray)):
+        return STRING_OVERHEAD + len(_blob_bytes(value))
     if isinstance(value, Mapping):
         if len(value) > _MAX_TABLE_ENTRIES:
             raise ValueError(f"Buzz tables carry at most {_MAX_TABLE_ENTRIES} entries")
@@ -218,7 +236,7 @@ def _value_size(value: object, depth: int) -> int:
                 raise TypeError(f"table keys must be int or str, got {type(key).__name__}")
             total += _value_size(key, depth + 1) + _value_size(item, depth + 1)
         return total
-    raise TypeError(f"{type(value).__name__} is not a Buzz value (None/int/float/str/dict)")
+    raise TypeError(f"{type(value).__name__} is not a Buzz value (None/int/float/str/bytes/dict)")
 
 
 def value_size(value: BuzzValue) -> int:
@@ -245,6 +263,11 @@ def _encode_into(out: bytearray, value: object, depth: int) -> None:
         out.append(TYPE_STRING)
         out += _U16.pack(len(raw))
         out += raw
+    elif isinstance(value, (bytes, bytearray)):
+        raw = _blob_bytes(value)
+        out.append(TYPE_BYTES)
+        out += _U16.pack(len(raw))
+        out += raw
     elif isinstance(value, Mapping):
         if len(value) > _MAX_TABLE_ENTRIES:
             raise ValueError(f"Buzz tables carry at most {_MAX_TABLE_ENTRIES} entries")
@@ -256,7 +279,9 @@ def _encode_into(out: bytearray, value: object, depth: int) -> None:
             _encode_into(out, key, depth + 1)
             _encode_into(out, item, depth + 1)
     else:
-        raise TypeError(f"{type(value).__name__} is not a Buzz value (None/int/float/str/dict)")
+        raise TypeError(
+            f"{type(value).__name__} is not a Buzz value (None/int/float/str/bytes/dict)"
+        )
 
 
 def encode_value(value: BuzzValue) -> bytes:
@@ -307,6 +332,8 @@ class _Reader:
                 return raw.decode("utf-8")
             except UnicodeDecodeError:
                 raise CorruptPacketError("string is not valid UTF-8") from None
+        if kind == TYPE_BYTES:
+            return self.take(self.u16())
         if kind == TYPE_TABLE:
             count = self.u8()
             table: dict[int | str, BuzzValue] = {}

@@ -7,6 +7,9 @@ and 2-hop chunks as fixed-width binary rows (big-endian, like Buzz) packed into 
 of one broadcast string message. The Buzz charge of such a message is exact:
 ``1 + (3 + len(topic)) + (3 + rows × itemsize)`` (:func:`codec.string_message_size`)
 plus the stack's 2-byte length prefix.
+On the wire the rows travel as the codec's binary string (``bytes``: the cost of a
+string, but NUL bytes allowed, which a Buzz C string cannot hold); see
+:mod:`swarmlink.radio.wire`.
 
 Why this layout: ids and epochs fit 16 bits (robot ids < 65 536; epochs and stamps are
 sent modulo 2^16 and unwrapped by the receiver against its own counter, exact while they
