@@ -169,6 +169,12 @@ class ScriptProgram:
         self.name = name
         self._sent: dict[int, list[tuple[str, Any]]] = {}
 
+    def sent_message(self, step: int, index: int) -> tuple[str, Any]:
+        """``(topic, value)`` of the USER row with ``epoch = step`` and ``values[0] = index``
+        (what :mod:`swarmlink.radio.wire` puts on the wire); KeyError once it is more than
+        ``history_steps`` old."""
+        return self._sent[int(step)][int(index)]
+
     def _fail(self, rid: int, time_s: float, what: str, exc: BaseException) -> ScriptError:
         return ScriptError(
             f"script {self.name}: robot {rid} at t = {time_s:.6g} s: {what} raised "
