@@ -1,0 +1,544 @@
+"""The wire codec (swarmlink.radio.wire): real programs' packets at the bytes the stack
+charged, round trips per kind, and corrupt input that is only ever CorruptPacketError."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from functools import cache
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from swarmlink.errors import SwarmlinkError
+from swarmlink.radio import codec, wire
+from swarmlink.radio.codec import CorruptPacketError, PacketHeader
+from swarmlink.radio.compact import RecordLayout, float32_layout
+from swarmlink.radio.wire import WireError, WireSchema
+from swarmlink.runtime.field_traffic import floatcounter_sizes, secondhop_sizes
+from swarmlink.runtime.law_program import CHUNK_LAYOUT, WIDE_CHUNK_LAYOUT
+from swarmlink.runtime.messages import SUFFIX, VALUE_WIDTH, MessageBatch, MessageKind
+from swarmlink.sim.build import build_engine
+from swarmlink.sim.scenario import load_scenario
+
+SETTINGS = settings(derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+K = MessageKind
+SCRIPT = "examples/max_flood.py:MaxFlood"
+
+# --- packets the real programs send -----------------------------------------------------
+
+
+class Capture:
+    """A short engine run, every step's packets as the stack packed them."""
+
+    def __init__(self, preset: str, overrides: list[str], steps: int) -> None:
+        self.engine = build_engine(load_scenario(preset, overrides))
+        self.schema = WireSchema.for_engine(self.engine)
+        self.index = {int(rid): i for i, rid in enumerate(self.engine.ids)}
+        self.user = self.engine.script.sent_message if self.engine.script else None
+        self.steps = []  # (step, PackResult, payload aligned with sent_*, tick times)
+        self.inboxes = []
+        transmit = self.engine._transmit
+
+        def spy(k, packed, payload, tick, alive):
+            self.steps.append((k, packed, payload, tick.copy()))
+            return transmit(k, packed, payload, tick, alive)
+
+        self.engine._transmit = spy
+        for _ in range(steps):
+            self.inboxes.append(self.engine.step().inbox)
+
+    def packets(self):
+        """(header, rows, PackResult, robot) of every packet sent."""
+        ids = self.engine.ids
+        for k, packed, payload, tick in self.steps:
+            for r in np.flatnonzero(packed.transmitted):
+                lo, hi = packed.message_offsets[r], packed.message_offsets[r + 1]
+                header = PacketHeader(
+                    int(ids[r]), float(tick[r]), 29.0679, -13.6622, 10.0, k % 65536
+                )
+                yield header, payload.take(np.arange(lo, hi)), packed, r
+
+
+@cache
+def capture(name: str) -> Capture:
+    runs = {
+        "ghedini": ("ghedini-2017", [], 6),  # flooded state: compact FLOOD + NEIGHBORS
+        "power": ("ghedini-2017", ["estimator.kind=power_iteration"], 6),  # + ESTIMATE
+        "buzz": ("ghedini-2017", ["estimator.encoding=buzz"], 6),  # Buzz float tables
+        "field": ("field-study", [], 80),  # traffic: relays, secondhop, vstig, swarm
+        "large": ("large-swarm", ["robots.count=60", "robots.arena_m=[60.0, 60.0]"], 4),
+        "script": ("ghedini-2017", ["mode=script", f"script={SCRIPT}"], 4),
+    }
+    preset, overrides, steps = runs[name]
+    return Capture(preset, [*overrides, "duration_s=10"], steps)
+
+
+def _assert_rows_equal(got: MessageBatch, sent: MessageBatch, got_user=(), user=None, rnd=None):
+    """Decoded rows are the sent rows (values through ``rnd`` where the wire rounds)."""
+    assert got.count == sent.count
+    for f in ("kind", "origin", "n_values", "size"):
+        assert np.array_equal(getattr(got, f), getattr(sent, f)), f
+    for j in range(sent.count):
+        nv = int(sent.n_values[j])
+        if sent.kind[j] == K.USER:
+            assert got_user[int(got.values[j, 0])] == user(
+                int(sent.epoch[j]), int(sent.values[j, 0])
+            )
+            continue
+        assert got.epoch[j] == sent.epoch[j]
+        want = sent.values[j, :nv] if rnd is None else rnd(sent.values[j, :nv])
+        assert np.array_equal(got.values[j, :nv], want, equal_nan=True)
+        assert np.all(np.isnan(got.values[j, nv:]))
+
+
+@pytest.mark.parametrize("name", ["ghedini", "power", "field", "large", "script"])
+def test_real_packets_are_the_charged_bytes_and_decode_to_the_sent_rows(name):
+    cap = capture(name)
+    seen = set()
+    for header, rows, packed, r in cap.packets():
+        raw = wire.encode_packet_bytes(header, rows, cap.schema, user=cap.user, budget_bytes=190)
+        assert len(raw) - codec.PACKET_HEADER_BYTES == packed.payload_bytes[r]
+        assert len(raw) == packed.frame_bytes[r]
+        sizes = [
+            len(m) for m in wire.encode_messages(rows, header.sender_id, cap.schema, user=cap.user)
+        ]
+        assert sizes == rows.size.tolist()
+        got = wire.decode_packet_bytes(raw, cap.index, cap.schema)
+        assert got.header == header
+        assert np.all(got.messages.sender == r)
+        _assert_rows_equal(got.messages, rows, got.user, cap.user)
+        seen.update(rows.kind.tolist())
+    expected = {
+        "ghedini": {K.FLOOD, K.NEIGHBORS},
+        "power": {K.ESTIMATE, K.FLOOD, K.NEIGHBORS},
+        "field": {K.FLOATCOUNTER, K.SECONDHOP, K.STIGMERGY, K.MEMBERSHIP},
+        "large": {K.ESTIMATE, K.NEIGHBORS},
+        "script": {K.USER},
+    }[name]
+    assert seen == expected
+
+
+@pytest.mark.parametrize("name", ["ghedini", "power", "field"])
+def test_decoded_values_are_what_the_simulators_receivers_got(name):
+    """Every inbox row of the next steps equals the decoded row of the packet it came in."""
+    cap = capture(name)
+    by_ref = {}
+    for header, rows, _, _ in cap.packets():
+        got = wire.decode_packet_bytes(
+            wire.encode_packet_bytes(header, rows, cap.schema), cap.index, cap.schema
+        ).messages
+        for j, ref in enumerate(rows.ref):
+            by_ref[int(ref)] = (got, j)
+    checked = 0
+    for inbox in cap.inboxes:
+        for m in range(inbox.count):
+            got, j = by_ref[int(inbox.ref[m])]
+            nv = int(inbox.n_values[m])
+            assert (got.kind[j], got.origin[j], got.epoch[j]) == (
+                inbox.kind[m],
+                inbox.origin[m],
+                inbox.epoch[m],
+            )
+            assert np.array_equal(got.values[j, :nv], inbox.values[m, :nv], equal_nan=True)
+            checked += 1
+    assert checked > 100
+    if name == "field":  # relayed counters keep their originator
+        relayed = [
+            (inbox.origin != cap.engine.ids[inbox.sender]) & (inbox.kind == K.FLOATCOUNTER)
+            for inbox in cap.inboxes
+        ]
+        assert sum(int(r.sum()) for r in relayed) > 0
+
+
+def test_neighbor_chunks_decode_padded_as_the_simulator_sends_them():
+    cap = capture("ghedini")
+    width = 3 * cap.engine.law.plan.chunk_size
+    assert cap.schema.chunk_size == cap.engine.law.plan.chunk_size > 0
+    checked = 0
+    for header, rows, _, _ in cap.packets():
+        got = wire.decode_packet_bytes(
+            wire.encode_packet_bytes(header, rows, cap.schema), cap.index, cap.schema
+        ).messages
+        chunks = np.flatnonzero(got.kind == K.NEIGHBORS)
+        if chunks.size:
+            assert got.value_columns(chunks, width).shape == (chunks.size, width)
+        checked += chunks.size
+    assert checked > 50
+
+
+def test_buzz_tables_deliver_float32_where_the_simulator_passes_float64():
+    """estimator.encoding = "buzz": the documented difference, and only that."""
+    cap = capture("buzz")
+    to32 = lambda v: v.astype(np.float32).astype(np.float64)  # noqa: E731
+    rounded = 0
+    for header, rows, packed, r in cap.packets():
+        raw = wire.encode_packet_bytes(header, rows, cap.schema)
+        assert len(raw) == packed.frame_bytes[r]
+        got = wire.decode_packet_bytes(raw, cap.index, cap.schema)
+        _assert_rows_equal(got.messages, rows, rnd=to32)
+        for j in range(rows.count):
+            nv = rows.n_values[j]
+            rounded += not np.array_equal(rows.values[j, :nv], got.messages.values[j, :nv])
+    # 2-hop ranges/azimuths are float64 in the simulator; flooded positions are not
+    # (the law rounds them to float32 when it makes them).
+    assert rounded > 0
+
+
+# --- round trips per kind ---------------------------------------------------------------
+
+IDS = [*range(40), 42, 99, 100, 101, 999, 1000, 4242, 65535]
+INDEX = {rid: i for i, rid in enumerate(IDS)}
+FLOOD_LAYOUT = RecordLayout(("u2", "u2", "f4", "f4"), wrap=(False, True, False, False))
+FLT_MAX = float(np.finfo(np.float32).max)
+ids_st = st.sampled_from(IDS)
+f32 = st.floats(-FLT_MAX, FLT_MAX, width=32, allow_nan=False)
+f32_any = st.floats(width=32)  # compact rows carry NaN and ±inf too
+
+
+def _schema(**kw) -> WireSchema:
+    base = dict(
+        traffic=True,
+        law=True,
+        compact=True,
+        record_layout=FLOOD_LAYOUT,
+        chunk_layout=CHUNK_LAYOUT,
+        chunk_size=12,
+        user=False,
+    )
+    return WireSchema(**{**base, **kw})
+
+
+def _row(kind, origin, values, size, epoch=0, n_values=None) -> MessageBatch:
+    vals = np.asarray(values, dtype=np.float64).reshape(1, -1)
+    return MessageBatch.build(
+        sender=np.zeros(1, np.int64),
+        kind=kind,
+        origin=np.array([origin]),
+        values=vals,
+        size=np.array([int(size)]),
+        epoch=np.array([epoch]),
+        n_values=n_values,
+    )
+
+
+def _roundtrip(rows: MessageBatch, sender: int, schema: WireSchema, user=None):
+    header = PacketHeader(sender, 12.5, 45.0, 7.0, 3.0, 9)
+    raw = wire.encode_packet_bytes(header, rows, schema, user=user)
+    assert len(raw) == codec.PACKET_HEADER_BYTES + codec.buffer_size(rows.size)
+    got = wire.decode_packet_bytes(raw, INDEX, schema)
+    _assert_rows_equal(got.messages, rows, got.user, user)
+    # What decodes re-encodes to the same bytes.
+    again = wire.encode_packet_bytes(
+        got.header, got.messages, schema, user=lambda e, i: got.user[i]
+    )
+    assert again == raw
+    return got
+
+
+@st.composite
+def traffic_row(draw, sender: int):
+    """A field-traffic row robot ``sender`` may send (counters are relayed)."""
+    kind = draw(st.sampled_from([K.FLOATCOUNTER, K.SECONDHOP, K.STIGMERGY, K.MEMBERSHIP]))
+    if kind == K.FLOATCOUNTER:
+        origin = draw(ids_st)
+        value = draw(st.one_of(st.integers(0, 2**24).map(float), f32))
+        return _row(kind, origin, [value], floatcounter_sizes(np.array([origin]))[0])
+    if kind == K.SECONDHOP:
+        most = draw(st.sampled_from([VALUE_WIDTH, 8]))  # the widest message, or a few
+        ids = draw(st.lists(ids_st, max_size=most, unique=True))
+        nchars = codec.neighbor_list_nchars(len(ids), int(codec.decimal_digits(ids).sum()))
+        size = secondhop_sizes(np.array([sender]), nchars)[0]
+        return _row(kind, sender, np.array(ids, float).reshape(1, -1), size, n_values=len(ids))
+    return _row(kind, sender, np.zeros((1, 0)), draw(st.integers(6, 300)))
+
+
+@settings(SETTINGS, max_examples=60)
+@given(st.data(), ids_st)
+def test_traffic_kinds_round_trip(data, sender):
+    rows = data.draw(st.lists(traffic_row(sender), min_size=1, max_size=6))
+    _roundtrip(MessageBatch.concat(rows), sender, _schema(law=False))
+
+
+@st.composite
+def law_rows(draw, compact: bool, wide: bool):
+    sender = draw(ids_st)
+    kind = draw(st.sampled_from([K.ESTIMATE, K.FLOOD, K.NEIGHBORS]))
+    if kind == K.ESTIMATE:
+        k = draw(st.integers(1, 24))
+        if compact:
+            layout = float32_layout(k)
+            vals = layout.quantize(np.array(draw(st.lists(f32_any, min_size=k, max_size=k))))
+            return _row(kind, sender, vals, layout.message_size(6, 1)), sender
+        vals = draw(st.lists(f32, min_size=k, max_size=k))
+        return _row(kind, sender, vals, codec.float_table_message_size(6, k)), sender
+    if kind == K.FLOOD:
+        if compact:
+            n = draw(st.integers(1, VALUE_WIDTH // FLOOD_LAYOUT.width))
+            recs = np.column_stack(
+                [
+                    draw(st.lists(ids_st, min_size=n, max_size=n)),
+                    draw(st.lists(st.integers(0, 2**20), min_size=n, max_size=n)),
+                    np.array(draw(st.lists(f32_any, min_size=2 * n, max_size=2 * n))).reshape(n, 2),
+                ]
+            )
+            rows = FLOOD_LAYOUT.quantize(recs)
+            size = FLOOD_LAYOUT.message_size(6, n)
+            return _row(kind, sender, rows.reshape(1, -1), size), sender
+        origin = draw(ids_st)
+        w = draw(st.integers(1, 8))
+        vals = draw(st.lists(f32, min_size=w, max_size=w))
+        epoch = draw(st.integers(-(2**24) + 1, 2**24 - 1))
+        size = codec.float_table_message_size(codec.id_topic_nbytes(origin, "lflood"), w + 1)
+        return _row(kind, origin, vals, size, epoch=epoch), sender
+    layout = WIDE_CHUNK_LAYOUT if wide else CHUNK_LAYOUT
+    take = draw(st.integers(1, 12))
+    triples = np.column_stack(
+        [
+            draw(st.lists(ids_st, min_size=take, max_size=take)),
+            np.array(
+                draw(
+                    st.lists(f32 if not compact else f32_any, min_size=2 * take, max_size=2 * take)
+                )
+            ).reshape(take, 2),
+        ]
+    )
+    if compact:
+        triples = layout.quantize(triples)
+        size = layout.message_size(4, take)
+    else:
+        size = codec.float_table_message_size(4, 3 * take)
+    values = np.full((1, 36), np.nan)
+    values[0, : 3 * take] = triples.ravel()
+    return _row(kind, sender, values, size, n_values=3 * take), sender
+
+
+@SETTINGS
+@given(st.data(), st.booleans(), st.booleans())
+def test_law_kinds_round_trip(data, compact, wide):
+    row, sender = data.draw(law_rows(compact, wide))
+    schema = _schema(compact=compact, chunk_layout=WIDE_CHUNK_LAYOUT if wide else CHUNK_LAYOUT)
+    if not compact:
+        schema = _schema(compact=False, record_layout=None, chunk_layout=None)
+    got = _roundtrip(row, sender, schema)
+    if row.kind[0] == K.NEIGHBORS:
+        assert got.messages.width == 36  # padded to 3 · chunk_size, as the simulator's
+
+
+texts = st.text(
+    st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=8
+)
+user_values = st.recursive(
+    st.one_of(st.none(), st.integers(-(2**31), 2**31 - 1), f32, texts, st.binary(max_size=8)),
+    lambda inner: st.dictionaries(st.one_of(st.integers(0, 99), texts), inner, max_size=4),
+    max_leaves=8,
+)
+
+
+@settings(SETTINGS, max_examples=60)
+@given(st.lists(st.tuples(texts, user_values), min_size=1, max_size=5))
+def test_user_messages_round_trip_as_their_buzz_values(messages):
+    sent = {3: messages}
+    rows = MessageBatch.build(
+        sender=np.zeros(len(messages), np.int64),
+        kind=K.USER,
+        origin=np.full(len(messages), 42),
+        values=np.arange(len(messages), dtype=float)[:, None],
+        size=np.array([codec.message_size(t, v) for t, v in messages]),
+        epoch=np.full(len(messages), 3),
+    )
+    schema = WireSchema(user=True)
+    got = _roundtrip(rows, 42, schema, user=lambda e, i: sent[e][i])
+    assert list(got.user) == messages
+    assert np.all(got.messages.epoch == -1)
+
+
+# --- rows that cannot go on the wire ------------------------------------------------------
+
+
+def test_rows_that_cannot_be_sent_at_their_size_raise_wire_errors():
+    schema = _schema()
+    hdr = PacketHeader(7, 0.0, 0.0, 0.0, 0.0)
+
+    def enc(row, header=hdr, **kw):
+        return wire.encode_packet_bytes(header, row, kw.pop("schema", schema), **kw)
+
+    good = _row(K.FLOATCOUNTER, 7, [3.0], 26)  # 1 + (3 + 13) + 9
+    assert len(enc(good)) == 40 + 4 + 2 + 26
+    with pytest.raises(WireError, match="charged 27"):
+        enc(_row(K.FLOATCOUNTER, 7, [3.0], 27))
+    with pytest.raises(WireError, match="sender's"):
+        enc(_row(K.ESTIMATE, 8, [1.0], float32_layout(1).message_size(6, 1)))
+    with pytest.raises(WireError, match="smaller than any broadcast"):
+        enc(_row(K.MEMBERSHIP, 7, np.zeros((1, 0)), 5))
+    with pytest.raises(WireError, match="finite"):
+        buzz = _schema(compact=False)
+        enc(_row(K.ESTIMATE, 7, [np.nan], codec.float_table_message_size(6, 1)), schema=buzz)
+    with pytest.raises(WireError, match="epoch"):
+        size = codec.float_table_message_size(codec.id_topic_nbytes(7, "lflood"), 2)
+        enc(_row(K.FLOOD, 7, [1.0], size, epoch=2**24), schema=_schema(compact=False))
+    with pytest.raises(WireError, match="ids"):
+        enc(_row(K.SECONDHOP, 7, [2.5], 100, n_values=1))
+    with pytest.raises(WireError, match="no field traffic"):
+        enc(good, schema=_schema(traffic=False))
+    with pytest.raises(WireError, match="several senders"):
+        two = MessageBatch.concat([good, _row(K.FLOATCOUNTER, 7, [4.0], 26)])
+        enc(MessageBatch.build(np.array([0, 1]), K.FLOATCOUNTER, two.origin, two.values, two.size))
+    with pytest.raises(WireError, match="budget"):
+        enc(good, budget_bytes=31)
+    with pytest.raises(WireError, match="sender_id"):
+        enc(good, header=PacketHeader(70_000, 0.0, 0.0, 0.0, 0.0))
+    user = _row(K.USER, 7, [0.0], codec.message_size("lambda", 1))
+    with pytest.raises(WireError, match="would be read as ESTIMATE"):
+        enc(user, schema=_schema(user=True), user=lambda e, i: ("lambda", 1))
+    with pytest.raises(WireError, match="no user lookup"):
+        enc(user, schema=_schema(user=True))
+    assert issubclass(WireError, SwarmlinkError)
+
+
+def test_shipped_field_sizes_fit_one_letter_topics():
+    """The field defaults (8-byte membership, 20-byte stigmergy) are broadcasts."""
+    schema = _schema(law=False)
+    for kind, size, value in (
+        (K.MEMBERSHIP, 8, b""),  # 1 + (3 + 1) + 3
+        (K.STIGMERGY, 20, bytes(12)),
+        (K.MEMBERSHIP, 7, {}),
+        (K.MEMBERSHIP, 6, None),
+    ):
+        (msg,) = wire.encode_messages(_row(kind, 5, np.zeros((1, 0)), size), 5, schema)
+        assert codec.decode_message(msg) == codec.Message(wire.OPAQUE_TOPICS[kind], value)
+
+
+# --- corrupt input ---------------------------------------------------------------------
+
+
+def _recrc(raw: bytes) -> bytes:
+    crc = zlib.crc32(raw[8:], zlib.crc32(raw[:4]))
+    return raw[:4] + struct.pack(">I", crc) + raw[8:]
+
+
+@cache
+def corpus() -> tuple[tuple[bytes, WireSchema, dict], ...]:
+    """A few real packets of every program, with what decodes them."""
+    out = []
+    for name in ("ghedini", "power", "field", "large", "script", "buzz"):
+        cap = capture(name)
+        packets = list(cap.packets())
+        for header, rows, _, _ in packets[-6:] + packets[:2]:
+            raw = wire.encode_packet_bytes(header, rows, cap.schema, user=cap.user)
+            out.append((raw, cap.schema, cap.index))
+    return tuple(out)
+
+
+def _decodes_faithfully_or_raises(raw: bytes, schema: WireSchema, index) -> None:
+    """Only CorruptPacketError; whatever decodes re-encodes to the same bytes."""
+    try:
+        got = wire.decode_packet_bytes(raw, index, schema)
+    except CorruptPacketError:
+        return
+    again = wire.encode_packet_bytes(
+        got.header, got.messages, schema, user=lambda e, i: got.user[i]
+    )
+    assert again == raw
+
+
+@SETTINGS
+@given(st.binary(max_size=260), st.sampled_from(range(6)))
+def test_random_bytes_raise_corrupt_packet_error(blob, which):
+    _, schema, index = corpus()[which * 8]
+    for data in (blob, _recrc(blob) if len(blob) >= 8 else blob):
+        _decodes_faithfully_or_raises(data, schema, index)
+
+
+@SETTINGS
+@given(st.data())
+def test_truncations_and_extensions_raise(data):
+    raw, schema, index = data.draw(st.sampled_from(corpus()))
+    cut = data.draw(st.integers(0, len(raw) - 1))
+    for bad in (raw[:cut], raw + b"\x00", _recrc(raw[:cut]) if cut >= 8 else raw[:cut]):
+        with pytest.raises(CorruptPacketError):
+            wire.decode_packet_bytes(bad, index, schema)
+
+
+@SETTINGS
+@given(st.data())
+def test_byte_flips_raise_or_decode_faithfully(data):
+    raw, schema, index = data.draw(st.sampled_from(corpus()))
+    pos = data.draw(st.integers(0, len(raw) - 1))
+    flipped = bytearray(raw)
+    flipped[pos] = data.draw(st.integers(0, 255).filter(lambda b: b != raw[pos]))
+    with pytest.raises(CorruptPacketError):  # the CRC
+        wire.decode_packet_bytes(bytes(flipped), index, schema)
+    _decodes_faithfully_or_raises(_recrc(bytes(flipped)), schema, index)
+
+
+def test_every_byte_of_real_packets_mutated_with_the_crc_fixed():
+    """Seeded, exhaustive over positions: the structural checks, not the CRC, must hold."""
+    rng = np.random.default_rng(10)
+    outcomes = {"raised": 0, "decoded": 0}
+    for raw, schema, index in corpus()[::6]:
+        for pos in range(8, len(raw)):
+            flipped = bytearray(raw)
+            flipped[pos] ^= int(rng.integers(1, 256))
+            forged = _recrc(bytes(flipped))
+            try:
+                got = wire.decode_packet_bytes(forged, index, schema)
+            except CorruptPacketError:
+                outcomes["raised"] += 1
+                continue
+            outcomes["decoded"] += 1
+            again = wire.encode_packet_bytes(
+                got.header, got.messages, schema, user=lambda e, i, g=got: g.user[i]
+            )
+            assert again == forged
+    # Mutated float bytes of compact rows are other valid floats: those decode (and
+    # re-encode to the same bytes); everything else raises.
+    assert outcomes["raised"] > 0 and outcomes["decoded"] > 0
+
+
+def test_structural_errors_name_the_problem():
+    schema = _schema(law=False)
+    hdr = PacketHeader(7, 0.0, 0.0, 0.0, 0.0)
+    forge = lambda msgs: codec.encode_packet(hdr, msgs)  # noqa: E731
+    cases = {
+        "no message of this swarm": [("7lambda", 1.0)],
+        "not a float": [("7floatcounter", 1)],
+        "not a robot of this swarm": [("12345floatcounter", 1.0)],
+        "neighbour list": [("7secondhop", ",,01")],
+        "filler": [("v", "x")],
+    }
+    for why, msgs in cases.items():
+        with pytest.raises(CorruptPacketError, match=why):
+            wire.decode_packet_bytes(forge(msgs), INDEX, schema)
+    with pytest.raises(wire.UnknownRobotError):
+        wire.decode_packet_bytes(
+            codec.encode_packet(PacketHeader(77, 0, 0, 0, 0), []), INDEX, schema
+        )
+    law = _schema()
+    for why, msgs in {
+        "non-canonical": [("lambda", b"\x7f\x80\x00\x01")],  # a signalling NaN
+        "whole float32": [("lambda", b"\x00\x00\x00")],
+        "entries, chunks carry": [("nbrs", CHUNK_LAYOUT.encode(np.tile([1, 2.0, 0.5], (13, 1))))],
+        "not a robot": [("lflood", FLOOD_LAYOUT.encode([[77, 1, 0.0, 0.0]]))],
+    }.items():
+        with pytest.raises(CorruptPacketError, match=why):
+            wire.decode_packet_bytes(forge(msgs), INDEX, law)
+    buzz = _schema(compact=False, record_layout=None, chunk_layout=None)
+    for why, msgs in {
+        "keys are not 0, 1": [("lambda", {1: 1.0})],
+        "not all floats": [("lambda", {0: 1})],
+        "epoch": [("7lflood", {0: 0.5, 1: 1.0})],
+    }.items():
+        with pytest.raises(CorruptPacketError, match=why):
+            wire.decode_packet_bytes(forge(msgs), INDEX, buzz)
+
+
+def test_schema_of_the_engine_matches_its_programs():
+    ghedini, field, script = capture("ghedini"), capture("field"), capture("script")
+    assert ghedini.schema.law and ghedini.schema.compact and not ghedini.schema.traffic
+    assert ghedini.schema.record_layout == ghedini.engine.law.record_layout()
+    assert field.schema.traffic and not field.schema.law and not field.schema.user
+    assert script.schema == WireSchema(user=True)
+    assert SUFFIX[K.ESTIMATE] == "lambda"  # the topics the sizes count
