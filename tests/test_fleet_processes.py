@@ -16,13 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-import pytest
 
 from swarmlink.analysis import analyze
 from swarmlink.fleet.launch import run_fleet
 from swarmlink.sim.scenario import load_scenario
-
-pytestmark = pytest.mark.timeout(240) if hasattr(pytest.mark, "timeout") else []
 
 FLEET = [
     "robots.count=3",
@@ -101,8 +98,11 @@ def test_a_world_restart_does_not_crash_the_nodes(tmp_path):
         time.sleep(1.0)
         procs.start_world()
         ok = ground.wait_until(
-            lambda s: len(s) == 3 and all(v["in_air"] for v in s.values())
-            and all(time.monotonic() - v["received_s"] < 1.0 for v in s.values()),
+            lambda s: (
+                len(s) == 3
+                and all(v["in_air"] for v in s.values())
+                and all(time.monotonic() - v["received_s"] < 1.0 for v in s.values())
+            ),
             40.0,
         )
         events["back"] = ok is not None

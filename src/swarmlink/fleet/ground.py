@@ -35,7 +35,8 @@ class GroundStation:
 
         transport = UdpTransport(port=port)
         return cls(
-            PacketLink(transport, load_swarm_key(key_file), control.GROUND_ID), transport.port
+            PacketLink(transport, load_swarm_key(key_file), control.GROUND_ID, check_sender=False),
+            transport.port,
         )
 
     def set_nodes(self, control_ports: dict[int, int], host: str = "127.0.0.1") -> None:
@@ -55,10 +56,19 @@ class GroundStation:
                 doc["received_s"] = time.monotonic()
                 self.status[int(got.sender_id)] = doc
 
-    def wait_until(self, predicate: Callable[[dict], bool], timeout_s: float) -> float | None:
-        """Poll until ``predicate(status)`` holds; the time it took, or None on timeout."""
+    def wait_until(
+        self,
+        predicate: Callable[[dict], bool],
+        timeout_s: float,
+        abort: Callable[[], None] | None = None,
+    ) -> float | None:
+        """Poll until ``predicate(status)`` holds; the time it took, or None on timeout.
+
+        ``abort()`` runs between polls (it raises to give up early)."""
         start = time.monotonic()
         while time.monotonic() - start < timeout_s:
+            if abort is not None:
+                abort()
             self.poll(0.1)
             if self.status and predicate(self.status):
                 return time.monotonic() - start

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute
 import pyarrow.parquet as pq
 
 from swarmlink.errors import SwarmlinkError
@@ -136,7 +137,10 @@ def node_main(
     control = None
     if ground is not None or control_port:
         control = PacketLink(
-            UdpTransport(port=control_port, peers=[ground] if ground else []), key, robot_id
+            UdpTransport(port=control_port, peers=[ground] if ground else []),
+            key,
+            robot_id,
+            check_sender=False,
         )
     node = Node(
         scenario,
@@ -252,6 +256,25 @@ class FleetProcesses:
             self.world.kill()
             self.world.wait()
 
+    def check_alive(self) -> None:
+        """SwarmlinkError naming a process that exited on its own, with its last line."""
+        named = {f"node {rid}": p for rid, p in self.nodes.items()}
+        if self.world is not None:
+            named["world"] = self.world
+        for name, proc in named.items():
+            code = proc.poll()
+            if code is not None and code != 0:
+                log = (
+                    self.out
+                    / "logs"
+                    / ("world.log" if name == "world" else f"{name.replace(' ', '-')}.log")
+                )
+                lines = (
+                    log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+                )
+                last = lines[-1] if lines else "(no output)"
+                raise SwarmlinkError(f"fleet: {name} exited with status {code}: {last}")
+
     def stop(self, grace_s: float = 15.0) -> None:
         procs = [p for p in self.nodes.values() if p.poll() is None]
         for p in procs:
@@ -327,7 +350,12 @@ def assemble_run_directory(out: Path, scenario: Scenario, summary: dict[str, Any
                 shutil.copyfile(log, target)
         radio = node_dir / "radio.parquet"
         if radio.is_file():
-            table = pq.read_table(radio)
+            try:
+                table = pq.read_table(radio)
+            except (OSError, pa.ArrowInvalid):
+                # A node killed with SIGKILL leaves its last Parquet file unfinished.
+                summary.setdefault("unreadable_node_logs", []).append(str(radio.relative_to(out)))
+                continue
             mask = pa.compute.equal(table["robot"], robot)
             radio_parts.append(table.filter(mask))
     if radio_parts:
@@ -366,6 +394,7 @@ def run_fleet(
             airborne_at = ground.wait_until(
                 lambda s: all(v.get("in_air") for v in s.values()) and len(s) == len(procs.ids),
                 takeoff_timeout_s,
+                abort=procs.check_alive,
             )
             if airborne_at is None:
                 raise SwarmlinkError(

@@ -328,9 +328,12 @@ class Node:
         self.recorder = None
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
-            quiet = scenario.model_copy(deep=True)
-            quiet.logging.truth = False  # the world records the truth
-            quiet.logging.every_n_steps = 1_000_000_000  # no oracle λ2 in a node
+            from swarmlink.sim.scenario import apply_overrides
+
+            # The world records the truth; a node computes no oracle λ2.
+            quiet = apply_overrides(
+                scenario, ["logging.truth=false", "logging.every_n_steps=1000000000"]
+            )
             self.recorder = _Recorder(quiet, self.engine, out_dir)
         self.control = "running" if autostart else "idle"
         self.control_link = control_link
@@ -505,7 +508,7 @@ class Node:
 
             self.control_link.send_packet(control.encode(self.status(now)))
             self.next_status_s = now + 0.5
-        if self.stats.steps % max(int(round(1.0 / self.period_s)), 1) == 0:
+        if self.stats.steps % max(round(1.0 / self.period_s), 1) == 0:
             self.autopilot.heartbeat()
         self.stats.steps += 1
 

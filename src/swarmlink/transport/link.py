@@ -36,6 +36,9 @@ class PacketLink:
         component_id: MAVLink component id of this process.
         max_future_s, max_past_s: the verifier's clock bounds (see :class:`Verifier`).
         clock: Unix time in seconds, for signing and verifying.
+        check_sender: packets are field packets whose header names the robot (the
+            framer and verifier check it); False for other payloads (the ground link's
+            JSON).
     """
 
     def __init__(
@@ -48,10 +51,19 @@ class PacketLink:
         max_future_s: float | None = DEFAULT_MAX_FUTURE_S,
         max_past_s: float | None = DEFAULT_MAX_PAST_S,
         clock: Callable[[], float] = time.time,
+        check_sender: bool = True,
     ) -> None:
         self.transport = transport
-        self.framer = Framer(key, robot_id, component_id=component_id, clock=clock)
-        self.verifier = Verifier(key, max_future_s=max_future_s, max_past_s=max_past_s, clock=clock)
+        self.framer = Framer(
+            key, robot_id, component_id=component_id, clock=clock, check_sender=check_sender
+        )
+        self.verifier = Verifier(
+            key,
+            max_future_s=max_future_s,
+            max_past_s=max_past_s,
+            clock=clock,
+            check_sender=check_sender,
+        )
         #: Genuine frames of this very robot and component that came back (an echo of
         #: the medium); not returned by :meth:`receive_packets`.
         self.own_frames = 0
