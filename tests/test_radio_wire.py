@@ -137,11 +137,8 @@ def test_decoded_values_are_what_the_simulators_receivers_got(name):
         for m in range(inbox.count):
             got, j = by_ref[int(inbox.ref[m])]
             nv = int(inbox.n_values[m])
-            assert (got.kind[j], got.origin[j], got.epoch[j]) == (
-                inbox.kind[m],
-                inbox.origin[m],
-                inbox.epoch[m],
-            )
+            fields = ("sender", "kind", "origin", "epoch", "n_values", "size")
+            assert [getattr(got, f)[j] for f in fields] == [getattr(inbox, f)[m] for f in fields]
             assert np.array_equal(got.values[j, :nv], inbox.values[m, :nv], equal_nan=True)
             checked += 1
     assert checked > 100
