@@ -163,6 +163,8 @@ class FleetResult:
     out_dir: Path
     summary: dict[str, Any]
     nodes: dict[int, dict[str, Any]] = field(default_factory=dict)
+    #: Each node's loop start times (system monotonic clock, s).
+    ticks_s: dict[int, list[float]] = field(default_factory=dict)
 
 
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
@@ -382,6 +384,7 @@ def run_fleet(
     scenario_path.write_text(scenario_to_toml(scenario), encoding="utf-8")
     flight_s = scenario.duration_s if duration_s is None else duration_s
     start = time.monotonic()
+    flight_start = flight_end = None
     with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
         env = fleet_key_env(Path(tmp))
         ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
@@ -403,16 +406,20 @@ def run_fleet(
                 )
             if on_airborne is not None:
                 on_airborne(procs, ground)
+            flight_start = time.monotonic()
             ground.watch(flight_s, live=live)
+            flight_end = time.monotonic()
             ground.send("land")
             ground.wait_until(lambda s: not any(v.get("in_air") for v in s.values()), 30.0)
         finally:
             procs.stop()
             ground.close()
-    nodes = {}
+    nodes, ticks = {}, {}
     for robot_id in procs.ids:
         for path in sorted((out / "nodes").glob(f"{robot_id}*/node.json")):
-            nodes.setdefault(robot_id, json.loads(path.read_text()))
+            doc = json.loads(path.read_text())
+            ticks.setdefault(robot_id, []).extend(doc.pop("ticks_monotonic_s", []))
+            nodes.setdefault(robot_id, doc)
     summary = {
         "scenario": scenario.name,
         "kind": "fleet",
@@ -420,11 +427,12 @@ def run_fleet(
         "flight_s": flight_s,
         "wall_s": time.monotonic() - start,
         "robot_ids": procs.ids,
+        "flight_window_monotonic_s": [flight_start, flight_end],
         "nodes": nodes,
         "ground": ground.summary(),
     }
     assemble_run_directory(out, scenario, summary)
-    return FleetResult(out, summary, nodes)
+    return FleetResult(out, summary, nodes, ticks)
 
 
 # ------------------------------------------------------------------------- entry point

@@ -249,6 +249,8 @@ class NodeStats:
     robot_id: int
     steps: int = 0
     loop_periods_s: list[float] = field(default_factory=list)
+    #: Monotonic clock (system-wide) at every loop start: lets a benchmark keep a window.
+    ticks_s: list[float] = field(default_factory=list)
     late_steps: int = 0
     packets_sent: int = 0
     bytes_sent: int = 0
@@ -278,6 +280,7 @@ class NodeStats:
             "cpu_s": self.cpu_s,
             "wall_s": self.wall_s,
             "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else None,
+            "ticks_monotonic_s": [round(t, 6) for t in self.ticks_s],
         }
 
 
@@ -526,6 +529,7 @@ class Node:
                 tick = self.clock()
                 if last is not None:
                     self.stats.loop_periods_s.append(tick - last)
+                self.stats.ticks_s.append(tick)
                 last = tick
                 self.step()
                 next_tick += self.period_s

@@ -1,0 +1,119 @@
+"""Robot processes at 10 Hz: loop timing, node → node latency and CPU per node.
+
+For each fleet size N: ``swarmlink fleet`` of ``ghedini-2017`` with N robots (a fresh
+connected uniform layout, the arena scaled to keep Ghedini's density), its flooded-state
+λ2 estimator and the law, over UDP on loopback with signed MAVLink 2 frames — a world
+process, N node processes and the ground station, all on this machine. Measured over
+the flight window only (every vehicle airborne, ``--flight`` seconds):
+
+* loop period deviation |T − 100 ms| / 100 ms: median and p99 over every node's loops
+  (the field's Buzz loop deviated ≤ 1 %);
+* late loops: loops that started after their successor's slot (the node skips, as Buzz);
+* packet latency node → node: receipt time − signing time (wall clock), median and p99.
+  It includes the radio model's own delay (the world forwards a frame at its modelled
+  delivery time: airtime of the frame, ~20–60 ms here) and the world's 50 Hz physics
+  step, so it is an upper bound on the transport's share;
+* CPU per node: process CPU time / wall time, mean over nodes;
+* start-up: from launch until every vehicle was airborne.
+
+Usage: ``python benchmarks/fleet.py [--sizes 10 20 50] [--flight 20] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarmlink.fleet.launch import run_fleet
+from swarmlink.sim.scenario import load_scenario
+
+GHEDINI_AREA_PER_ROBOT_M2 = 50.0 * 50.0 / 20
+
+
+def scenario_for(n: int, flight_s: float):
+    side = math.sqrt(GHEDINI_AREA_PER_ROBOT_M2 * n)
+    return load_scenario(
+        "ghedini-2017",
+        [
+            f"robots.count={n}",
+            "robots.init='uniform'",
+            "robots.require_connected=true",
+            f"robots.arena_m=[{side:.1f}, {side:.1f}]",
+            "robots.altitude_m=3.0",
+            f"duration_s={flight_s}",
+        ],
+    )
+
+
+def measure(n: int, flight_s: float) -> dict:
+    sc = scenario_for(n, flight_s)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.monotonic()
+        result = run_fleet(sc, Path(tmp) / "fleet", duration_s=flight_s, takeoff_timeout_s=300.0)
+        wall = time.monotonic() - start
+        lo, hi = result.summary["flight_window_monotonic_s"]
+        periods, late = [], 0
+        for ticks in result.ticks_s.values():
+            t = np.asarray(sorted(ticks))
+            t = t[(t >= lo) & (t <= hi)]
+            if t.size > 1:
+                p = np.diff(t)
+                periods.append(p)
+                late += int(np.count_nonzero(p > 0.15))
+        period = 1.0 / sc.loop_rate_hz
+        dev = np.abs(np.concatenate(periods) - period) / period if periods else np.zeros(0)
+        nodes = result.nodes.values()
+        lat_med = [v["latency_median_s"] for v in nodes if v["latency_median_s"] is not None]
+        lat_p99 = [v["latency_p99_s"] for v in nodes if v["latency_p99_s"] is not None]
+        cpu = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
+        received = sum(v["packets_received"] for v in nodes)
+        return {
+            "nodes": n,
+            "flight_s": flight_s,
+            "loops_measured": int(dev.size),
+            "loop_deviation_median": float(np.median(dev)) if dev.size else None,
+            "loop_deviation_p99": float(np.quantile(dev, 0.99)) if dev.size else None,
+            "late_loops": late,
+            "latency_median_ms": 1e3 * float(np.median(lat_med)) if lat_med else None,
+            "latency_p99_ms": 1e3 * float(np.max(lat_p99)) if lat_p99 else None,
+            "cpu_per_node": float(np.mean(cpu)) if cpu else None,
+            "packets_received": received,
+            "startup_s": wall - flight_s,
+            "wall_s": wall,
+            "cores": os.cpu_count(),
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 50])
+    parser.add_argument("--flight", type=float, default=20.0, help="flight window, s")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    rows = [measure(n, args.flight) for n in args.sizes]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(
+        f"{'nodes':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
+        f"{'lat p99':>8} {'CPU/node':>8} {'start s':>7}"
+    )
+    for r in rows:
+        print(
+            f"{r['nodes']:>5} {r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
+            f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "
+            f"{r['cpu_per_node']:>8.1%} {r['startup_s']:>7.1f}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
