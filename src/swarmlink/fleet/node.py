@@ -91,6 +91,8 @@ class NodeEngine(Engine):
         self.last_velocity: NDArray[np.float64] | None = None
         self.packets_sent = 0
         self.bytes_sent = 0
+        self.wire_errors = 0
+        self.last_wire_error: str | None = None
         if self.script is not None:
             raise ValueError("user scripts do not run in robot processes yet (mode = 'script')")
         self.wire_schema = wire.WireSchema.for_engine(self)
@@ -134,10 +136,17 @@ class NodeEngine(Engine):
                 altitude_m=float(alt),
                 packet_number=int(self.stack_state.counters.packets_sent[me]) % 65536,
             )
-            data = wire.encode_packet_bytes(header, rows, self.wire_schema)
-            self.send_packet(data)
-            self.packets_sent += 1
-            self.bytes_sent += len(data)
+            try:
+                data = wire.encode_packet_bytes(header, rows, self.wire_schema)
+            except wire.WireError as exc:
+                # A row the wire cannot carry at its charged size (e.g. NaN in a Buzz
+                # float table): the packet is lost, counted, and its reason kept.
+                self.wire_errors += 1
+                self.last_wire_error = str(exc)
+            else:
+                self.send_packet(data)
+                self.packets_sent += 1
+                self.bytes_sent += len(data)
         z = np.zeros(0, dtype=np.int64)
         return z, z, np.zeros(0), np.zeros(0, dtype=bool)
 
@@ -550,6 +559,8 @@ class Node:
 
     def close(self) -> None:
         self.stats.packets_sent = self.engine.packets_sent
+        if self.engine.wire_errors:
+            self.stats.rejected["unsendable"] = self.engine.wire_errors
         self.stats.bytes_sent = self.engine.bytes_sent
         self.stats.rejected.update({k: v for k, v in self.link.counters.as_dict().items() if v})
         if self.recorder is not None:
