@@ -98,7 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--flight", type=float, default=20.0, help="flight window, s")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    rows = [measure(n, args.flight) for n in args.sizes]
+    rows = []
+    for n in args.sizes:
+        try:
+            rows.append(measure(n, args.flight))
+        except Exception as exc:  # e.g. the vehicles never all airborne: report it
+            rows.append({"nodes": n, "flight_s": args.flight, "error": str(exc)})
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
@@ -107,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{'lat p99':>8} {'CPU/node':>8} {'start s':>7}"
     )
     for r in rows:
+        if "error" in r:
+            print(f"{r['nodes']:>5} failed: {r['error']}")
+            continue
         print(
             f"{r['nodes']:>5} {r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
             f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "

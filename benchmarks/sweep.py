@@ -11,9 +11,10 @@ figures are what a user of ``swarmlink sweep failure-study`` gets. For each work
   folder — expansion of the spec, the Parquet parts, the manifest, included;
 * ``sweep dask``: the same with a Dask LocalCluster (its start-up included).
 
-``overhead`` = wall / bare-pool wall − 1 at the same worker count. Usage::
+``overhead`` = wall / bare-pool wall − 1 at the same worker count, on the medians of
+``--repeat`` interleaved repetitions. Usage::
 
-    python benchmarks/sweep.py [--runs 24] [--workers 1 2] [--json]
+    python benchmarks/sweep.py [--runs 24] [--workers 1 2] [--repeat 3] [--json]
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -57,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=24)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument(
+        "--repeat", type=int, default=3, help="runs of each engine, interleaved; the median"
+    )
     parser.add_argument("--json", action="store_true", help="print JSON rows instead")
     args = parser.parse_args(argv)
 
@@ -71,22 +76,27 @@ def main(argv: list[str] | None = None) -> int:
     chosen = expand(spec, path)
     rows = []
     for workers in args.workers:
-        base = bare_pool(chosen, workers, spec)
-        rows.append(_row("bare pool", workers, len(chosen), base, base))
-        for executor in ("local", "dask"):
-            with tempfile.TemporaryDirectory() as tmp:
-                start = time.perf_counter()
-                result = run_sweep(
-                    spec,
-                    spec_path=path,
-                    out_dir=Path(tmp) / "s",
-                    executor=executor,
-                    workers=workers,
-                    progress=False,
-                )
-                wall = time.perf_counter() - start
-            assert result.ran == len(chosen) and result.failed == 0
-            rows.append(_row(f"sweep {executor}", workers, len(chosen), wall, base))
+        walls: dict[str, list[float]] = {"bare pool": [], "sweep local": [], "sweep dask": []}
+        # Interleaved repeats: this machine's speed drifts by tens of percent over minutes.
+        for _ in range(args.repeat):
+            walls["bare pool"].append(bare_pool(chosen, workers, spec))
+            for executor in ("local", "dask"):
+                with tempfile.TemporaryDirectory() as tmp:
+                    start = time.perf_counter()
+                    result = run_sweep(
+                        spec,
+                        spec_path=path,
+                        out_dir=Path(tmp) / "s",
+                        executor=executor,
+                        workers=workers,
+                        progress=False,
+                    )
+                    walls[f"sweep {executor}"].append(time.perf_counter() - start)
+                assert result.ran == len(chosen) and result.failed == 0
+        base = statistics.median(walls["bare pool"])
+        for engine, values in walls.items():
+            rows.append(_row(engine, workers, len(chosen), statistics.median(values), base))
+            rows[-1]["wall_s_all"] = values
     if args.json:
         print(json.dumps(rows, indent=1))
     else:

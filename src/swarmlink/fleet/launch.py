@@ -167,16 +167,22 @@ class FleetResult:
     ticks_s: dict[int, list[float]] = field(default_factory=dict)
 
 
-def _spawn(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
+#: Node processes run this much nicer than the world: the world stands in for physics
+#: and the air, which no robot's load slows down on a real field.
+NODE_NICENESS = 10
+
+
+def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -> subprocess.Popen:
     log.parent.mkdir(parents=True, exist_ok=True)
-    handle = open(log, "wb")
-    return subprocess.Popen(
-        [sys.executable, "-m", "swarmlink.fleet.launch", *args],
-        env=env,
-        stdout=handle,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    with open(log, "wb") as handle:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "swarmlink.fleet.launch", *args],
+            env=env,
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=(lambda: os.nice(niceness)) if niceness else None,
+        )
 
 
 class FleetProcesses:
@@ -244,7 +250,7 @@ class FleetProcesses:
         if not self.autostart:
             args.append("--no-autostart")
         self.nodes[robot_id] = _spawn(
-            args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log"
+            args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log", NODE_NICENESS
         )
 
     def kill_node(self, robot_id: int) -> None:
@@ -400,9 +406,12 @@ def run_fleet(
                 abort=procs.check_alive,
             )
             if airborne_at is None:
+                silent = [r for r in procs.ids if r not in ground.status]
+                grounded = [r for r, v in ground.status.items() if not v.get("in_air")]
                 raise SwarmlinkError(
-                    f"fleet: not every vehicle was airborne after {takeoff_timeout_s:g} s "
-                    f"(logs in {out / 'logs'})"
+                    f"fleet: not every vehicle was airborne after {takeoff_timeout_s:g} s: "
+                    f"{len(silent)} never reported ({silent[:8]}), {len(grounded)} on the "
+                    f"ground ({grounded[:8]}); logs in {out / 'logs'}"
                 )
             if on_airborne is not None:
                 on_airborne(procs, ground)

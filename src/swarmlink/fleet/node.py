@@ -347,6 +347,14 @@ class Node:
                 scenario, ["logging.truth=false", "logging.every_n_steps=1000000000"]
             )
             self.recorder = _Recorder(quiet, self.engine, out_dir)
+            # Its radio rows would cover every robot of the swarm, 49 of 50 of them
+            # placeholders: the node keeps its own row per step instead (_radio_row).
+            if self.recorder.radio is not None:
+                self.recorder.radio.close()
+            self.recorder.radio = self.recorder.links = None
+            for name in ("radio.parquet", "links.parquet"):
+                (out_dir / name).unlink(missing_ok=True)
+        self.radio_rows: list[dict[str, int]] = []
         self.control = "running" if autostart else "idle"
         self.control_link = control_link
         self.air_transport = air_transport  # re-registers with a restarted world
@@ -470,6 +478,28 @@ class Node:
             elif cmd == "status":
                 self.next_status_s = 0.0
 
+    def _radio_row(self, rec) -> None:
+        me, pack = self.index, rec.pack
+        self.radio_rows.append(
+            {
+                "step": int(rec.step),
+                "robot": int(self.scenario.robot_ids[me]),
+                "transmitted": bool(pack.transmitted[me]),
+                "n_messages": int(pack.n_messages[me]),
+                "payload_bytes": int(pack.payload_bytes[me]),
+                "frame_bytes": int(pack.frame_bytes[me]),
+                "queue_length": int(pack.queue_length[me]),
+                "queue_bytes": int(pack.queue_bytes[me]),
+                "rejected_oversize": int(rec.enqueue_rejected[me]),
+                "dropped_queue_full": int(rec.enqueue_dropped[me]),
+                "packets_received": int(np.count_nonzero(rec.packets_receiver == me)),
+                "messages_received": int(np.count_nonzero(rec.inbox_receiver == me)),
+                # The air is the world's: a node knows what it sent, not who heard it.
+                "links_attempted": 0,
+                "links_delivered": 0,
+            }
+        )
+
     def status(self, now_s: float) -> dict[str, Any]:
         """What the ground station shows for this robot."""
         me = self.index
@@ -514,6 +544,7 @@ class Node:
         self.last_rec = rec
         if self.recorder is not None:
             self.recorder.record(rec)
+            self._radio_row(rec)
         self._fly(now)
         if self.control_link is not None and now >= self.next_status_s:
             from swarmlink.fleet import control
@@ -565,6 +596,14 @@ class Node:
         self.stats.rejected.update({k: v for k, v in self.link.counters.as_dict().items() if v})
         if self.recorder is not None:
             self.recorder.close()
+            if self.radio_rows:
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+
+                from swarmlink.logs.rundir import RADIO_SCHEMA
+
+                table = pa.Table.from_pylist(self.radio_rows).cast(RADIO_SCHEMA)
+                pq.write_table(table, self.out_dir / "radio.parquet")
         if self.control_link is not None:
             self.control_link.close()
         self.link.close()
