@@ -15,6 +15,7 @@ import pytest
 
 from swarmlink import geo
 from swarmlink.fleet.node import NodeEngine, ReceivedPacket
+from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import wire
 from swarmlink.sim.build import build_engine, true_graph_range_m
 from swarmlink.sim.engine import integrate_positions
@@ -22,7 +23,7 @@ from swarmlink.sim.scenario import load_scenario
 
 SCENARIO = [
     "duration_s=4",
-    "robots.loop_phase='aligned'",
+    "robots.loop_phase='random'",  # distinct arrival times: the order is the air's, not a tie
     "robots.period_jitter_s=0.0",
     "radio.channel.kind='ideal'",
 ]
@@ -49,10 +50,13 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
         engine.attach(i, lambda data, i=i: outbox.append((i, data)), sc.robots.geo_origin)
         nodes.append(engine)
     positions = sim.positions.copy()
+    sent_from = positions.copy()  # positions when last step's packets went out
     range_m = true_graph_range_m(sc)
-    steps = int(round(sc.duration_s * sc.loop_rate_hz))
+    steps = round(sc.duration_s * sc.loop_rate_hz)
+    waiting: list[tuple[int, int, ReceivedPacket]] = []  # (deliver step, receiver, packet)
     for k in range(steps):
-        # The air: last step's packets to every robot in range, at the simulator's delay.
+        # The air: last step's packets to every robot in range, delivered at the step the
+        # simulator's latency model gives (each robot ticks at its own phase).
         sent, outbox[:] = list(outbox), []
         for sender, data in sent:
             decoded = wire.decode_packet_bytes(data, index_of, nodes[0].wire_schema)
@@ -62,16 +66,28 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
                 np.array([h.latitude_deg, h.longitude_deg, h.altitude_m]), *sc.robots.geo_origin
             )
             for rx in range(n):
-                d = np.linalg.norm(positions[rx, :2] - positions[sender, :2])
+                d = np.linalg.norm(sent_from[rx, :2] - sent_from[sender, :2])
                 if rx != sender and d <= range_m:
-                    nodes[rx].pending.append(
-                        ReceivedPacket(sender, h.send_time_s + delay, h.send_time_s, len(data),
-                                       h.packet_number, pos, decoded.messages)
+                    step = radio_latency.delivery_step(
+                        h.send_time_s, delay, sim.phase_s[rx], sim.period_s
                     )
+                    packet = ReceivedPacket(
+                        sender,
+                        h.send_time_s + delay,
+                        h.send_time_s,
+                        len(data),
+                        h.packet_number,
+                        pos,
+                        decoded.messages,
+                    )
+                    waiting.append((max(int(step), k), rx, packet))
+        for item in [w for w in waiting if w[0] == k]:
+            nodes[item[1]].pending.append(item[2])
+        waiting = [w for w in waiting if w[0] > k]
         rec = sim.step()
         for i, node in enumerate(nodes):
             node.positions = np.where(np.arange(n)[:, None] == i, positions, node.positions)
-            node.clock_s = k * node.period_s
+            node.clock_s = float(sim.phase_s[i]) + k * node.period_s
             node_rec = node.step()
             mine = node_rec.table.receiver == i
             theirs = rec.table.receiver == i
@@ -83,6 +99,7 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
                 a = node.last_law_output.lambda2_estimate[i]
                 b = sim.last_law_output.lambda2_estimate[i]
                 assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, rel=1e-6, abs=1e-9)
+        sent_from = positions.copy()
         # Each node moves its own body with the velocity its law commanded.
         for i, node in enumerate(nodes):
             if node.last_velocity is not None:

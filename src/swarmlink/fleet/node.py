@@ -421,7 +421,8 @@ class Node:
 
     def _fly(self, now_s: float) -> None:
         ap = self.autopilot
-        wants_air = self.control in ("running", "takeoff", "stopped")
+        # "stopped" holds a flying vehicle where it is and leaves a landed one landed.
+        wants_air = self.control in ("running", "takeoff")
         if self.control == "landing":
             if ap.in_air and now_s >= self.next_command_s:
                 ap.land()
