@@ -266,7 +266,11 @@ def analyze(
     from swarmlink.analysis import print_summary
     from swarmlink.sweep.store import MANIFEST
 
-    if (directory / MANIFEST).is_file():
+    try:
+        is_sweep = (directory / MANIFEST).is_file()
+    except OSError:  # a path the OS refuses: the log reader's error says so
+        is_sweep = False
+    if is_sweep:
         from swarmlink.sweep.report import write_sweep_report
 
         _print_sweep_report(write_sweep_report(directory, out, figures=not no_figures))
