@@ -594,7 +594,9 @@ class Node:
         if self.engine.wire_errors:
             self.stats.rejected["unsendable"] = self.engine.wire_errors
         self.stats.bytes_sent = self.engine.bytes_sent
-        self.stats.rejected.update({k: v for k, v in self.link.counters.as_dict().items() if v})
+        self.stats.rejected.update(
+            {k: v for k, v in self.link.counters.as_dict().items() if v and k != "accepted"}
+        )
         if self.recorder is not None:
             self.recorder.close()
             if self.radio_rows:
