@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute
 import pyarrow.parquet as pq
@@ -202,10 +201,9 @@ class FleetProcesses:
         self.out = out
         self.env = env
         self.ids = [int(r) for r in scenario.robot_ids]
-        self.air_port, self.mav_base = free_ports(1)[0], 0
-        ports = free_ports(len(scenario.robot_ids) + 1)
+        self.air_port, *control = free_ports(len(self.ids) + 1)
         self.mav_base = _contiguous_base(len(self.ids))
-        self.control_ports = dict(zip(self.ids, ports[1:], strict=True))
+        self.control_ports = dict(zip(self.ids, control, strict=True))
         self.ground_port = ground_port
         self.autostart = autostart
         self.world: subprocess.Popen | None = None
@@ -494,6 +492,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-
-
-_ = np  # numpy is used by callers through this module's types

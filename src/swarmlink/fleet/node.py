@@ -346,14 +346,8 @@ class Node:
             quiet = apply_overrides(
                 scenario, ["logging.truth=false", "logging.every_n_steps=1000000000"]
             )
-            self.recorder = _Recorder(quiet, self.engine, out_dir)
-            # Its radio rows would cover every robot of the swarm, 49 of 50 of them
-            # placeholders: the node keeps its own row per step instead (_radio_row).
-            if self.recorder.radio is not None:
-                self.recorder.radio.close()
-            self.recorder.radio = self.recorder.links = None
-            for name in ("radio.parquet", "links.parquet"):
-                (out_dir / name).unlink(missing_ok=True)
+            # Its radio rows are its own (_radio_row), not the whole swarm's placeholders.
+            self.recorder = _Recorder(quiet, self.engine, out_dir, swarm_streams=False)
         self.radio_rows: list[dict[str, int]] = []
         self.control = "running" if autostart else "idle"
         self.control_link = control_link

@@ -45,7 +45,16 @@ class RunResult:
 class _Recorder:
     """Turns step records into the run directory's files and the summary's tallies."""
 
-    def __init__(self, scenario: Scenario, engine: Engine, out_dir: Path | None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        engine: Engine,
+        out_dir: Path | None,
+        *,
+        swarm_streams: bool = True,
+    ) -> None:
+        """``swarm_streams=False``: no radio.parquet / links.parquet rows (a robot process
+        keeps its own radio row: the streams would cover every robot of the swarm)."""
         self.sc = scenario
         self.engine = engine
         self.out = out_dir
@@ -76,8 +85,9 @@ class _Recorder:
         (out_dir / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         if scenario.logging.truth:
             self.truth = ParquetStream(out_dir / "truth.parquet", TRUTH_SCHEMA, chunk)
-        self.radio = ParquetStream(out_dir / "radio.parquet", RADIO_SCHEMA, chunk)
-        if engine.n <= _LINK_LOG_MAX_ROBOTS:
+        if swarm_streams:
+            self.radio = ParquetStream(out_dir / "radio.parquet", RADIO_SCHEMA, chunk)
+        if swarm_streams and engine.n <= _LINK_LOG_MAX_ROBOTS:
             self.links = ParquetStream(out_dir / "links.parquet", LINKS_SCHEMA, chunk)
         if scenario.logging.field_logs and engine.traffic is not None:
             self.field = field_logs.FieldLogWriter(out_dir / "field")

@@ -14,7 +14,13 @@ from typing import Any
 from swarmlink import __version__
 from swarmlink.errors import SwarmlinkWarning, SweepError, describe_exception
 from swarmlink.sweep.executors import ExecutorKind, check_executor, make_executor
-from swarmlink.sweep.runner import METRIC_NAMES, SERIES_METRICS, result_schema, run_point
+from swarmlink.sweep.runner import (
+    METRIC_NAMES,
+    SERIES_METRICS,
+    base_row,
+    result_schema,
+    run_point,
+)
 from swarmlink.sweep.spec import RunPoint, SweepSpec, expand
 from swarmlink.sweep.store import MANIFEST, ResultStore, read_manifest
 
@@ -121,17 +127,8 @@ def _manifest(
 
 
 def _error_row(point: RunPoint, exc: BaseException, spec: SweepSpec) -> dict[str, Any]:
-    row: dict[str, Any] = {
-        "run_key": point.run_key,
-        "point_index": point.point_index,
-        "seed_index": point.seed_index,
-        "seed": point.seed,
-        "label": point.label,
-        **point.params,
-        "status": "error",
-        "error": f"the run did not execute: {describe_exception(exc)}",
-        "wall_s": math.nan,
-    }
+    row = base_row(point, "error", f"the run did not execute: {describe_exception(exc)}")
+    row["wall_s"] = math.nan
     row.update({m: math.nan for m in spec.metrics or METRIC_NAMES})
     return row
 

@@ -159,7 +159,6 @@ class DaskExecutor(Executor):
 
         window = 4 * self.workers
         futures = {}
-        next_item = 0
 
         def submit(k: int):
             # pure=False: identical items (never in a sweep) would otherwise share a key.

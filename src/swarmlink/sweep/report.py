@@ -162,12 +162,26 @@ class SweepReport:
     extra_metrics: tuple[str, ...] = ()
 
 
-def _plot_metrics(table, x, panel, lines, out: Path, plotted=_PLOTTED) -> dict[str, Path]:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_metrics(table, x, panel, lines, out: Path, plotted=_PLOTTED) -> dict[str, Path]:
+    plt = _pyplot()
     figures: dict[str, Path] = {}
     panels = sorted(table[panel].unique()) if panel else [None]
     metrics = [(m, t) for m, t in plotted if m in table]
@@ -197,20 +211,12 @@ def _plot_metrics(table, x, panel, lines, out: Path, plotted=_PLOTTED) -> dict[s
                 ax.grid(alpha=0.3)
         axes[-1][c].set_xlabel(x)
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    path = out / "metrics_vs_x.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    figures["metrics_vs_x"] = path
+    figures["metrics_vs_x"] = _save(fig, out / "metrics_vs_x.png")
     return figures
 
 
 def _plot_series(frame, x, panel, lines, out: Path) -> dict[str, Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     figures: dict[str, Path] = {}
     if "series_time_s" not in frame or x is None:
         return figures
@@ -250,12 +256,8 @@ def _plot_series(frame, x, panel, lines, out: Path) -> dict[str, Path]:
                 ax.grid(alpha=0.3)
             axes[r][0].set_ylabel(title, fontsize=8)
         axes[0][0].legend(fontsize=7)
-        fig.tight_layout()
         name = series.removeprefix("series_") + "_over_time"
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        figures[name] = path
+        figures[name] = _save(fig, out / f"{name}.png")
     return figures
 
 

@@ -58,6 +58,20 @@ def _number(value: Any) -> float:
     return float(value)
 
 
+def base_row(point: RunPoint, status: str = "ok", error: str | None = None) -> dict[str, Any]:
+    """The columns of a row that name the run (its key, point, seed, parameters, status)."""
+    return {
+        "run_key": point.run_key,
+        "point_index": point.point_index,
+        "seed_index": point.seed_index,
+        "seed": point.seed,
+        "label": point.label,
+        **point.params,
+        "status": status,
+        "error": error,
+    }
+
+
 def run_point(
     point: RunPoint,
     *,
@@ -68,16 +82,7 @@ def run_point(
 ) -> dict[str, Any]:
     """Run one point and return its row (never raises for a failed run)."""
     start = time.perf_counter()
-    row: dict[str, Any] = {
-        "run_key": point.run_key,
-        "point_index": point.point_index,
-        "seed_index": point.seed_index,
-        "seed": point.seed,
-        "label": point.label,
-        **point.params,
-        "status": "ok",
-        "error": None,
-    }
+    row = base_row(point)
     keep = metrics if metrics is not None else METRIC_NAMES
     try:
         scenario = scenario_from_dict(tomllib.loads(point.scenario_toml))

@@ -53,11 +53,12 @@ def read_manifest(out_dir: Path) -> dict[str, Any]:
         raise SweepError(f"{path}: unreadable manifest ({exc})") from None
 
 
-def read_results(out_dir: Path, *, current_only: bool = True):
+def read_results(out_dir: Path, *, current_only: bool = True, columns: list[str] | None = None):
     """All rows of the sweep folder as a pandas DataFrame, one per run (latest row wins).
 
     ``current_only`` keeps the runs the manifest lists (a spec edited between resumes
-    may leave rows of runs it no longer has).
+    may leave rows of runs it no longer has). ``columns``: read only these (``run_key``,
+    ``point_index`` and ``seed_index`` are always read).
     """
     import pandas as pd
 
@@ -68,7 +69,10 @@ def read_results(out_dir: Path, *, current_only: bool = True):
     try:
         # Parts written by different versions may differ in columns: read their union.
         schema = pa.unify_schemas([pq.read_schema(p) for p in parts])
-        table = ds.dataset([str(p) for p in parts], schema=schema, format="parquet").to_table()
+        dataset = ds.dataset([str(p) for p in parts], schema=schema, format="parquet")
+        if columns is not None:
+            columns = list(dict.fromkeys(["run_key", "point_index", "seed_index", *columns]))
+        table = dataset.to_table(columns=columns)
     except (OSError, pa.ArrowInvalid) as exc:
         raise SweepError(f"{folder}: unreadable results ({exc})") from None
     frame = table.to_pandas()
@@ -109,7 +113,8 @@ class ResultStore:
 
     def finished_keys(self) -> set[str]:
         """Keys of runs that already have an ``ok`` row (what a resume skips)."""
-        frame = read_results(self.out, current_only=False)
+        # Only two columns: a resume must not load every finished run's time series.
+        frame = read_results(self.out, current_only=False, columns=["status"])
         if frame.empty:
             return set()
         return set(frame.loc[frame["status"] == "ok", "run_key"])
