@@ -243,7 +243,12 @@ class Autopilot:
                 elif kind == "HEARTBEAT":
                     self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 elif kind == "EXTENDED_SYS_STATE":
-                    self.in_air = m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+                    # A vehicle descending to land is still airborne: the fleet waits
+                    # for touchdown, not for the start of the descent.
+                    self.in_air = m.landed_state in (
+                        mavlink.MAV_LANDED_STATE_IN_AIR,
+                        mavlink.MAV_LANDED_STATE_LANDING,
+                    )
                 elif kind == "COMMAND_ACK":
                     self.acks.append((m.command, m.result))
 
