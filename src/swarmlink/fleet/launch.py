@@ -174,8 +174,13 @@ NODE_NICENESS = 10
 def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -> subprocess.Popen:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "wb") as handle:  # the child keeps its own copy of the descriptor
+        profile = []
+        if env.get("SWARMLINK_PROFILE_DIR"):
+            # Developers' hook (benchmarks/fleet.py --profile): cProfile every process.
+            out = Path(env["SWARMLINK_PROFILE_DIR"]) / f"{log.stem}.prof"
+            profile = ["-m", "cProfile", "-o", str(out)]
         return subprocess.Popen(
-            [sys.executable, "-m", "swarmlink.fleet.launch", *args],
+            [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args],
             env=env,
             stdout=handle,
             stderr=subprocess.STDOUT,
