@@ -238,3 +238,54 @@ def test_unwrap_limit_is_32768_steps():
     assert int(unwrap_u16((ref - 32768) % 65536, ref)) == ref + 32768
     assert int(unwrap_u16((ref - 32767) % 65536, ref)) == ref - 32767
     assert int(unwrap_u16(ref % 65536, ref)) == ref
+
+
+# --- the vectorized paths are the column-wise definitions -------------------------
+
+LAYOUTS = [POSITION, MIXED, float32_layout(3), RecordLayout(("u4", "f4", "i2"))]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(LAYOUTS), st.binary(max_size=60), st.data())
+def test_canonical_is_the_reencoding_check(layout, data, draw):
+    # Splice signalling and quiet NaN bit patterns into the float columns: random bytes
+    # rarely hit them, and they are what the check is about.
+    raw = bytearray(data[: len(data) - len(data) % layout.itemsize])
+    offsets = np.cumsum([0] + [{"u2": 2, "i2": 2, "u4": 4, "f4": 4}[c] for c in layout.columns])
+    for row in range(len(raw) // layout.itemsize):
+        for col, kind in enumerate(layout.columns):
+            if kind == "f4" and draw.draw(st.booleans()):
+                pattern = draw.draw(
+                    st.sampled_from([b"\x7f\x80\x00\x01", b"\xff\xa0\x00\x00", b"\x7f\xc0\x00\x00"])
+                )
+                at = row * layout.itemsize + int(offsets[col])
+                raw[at : at + 4] = pattern
+    raw = bytes(raw)
+    with np.errstate(invalid="ignore"):
+        rows = layout.decode(raw)
+        assert layout.canonical(raw) == (layout.encode(rows) == raw)
+    assert not layout.canonical(raw + b"\x00")  # not whole rows
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(LAYOUTS), st.data())
+def test_quantize_is_quantize_column_by_column(layout, draw):
+    n_rows = draw.draw(st.integers(0, 6))
+    column = {
+        "u2": st.integers(-5, 70_000).map(float) | st.floats(allow_nan=True),
+        "i2": st.integers(-40_000, 40_000).map(float),
+        "u4": st.integers(-1, 2**32).map(float),
+        "f4": floats,
+    }
+    vals = np.array(
+        [[draw.draw(column[c]) for c in layout.columns] for _ in range(n_rows)], dtype=np.float64
+    ).reshape(n_rows, layout.width)
+    try:
+        expected = np.column_stack(
+            [layout.quantize_column(i, vals[:, i]) for i in range(layout.width)]
+        ).reshape(n_rows, layout.width)
+    except ValueError:
+        with pytest.raises(ValueError, match="column"):
+            layout.quantize(vals)
+        return
+    np.testing.assert_array_equal(layout.quantize(vals), expected)

@@ -482,11 +482,7 @@ def _compact_rows(layout: RecordLayout, value: BuzzValue, what: str) -> NDArray[
         raise CorruptPacketError(f"{what}: expected non-empty binary rows")
     with np.errstate(invalid="ignore"):  # signalling NaNs (rejected just below)
         rows = layout.decode(value)
-    try:
-        canonical = layout.encode(rows) == value
-    except ValueError:
-        canonical = False
-    if not canonical:
+    if not layout.canonical(value):
         raise CorruptPacketError(f"{what}: rows no encoder emits (non-canonical)")
     return rows
 
