@@ -14,7 +14,12 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
   delivery time: airtime of the frame, ~20–60 ms here) and the world's 50 Hz physics
   step, so it is an upper bound on the transport's share;
 * CPU per node: process CPU time / wall time, mean over nodes;
-* start-up: from launch until every vehicle was airborne.
+* start-up: from launch until every vehicle was airborne;
+* loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
+  in the rest (autopilot, ground link, logs): the median over nodes of each node's median.
+
+``SWARMLINK_PROFILE_DIR=DIR`` runs every process under cProfile (``DIR/node-<id>.prof``,
+``DIR/world.prof``).
 
 Usage: ``python benchmarks/fleet.py [--sizes 10 20 50] [--flight 20] [--json]``.
 """
@@ -74,6 +79,10 @@ def measure(n: int, flight_s: float) -> dict:
         lat_med = [v["latency_median_s"] for v in nodes if v["latency_median_s"] is not None]
         lat_p99 = [v["latency_p99_s"] for v in nodes if v["latency_p99_s"] is not None]
         cpu = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
+        phases = {
+            k: [v["loop_phase_median_ms"][k] for v in nodes if v["loop_phase_median_ms"][k]]
+            for k in ("receive", "engine", "other")
+        }
         received = sum(v["packets_received"] for v in nodes)
         return {
             "nodes": n,
@@ -85,6 +94,8 @@ def measure(n: int, flight_s: float) -> dict:
             "latency_median_ms": 1e3 * float(np.median(lat_med)) if lat_med else None,
             "latency_p99_ms": 1e3 * float(np.max(lat_p99)) if lat_p99 else None,
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
+            # Median over nodes of each node's median loop phase (wall ms).
+            "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},
             "packets_received": received,
             "startup_s": wall - flight_s,
             "wall_s": wall,
@@ -109,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{'nodes':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
-        f"{'lat p99':>8} {'CPU/node':>8} {'start s':>7}"
+        f"{'lat p99':>8} {'CPU/node':>8} {'start s':>7}  loop ms: receive/engine/other"
     )
     for r in rows:
         if "error" in r:
@@ -118,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['nodes']:>5} {r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
             f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "
-            f"{r['cpu_per_node']:>8.1%} {r['startup_s']:>7.1f}"
+            f"{r['cpu_per_node']:>8.1%} {r['startup_s']:>7.1f}  "
+            + "/".join(f"{v:.2f}" if v else "-" for v in r["loop_phase_ms"].values())
         )
     return 0
 

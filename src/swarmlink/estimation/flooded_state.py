@@ -200,7 +200,22 @@ class FloodedState:
         )
 
     def _selection(self, state: FloodedStateState) -> tuple[NDArray, NDArray]:
-        """(robot, origin) pairs sent this step, grouped by robot, own record first."""
+        """(robot, origin) pairs sent this step, grouped by robot, own record first.
+
+        A pure function of the (immutable) state, asked twice per state — by
+        :meth:`outgoing` and by the next :meth:`step` — so the last answer is kept
+        (read-only arrays) for the state object it was computed from.
+        """
+        cached = getattr(self, "_selection_memo", None)
+        if cached is not None and cached[0] is state:
+            return cached[1], cached[2]
+        robot, origin = self._select(state)
+        robot.setflags(write=False)
+        origin.setflags(write=False)
+        self._selection_memo = (state, robot, origin)
+        return robot, origin
+
+    def _select(self, state: FloodedStateState) -> tuple[NDArray, NDArray]:
         n, span = state.n_local, state.id_span
         held = state.stamp >= 0
         own = np.zeros_like(held)

@@ -273,6 +273,11 @@ class NodeStats:
     rejected: dict[str, int] = field(default_factory=dict)
     cpu_s: float = 0.0
     wall_s: float = 0.0
+    #: Per loop, seconds of wall time in: receiving (verify + decode), the engine step,
+    #: and the rest of the loop (autopilot, ground link, logs).
+    phase_s: dict[str, list[float]] = field(
+        default_factory=lambda: {"receive": [], "engine": [], "other": []}
+    )
 
     def summary(self, period_s: float) -> dict[str, Any]:
         p = np.asarray(self.loop_periods_s)
@@ -294,6 +299,10 @@ class NodeStats:
             "cpu_s": self.cpu_s,
             "wall_s": self.wall_s,
             "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else None,
+            "loop_phase_median_ms": {
+                k: round(1e3 * float(np.median(v)), 4) if v else None
+                for k, v in self.phase_s.items()
+            },
             "ticks_monotonic_s": [round(t, 6) for t in self.ticks_s],
         }
 
@@ -531,16 +540,20 @@ class Node:
         }
 
     def step(self) -> None:
+        t0 = time.perf_counter()
         now = self.now_s()
         self.autopilot.poll(now)
         self._reregister(now)
         self._commands()
         before = self.stats.packets_received
+        t1 = time.perf_counter()
         self._receive(now)
         self._rx_window = [*self._rx_window[-19:], self.stats.packets_received - before]
         self._update_position()
         self.engine.clock_s = now
+        t2 = time.perf_counter()
         rec = self.engine.step()
+        t3 = time.perf_counter()
         self.last_rec = rec
         if self.recorder is not None:
             self.recorder.record(rec)
@@ -554,6 +567,10 @@ class Node:
         if self.stats.steps % max(round(1.0 / self.period_s), 1) == 0:
             self.autopilot.heartbeat()
         self.stats.steps += 1
+        phase = self.stats.phase_s
+        phase["receive"].append(t2 - t1)
+        phase["engine"].append(t3 - t2)
+        phase["other"].append(time.perf_counter() - t3 + (t1 - t0))
 
     def run(self, duration_s: float) -> dict[str, Any]:
         """Loop at the scenario's rate for ``duration_s`` (or until SIGTERM/stop)."""

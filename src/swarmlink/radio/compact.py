@@ -208,8 +208,8 @@ class RecordLayout:
         if len(data) % self.itemsize:
             return False
         plan = self._plan
-        if not plan.f4.size:
-            return True
+        if not plan.f4.size or (b"\x7f" not in data and b"\xff" not in data):
+            return True  # a float32 NaN starts with byte 0x7f or 0xff (big-endian)
         if plan.all_f4:
             bits = np.frombuffer(data, dtype=">u4")
         else:
