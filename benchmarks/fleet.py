@@ -9,7 +9,8 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 * loop period deviation |T − 100 ms| / 100 ms: median and p99 over every node's loops
   (the field's Buzz loop deviated ≤ 1 %);
 * late loops: loops that started after their successor's slot (the node skips, as Buzz);
-* packet latency node → node: receipt time − signing time (wall clock), median and p99.
+* packet latency node → node: receipt time − signing time (wall clock), median and p99
+  over every packet received in the flight window.
   It includes the radio model's own delay (the world forwards a frame at its modelled
   delivery time: airtime of the frame, ~20–60 ms here) and the world's 50 Hz physics
   step, so it is an upper bound on the transport's share;
@@ -76,8 +77,11 @@ def measure(n: int, flight_s: float) -> dict:
         period = 1.0 / sc.loop_rate_hz
         dev = np.abs(np.concatenate(periods) - period) / period if periods else np.zeros(0)
         nodes = result.nodes.values()
-        lat_med = [v["latency_median_s"] for v in nodes if v["latency_median_s"] is not None]
-        lat_p99 = [v["latency_p99_s"] for v in nodes if v["latency_p99_s"] is not None]
+        samples = [
+            np.asarray(v, dtype=float).reshape(-1, 2) for v in result.latency_samples.values()
+        ]
+        lat = np.concatenate(samples) if samples else np.zeros((0, 2))
+        lat = lat[(lat[:, 0] >= lo) & (lat[:, 0] <= hi), 1]
         cpu = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
         phases = {
             k: [v["loop_phase_median_ms"][k] for v in nodes if v["loop_phase_median_ms"][k]]
@@ -91,8 +95,8 @@ def measure(n: int, flight_s: float) -> dict:
             "loop_deviation_median": float(np.median(dev)) if dev.size else None,
             "loop_deviation_p99": float(np.quantile(dev, 0.99)) if dev.size else None,
             "late_loops": late,
-            "latency_median_ms": 1e3 * float(np.median(lat_med)) if lat_med else None,
-            "latency_p99_ms": 1e3 * float(np.max(lat_p99)) if lat_p99 else None,
+            "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else None,
+            "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else None,
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
             # Median over nodes of each node's median loop phase (wall ms).
             "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},

@@ -164,6 +164,8 @@ class FleetResult:
     nodes: dict[int, dict[str, Any]] = field(default_factory=dict)
     #: Each node's loop start times (system monotonic clock, s).
     ticks_s: dict[int, list[float]] = field(default_factory=dict)
+    #: Each node's ``[monotonic receipt time, latency]`` per received packet (s).
+    latency_samples: dict[int, list[list[float]]] = field(default_factory=dict)
 
 
 #: Node processes run this much nicer than the world: the world stands in for physics
@@ -426,11 +428,12 @@ def run_fleet(
         finally:
             procs.stop()
             ground.close()
-    nodes, ticks = {}, {}
+    nodes, ticks, latency = {}, {}, {}
     for robot_id in procs.ids:
         for path in sorted((out / "nodes").glob(f"{robot_id}*/node.json")):
             doc = json.loads(path.read_text())
             ticks.setdefault(robot_id, []).extend(doc.pop("ticks_monotonic_s", []))
+            latency.setdefault(robot_id, []).extend(doc.pop("latency_samples", []))
             nodes.setdefault(robot_id, doc)
     summary = {
         "scenario": scenario.name,
@@ -444,7 +447,7 @@ def run_fleet(
         "ground": ground.summary(),
     }
     assemble_run_directory(out, scenario, summary)
-    return FleetResult(out, summary, nodes, ticks)
+    return FleetResult(out, summary, nodes, ticks, latency)
 
 
 # ------------------------------------------------------------------------- entry point

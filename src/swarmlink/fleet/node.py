@@ -270,6 +270,8 @@ class NodeStats:
     bytes_sent: int = 0
     packets_received: int = 0
     latency_s: list[float] = field(default_factory=list)
+    #: Monotonic clock (system-wide) at each latency sample: lets a benchmark keep a window.
+    latency_at_s: list[float] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)
     cpu_s: float = 0.0
     wall_s: float = 0.0
@@ -304,6 +306,10 @@ class NodeStats:
                 for k, v in self.phase_s.items()
             },
             "ticks_monotonic_s": [round(t, 6) for t in self.ticks_s],
+            "latency_samples": [
+                [round(t, 4), round(v, 6)]
+                for t, v in zip(self.latency_at_s, self.latency_s, strict=True)
+            ],
         }
 
 
@@ -408,6 +414,7 @@ class Node:
             )
             self.stats.packets_received += 1
             self.stats.latency_s.append(time.time() - got.timestamp_unix_s)
+            self.stats.latency_at_s.append(time.monotonic())
 
     def _reregister(self, now_s: float) -> None:
         # A world that restarted forgot this node: while the autopilot is silent, say
