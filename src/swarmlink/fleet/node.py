@@ -13,7 +13,11 @@ nothing else: its air is a network transport, and its body is a flight controlle
   (:mod:`swarmlink.radio.wire`: 40-byte field header + Buzz buffer, the bytes the
   stack charged) and sends it through a :class:`~swarmlink.transport.PacketLink`
   (signed MAVLink 2); :meth:`NodeEngine._collect_deliveries` decodes the packets that
-  arrived since the last step, in arrival order, into the step's deliveries.
+  arrived since the last step, in arrival order, into the step's deliveries. A user
+  script's messages go out as their Buzz values and come back as the wire decodes them;
+  the script program resolves them from this step's received list
+  (:meth:`~swarmlink.runtime.buzz.ScriptProgram.receive`) instead of the sender's side
+  table, which is in another process.
 * Its position is the autopilot's GLOBAL_POSITION_INT (:class:`Autopilot`, MAVLink over
   UDP); the velocity the law commands goes back as SET_POSITION_TARGET_LOCAL_NED.
 
@@ -31,7 +35,7 @@ import signal
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +49,7 @@ from swarmlink.fleet.world import decode_welcome, encode_hello
 from swarmlink.radio import codec, wire
 from swarmlink.radio import stack as radio_stack
 from swarmlink.radio.codec import CorruptPacketError
-from swarmlink.runtime.messages import MessageBatch
+from swarmlink.runtime.messages import MessageBatch, MessageKind
 from swarmlink.sim.build import build_engine
 from swarmlink.sim.engine import Engine
 from swarmlink.sim.scenario import Scenario
@@ -67,6 +71,8 @@ class ReceivedPacket:
     number: int
     header_position_m: NDArray[np.float64]  #: (3,) sender's position, ENU
     messages: MessageBatch  #: sender = sender_index
+    #: ``(topic, value)`` of its USER rows (``values[0]`` = index here): ``DecodedPacket.user``
+    user: tuple[tuple[str, Any], ...] = ()
 
 
 class NodeEngine(Engine):
@@ -93,9 +99,9 @@ class NodeEngine(Engine):
         self.bytes_sent = 0
         self.wire_errors = 0
         self.last_wire_error: str | None = None
-        if self.script is not None:
-            raise ValueError("user scripts do not run in robot processes yet (mode = 'script')")
         self.wire_schema = wire.WireSchema.for_engine(self)
+        # USER rows go out as the payloads the script's side table holds for them.
+        self.user_lookup = self.script.sent_message if self.script is not None else None
 
     def _tick_times(self, step: int) -> NDArray[np.float64]:
         return np.full(self.n, self.clock_s)
@@ -103,6 +109,8 @@ class NodeEngine(Engine):
     def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
         got = sorted(self.pending, key=lambda p: p.arrival_s)
         self.pending = []
+        if self.script is not None:
+            got = self._index_user_payloads(got)
         if not got:
             z = np.zeros(0, dtype=np.int64)
             return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, MessageBatch.empty()
@@ -122,6 +130,26 @@ class NodeEngine(Engine):
             MessageBatch.concat(batches),
         )
 
+    def _index_user_payloads(self, got: list[ReceivedPacket]) -> list[ReceivedPacket]:
+        """The step's received script payloads, in delivery order, to the script program
+        (:meth:`ScriptProgram.receive`); each packet's USER rows then index that list."""
+        payloads: list[tuple[str, Any]] = []
+        out = []
+        for p in got:
+            if p.user:
+                user = p.messages.kind == MessageKind.USER
+                values = p.messages.values.copy()
+                values[user, 0] += len(payloads)
+                b = p.messages
+                messages = MessageBatch(
+                    b.sender, b.kind, b.origin, b.epoch, values, b.n_values, b.size, b.ref
+                )
+                p = replace(p, messages=messages)
+                payloads.extend(p.user)
+            out.append(p)
+        self.script.receive(payloads)
+        return out
+
     def _transmit(self, k, packed: radio_stack.PackResult, sent_payload, tick, alive):
         me = self.me
         if packed.transmitted[me]:
@@ -137,7 +165,9 @@ class NodeEngine(Engine):
                 packet_number=int(self.stack_state.counters.packets_sent[me]) % 65536,
             )
             try:
-                data = wire.encode_packet_bytes(header, rows, self.wire_schema)
+                data = wire.encode_packet_bytes(
+                    header, rows, self.wire_schema, user=self.user_lookup
+                )
             except wire.WireError as exc:
                 # A row the wire cannot carry at its charged size (e.g. NaN in a Buzz
                 # float table): the packet is lost, counted, and its reason kept.
@@ -395,6 +425,7 @@ class Node:
                     header.packet_number,
                     pos,
                     decoded.messages,
+                    decoded.user,
                 )
             )
             self.stats.packets_received += 1

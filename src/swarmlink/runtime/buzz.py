@@ -22,8 +22,9 @@ Buzz values (numbers, strings, tables as dicts); their byte size is what the Buz
 serialisation costs (:func:`swarmlink.radio.codec.message_size`).
 
 :class:`ScriptProgram` runs such scripts inside the swarm engine (a Python loop over
-robots: meant for small swarms and prototyping; the built-in programs are batched). The
-same :class:`Robot` object is what a robot process would hand the script on hardware.
+robots: meant for small swarms and prototyping; the built-in programs are batched). A
+robot process (``swarmlink node``) runs the same :class:`ScriptProgram`, its messages
+as bytes on the wire (:meth:`ScriptProgram.receive`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from __future__ import annotations
 import copy
 import importlib
 import importlib.util
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,9 +45,14 @@ from swarmlink.radio import codec
 from swarmlink.runtime.messages import MessageBatch, MessageKind
 from swarmlink.runtime.neighbors import NeighborEntries
 
-__all__ = ["Neighbor", "Neighbors", "Robot", "ScriptProgram", "load_script"]
+__all__ = ["RECEIVED_EPOCH", "Neighbor", "Neighbors", "Robot", "ScriptProgram", "load_script"]
 
 Listener = Callable[[str, Any, int], None]
+
+#: ``epoch`` of a USER row whose payload came off the wire (what
+#: :func:`swarmlink.radio.wire.decode_packet_bytes` gives them): see
+#: :meth:`ScriptProgram.receive`. Send steps, the simulator's epochs, are ≥ 0.
+RECEIVED_EPOCH = -1
 
 
 @dataclass(frozen=True)
@@ -158,6 +164,12 @@ class ScriptProgram:
     Messages travel as :data:`MessageKind.USER` rows whose payload is kept here (the
     packet stack moves only their byte sizes and refs): ``epoch`` = send step and
     ``values[:, 0]`` = index into that step's list of ``(topic, value)``.
+
+    A robot process (:mod:`swarmlink.fleet.node`) receives its neighbours' payloads as
+    bytes instead, their senders' side tables being in other processes: it hands this
+    step's decoded ``(topic, value)`` list to :meth:`receive`, and its USER rows carry
+    ``epoch`` = :data:`RECEIVED_EPOCH` and ``values[:, 0]`` = index into that list.
+    The step itself is the same code.
     """
 
     def __init__(
@@ -168,6 +180,19 @@ class ScriptProgram:
         #: How errors name the script (its ``script =`` spec).
         self.name = name
         self._sent: dict[int, list[tuple[str, Any]]] = {}
+        self._received: list[tuple[str, Any]] = []
+
+    def receive(self, payloads: Sequence[tuple[str, Any]]) -> None:
+        """``(topic, value)`` of the USER rows delivered this step off a wire (rows with
+        ``epoch`` = :data:`RECEIVED_EPOCH`, ``values[0]`` = index here); replaces the
+        previous step's. The simulator, whose payloads are in :meth:`sent_message`,
+        never calls it."""
+        self._received = list(payloads)
+
+    def _payload(self, epoch: int, index: int) -> tuple[str, Any]:
+        if epoch == RECEIVED_EPOCH:
+            return self._received[index]
+        return self._sent[epoch][index]
 
     def sent_message(self, step: int, index: int) -> tuple[str, Any]:
         """``(topic, value)`` of the USER row with ``epoch = step`` and ``values[0] = index``
@@ -244,7 +269,7 @@ class ScriptProgram:
             what = "step"
             try:
                 for m in user[inbox_receiver[user] == local]:
-                    topic, value = self._sent[int(inbox.epoch[m])][int(inbox.values[m, 0])]
+                    topic, value = self._payload(int(inbox.epoch[m]), int(inbox.values[m, 0]))
                     fn = robot.neighbors._listeners.get(topic)
                     if fn is not None:
                         what = f"the listener of {topic!r}"
