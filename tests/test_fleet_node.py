@@ -4,22 +4,79 @@ Every robot gets its own :class:`NodeEngine` (only its row alive), its packets g
 through the real wire codec (bytes) to the robots within range one step later, in the
 simulator's arrival order, and each node integrates its own velocity — no shared
 state. The positions, λ̂2 estimates and neighbour tables must match the simulator's
-engine on the same scenario. The only difference on the way is the GPS header (ENU →
-lat/lon → ENU, ~1e-9 m), so positions agree to 1e-6 m, not bit for bit.
+engine on the same scenario, and so must a user script's state (what its listeners
+heard). The only difference on the way is the GPS header (ENU → lat/lon → ENU, ~1e-9 m),
+so positions agree to 1e-6 m, not bit for bit.
 """
 
 from __future__ import annotations
+
+import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from swarmlink import geo
+from swarmlink.errors import ScriptError
 from swarmlink.fleet.node import NodeEngine, ReceivedPacket
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import wire
 from swarmlink.sim.build import build_engine, true_graph_range_m
 from swarmlink.sim.engine import integrate_positions
 from swarmlink.sim.scenario import load_scenario
+
+MAX_FLOOD = Path(__file__).resolve().parents[1] / "examples" / "max_flood.py"
+HERE = Path(__file__).resolve()
+
+
+class Rally:
+    """A user script that steers by what it hears (messages, not only the headers).
+
+    Broadcasts a table and a string; heads for the neighbour that reports the fewest
+    neighbours, faster the more ids it has heard of. ``log`` keeps every message.
+    """
+
+    def init(self, robot):
+        self.log = []
+        self.known = {robot.id}
+        self.loneliest = None
+        robot.neighbors.listen("hi", self.on_hi)
+        robot.neighbors.listen("ids", self.on_ids)
+
+    def on_hi(self, topic, value, rid):
+        self.log.append((topic, value, rid))
+        if self.loneliest is None or value["n"] < self.loneliest[1]:
+            self.loneliest = (rid, value["n"])
+
+    def on_ids(self, topic, value, rid):
+        self.log.append((topic, value, rid))
+        self.known.update(int(i) for i in value.split(",") if i)
+
+    def step(self, robot):
+        n = robot.neighbors.count()
+        robot.neighbors.broadcast("hi", {"id": robot.id, "n": n, "k": robot.step_index})
+        robot.neighbors.broadcast("ids", ",".join(str(i) for i in sorted(self.known)[:6]))
+        target = self.loneliest and robot.neighbors.get(self.loneliest[0])
+        self.loneliest = None
+        if target is not None:
+            speed = 0.02 * len(self.known)
+            robot.set_velocity(speed * math.sin(target.azimuth), speed * math.cos(target.azimuth))
+
+
+class Stigmergy:
+    """A script whose topic the field traffic's STIGMERGY claims on the wire."""
+
+    def step(self, robot):
+        robot.neighbors.broadcast("v", robot.id)
+
+
+class NotANumber:
+    """A script that broadcasts a value no Buzz message carries."""
+
+    def step(self, robot):
+        robot.neighbors.broadcast("x", float("nan"))
+
 
 SCENARIO = [
     "duration_s=4",
@@ -35,6 +92,8 @@ SCENARIO = [
         [],  # ghedini-2017: flooded-state λ2, u_c + u_r + u_LJ
         ["estimator.kind='power_iteration'", "law.psi=0.0"],
         ["traffic.alg=true", "traffic.rob=true", "traffic.lej=true", "traffic.tel=true"],
+        ["mode=script", f"script={MAX_FLOOD}:MaxFlood"],  # the shipped example
+        ["mode=script", f"script={HERE}:Rally", "traffic.alg=true"],  # moves on messages
     ],
 )
 def test_nodes_wired_in_memory_match_the_simulator(extra):
@@ -79,6 +138,7 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
                         h.packet_number,
                         pos,
                         decoded.messages,
+                        decoded.user,
                     )
                     waiting.append((max(int(step), k), rx, packet))
         for item in [w for w in waiting if w[0] == k]:
@@ -99,6 +159,14 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
                 a = node.last_law_output.lambda2_estimate[i]
                 b = sim.last_law_output.lambda2_estimate[i]
                 assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, rel=1e-6, abs=1e-9)
+            if node.script is not None:
+                # What the script heard and made of it: its whole state, and robot.vars.
+                (node_robot, node_script), (robot, script) = (
+                    node.script_state[i],
+                    sim.script_state[i],
+                )
+                assert vars(node_script) == vars(script), f"robot {ids[i]} at step {k}"
+                assert node_robot.vars == robot.vars
         sent_from = positions.copy()
         # Each node moves its own body with the velocity its law commanded.
         for i, node in enumerate(nodes):
@@ -109,3 +177,49 @@ def test_nodes_wired_in_memory_match_the_simulator(extra):
                 positions = integrate_positions(positions, v, sim.period_s, moving)
         np.testing.assert_allclose(positions, sim.positions, rtol=0, atol=1e-6)
     assert sum(node.packets_sent for node in nodes) > 0
+    assert not any(node.wire_errors for node in nodes)
+    if sim.script is not None:
+        # The scripts did talk, and moved: the comparison above is not of idle robots.
+        heard = [vars(script) for _, script in sim.script_state]
+        assert sum(len(h.get("heard_from", h.get("log", ()))) for h in heard) > n
+        assert np.abs(sim.positions - build_engine(sc).positions).max() > 0.05
+
+
+def _node(sc, index=0):
+    sent: list[bytes] = []
+    engine = build_engine(sc, engine_cls=NodeEngine)
+    engine.attach(index, sent.append, sc.robots.geo_origin)
+    return engine, sent
+
+
+def test_a_script_message_the_wire_cannot_carry_is_a_counted_loss():
+    # A script topic that the field traffic's STIGMERGY claims on the wire ("v"): the
+    # simulator moves it (it never serialises), the node cannot send it as a USER
+    # message. Its packet is lost, counted with the reason, and the node runs on.
+    sc = load_scenario(
+        "ghedini-2017", [*SCENARIO, "mode=script", f"script={HERE}:Stigmergy", "traffic.alg=true"]
+    )
+    sim = build_engine(sc)
+    for _ in range(5):
+        sim.step()
+    node, sent = _node(sc)
+    for _ in range(5):
+        node.step()
+    assert node.wire_errors == node.stack_state.counters.packets_sent[0] > 0
+    assert node.packets_sent == 0 and not sent
+    assert "its topic 'v' would be read as STIGMERGY" in node.last_wire_error
+
+
+def test_a_script_value_no_buzz_message_carries_is_the_simulators_script_error():
+    # broadcast() sizes and checks a value with the wire's own codec, so a value the
+    # wire could not carry never reaches it: node and simulator raise the same error.
+    sc = load_scenario("ghedini-2017", [*SCENARIO, "mode=script", f"script={HERE}:NotANumber"])
+    with pytest.raises(ScriptError) as in_sim:
+        build_engine(sc).step()
+    node, sent = _node(sc)
+    with pytest.raises(ScriptError) as in_node:
+        node.step()
+    assert str(in_node.value) == str(in_sim.value)
+    assert f"robot {sc.robot_ids[0]} at t = 0 s" in str(in_node.value)
+    assert "Buzz floats must be finite, got nan" in str(in_node.value)
+    assert not sent
