@@ -329,6 +329,10 @@ def _wait_all(procs: list[subprocess.Popen], timeout_s: float) -> None:
             p.wait()
 
 
+#: Thread-pool sizes of the BLAS/OpenMP runtimes numpy and scipy may load.
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def fleet_key_env(tmp: Path) -> dict[str, str]:
     """Environment with a fresh swarm key in a private file under ``tmp``."""
     from swarmlink.transport import SwarmKey
@@ -338,6 +342,12 @@ def fleet_key_env(tmp: Path) -> dict[str, str]:
     env = dict(os.environ)
     env.pop("SWARMLINK_SWARM_KEY", None)
     env["SWARMLINK_SWARM_KEY_FILE"] = str(key_path)
+    for var in BLAS_THREAD_VARS:
+        # One BLAS thread per process unless the user says otherwise: a robot program is
+        # single-threaded, and N processes each waking a BLAS thread pool for a small
+        # eigendecomposition oversubscribe the cores (measured: a 48-node eigh took
+        # 5 ms instead of 0.6 ms on 2 loaded cores).
+        env.setdefault(var, "1")
     return env
 
 
