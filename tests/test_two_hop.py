@@ -17,8 +17,10 @@ import pytest
 from swarmlink.law import robustness_control
 from swarmlink.law.two_hop import (
     TwoHopStore,
-    _blocks,
+    _build_index,
+    _slot_hash,
     merge_chunks,
+    merge_chunks_and_robustness,
     robustness_from_store,
 )
 from swarmlink.runtime.cache import NeighborCache
@@ -106,20 +108,6 @@ def test_repeated_arrival_in_one_step_last_wins():
     np.testing.assert_array_equal(store.compacted().values, [[5.0, 6.0]])
 
 
-def test_blocks_cover_whole_receivers_within_the_key_budget():
-    rng = np.random.default_rng(3)
-    receiver = np.sort(rng.integers(0, 5000, 400_000))
-    lo, start = _blocks(receiver, 5000, 10)
-    assert start[0] == 0 and start[-1] == receiver.size
-    sizes = np.diff(start)
-    assert np.all(sizes <= 1 << 10) and np.all(sizes > 0)
-    # Cuts fall between receivers, and each block starts at its first receiver.
-    assert np.all(receiver[start[1:-1]] != receiver[start[1:-1] - 1])
-    np.testing.assert_array_equal(lo, receiver[start[:-1]])
-    # A receiver with more rows than a block holds: no blocks (the argsort path).
-    assert _blocks(np.zeros(2000, dtype=np.int64), 10, 10) is None
-
-
 def _random_table(rng, n, span, own, p_out=0.2, dim=2):
     rows = []
     for i in range(n):
@@ -176,6 +164,59 @@ def test_robustness_from_store_equals_robustness_control(seed):
     np.testing.assert_array_equal(u_r, ref.u_r)
     np.testing.assert_array_equal(nu, ref.vulnerability)
     assert np.any(u_r != 0.0)  # the case is not trivial
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("seed", range(4))
+def test_merge_and_robustness_in_one_pass_equal_the_two_calls(seed, threads):
+    """merge_chunks_and_robustness (what the law program calls) = merge_chunks, then
+    robustness_from_store on the new store, bit for bit — over steps that reuse main's
+    index, compact it, refresh delta rows, and repeat keys within a step."""
+    rng = np.random.default_rng(500 + seed)
+    n, span, max_age = 35, 50, int(rng.integers(1, 5))
+    own = rng.permutation(span)[:n]
+    one = two = TwoHopStore.empty(span)
+    for step in range(23):
+        parts = _random_chunks(rng, n, span, int(rng.integers(1, 9)), int(rng.integers(0, 250)),
+                               nan_fraction=0.05)  # fmt: skip
+        tab_rec, tab_snd, tab_off, in_range = _random_table(rng, n, span, own)
+        kw = dict(dim=2, beta=int(rng.integers(0, 3)), thresholds=rng.random(n),
+                  single_neighbor_vulnerable=bool(step % 2), threads=threads)  # fmt: skip
+        table = (tab_rec, tab_snd, tab_off, in_range, own)
+        one, u_r, nu = merge_chunks_and_robustness(one, *parts, step, max_age, *table, **kw)
+        if parts[0].size:
+            two = merge_chunks(two, *parts, step, max_age, threads=threads)
+        want_u, want_nu = robustness_from_store(two, step, max_age, *table, **kw)
+        np.testing.assert_array_equal(u_r, want_u)
+        np.testing.assert_array_equal(nu, want_nu)
+        a, b = one.compacted(step - max_age), two.compacted(step - max_age)
+        np.testing.assert_array_equal(a.key, b.key)
+        np.testing.assert_array_equal(a.values, b.values)
+        np.testing.assert_array_equal(a.arrived, b.arrived)
+
+
+def test_main_index_finds_every_row_of_its_receiver():
+    rng = np.random.default_rng(11)
+    span = 300
+    key = np.unique(rng.integers(0, 40 * span * span, 5000))
+    key = key[(key // (span * span)) != 7]  # a receiver without rows
+    row_start, slot_base, index = _build_index(key, span)
+    receiver = key // (span * span)
+    np.testing.assert_array_equal(
+        row_start, np.searchsorted(key, np.arange(row_start.size) * span * span)
+    )
+    sizes = np.diff(slot_base)
+    rows = np.diff(row_start)
+    assert np.all((sizes == 0) == (rows == 0)) and np.all(sizes >= 2 * rows)
+    assert np.all(sizes & (sizes - 1) == 0)  # powers of two
+    for r in range(key.size):
+        i = receiver[r]
+        base, mask = slot_base[i], slot_base[i + 1] - slot_base[i] - 1
+        h = _slot_hash(key[r] - i * span * span) & mask
+        while index[base + h] != r:  # probing from the hash slot reaches the row
+            assert index[base + h] >= 0
+            h = (h + 1) & mask
+    assert np.sort(index[index >= 0]).tolist() == list(range(key.size))
 
 
 # -- in the engine: whole runs, compiled vs reference ----------------------------------

@@ -4,27 +4,30 @@ The swarm engine's robots hold, each, the latest 2-hop report per (relay, report
 robot) they heard in the last ``report_max_age_steps``: ~1.1·d² rows per robot (d ≈ 16
 neighbours: 300 000 rows at 1 000 robots, 30 M at 100 000), and ~12·d arrive every step
 (every neighbour's chunk), most of them refreshing a row already held. :class:`TwoHopStore`
-keeps them in a table sorted by ``(receiver, reported, relay)``, so that per step
+keeps them in a table sorted by ``(receiver, reported, relay)``, and one compiled kernel
+walks the receivers in order (:func:`_advance_receivers`); per receiver it
 
-* the arrivals are sorted once (``np.sort`` of packed keys, in blocks of whole
-  receivers) and one linear pass refreshes the rows they match *in place*; keys not
-  held go to a small sorted delta (:func:`merge_chunks`); rows older than the age limit
-  are dropped when the delta is folded in (every ``_COMPACT_EVERY`` steps) — nothing
-  that did not change is copied or re-sorted;
-* u_r reads each receiver's rows grouped by reported robot with relays ascending, main
-  and delta merged (:func:`robustness_from_store`): exactly the order in which the
-  reference kernel :func:`swarmlink.law.robustness.robustness_control` adds them, so
-  the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines both ways with
-  loss, failures, stale reports, stochastic thresholds and the single-neighbour rule).
+* indexes the receiver's rows by reported robot (the first row of each group of relays),
+  so each arrival finds its row by a short scan of its group and refreshes it *in
+  place* — no sort of the arrivals; keys not held go, sorted, to a small delta; rows
+  older than the age limit leave the delta at once and main when the delta is folded
+  in (every ``_COMPACT_EVERY`` steps) — nothing that did not change is copied;
+* then, on the steps that compute u_r, reads the same rows (still in cache) grouped by
+  reported robot with relays ascending, main and delta merged: exactly the order in
+  which the reference kernel :func:`swarmlink.law.robustness.robustness_control` adds
+  them, so the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines
+  both ways with loss, failures, stale reports, stochastic thresholds and the
+  single-neighbour rule).
 
-Both passes split the receivers over ``threads`` threads (the kernels release the GIL;
-same results). The kernels are numba-compiled with an on-disk cache (the first call on a
-machine compiles them: a few seconds).
+:func:`merge_chunks` (store only), :func:`robustness_from_store` (u_r only) and
+:func:`merge_chunks_and_robustness` (both, what the law program calls) are that one
+kernel. The receivers split over ``threads`` threads (the kernel releases the GIL; same
+results). It is numba-compiled with an on-disk cache (the first call on a machine
+compiles it: a few seconds).
 """
 
 from __future__ import annotations
 
-import itertools
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -32,11 +35,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["TwoHopStore", "merge_chunks", "robustness_from_store"]
+__all__ = ["TwoHopStore", "merge_chunks", "merge_chunks_and_robustness", "robustness_from_store"]
 
-#: Rows per sort block: the local row index takes this many low bits of a packed key
-#: (more when one receiver alone gets more entries in a step).
-_ROW_BITS = 16
 #: Fold the delta into main every this many steps (or when it passes 1/16 of main).
 _COMPACT_EVERY = 10
 
@@ -56,6 +56,7 @@ class TwoHopStore:
         arrived: (M,) int64, the step at which that report arrived.
         span: one more than the largest robot id (ids lie in ``[0, span)``).
         delta_key, delta_values, delta_arrived: the delta, same layout.
+        index: where each receiver's main rows are, and a hash of their keys.
 
     Ownership: a merge refreshes ``values``/``arrived`` of main *in place* (copying
     ~d² rows per robot every step is what made the engine slow) and returns the new
@@ -69,6 +70,9 @@ class TwoHopStore:
     delta_key: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     delta_values: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     delta_arrived: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    #: main's index (:func:`_build_index`), built on first use and kept while main's keys
+    #: stay (a merge changes only its values); None: not built yet.
+    index: tuple | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def empty(cls, span: int) -> TwoHopStore:
@@ -130,88 +134,49 @@ def _union(key, val, arr, dkey, dval, darr, cutoff):  # pragma: no cover
     return out_key[:m], out_val[:m], out_arr[:m]
 
 
-@numba.njit(cache=True, nogil=True)
-def _refresh_blocks(
-    b0,
-    b1,
-    key,
-    val,
-    arr,
-    dkey,
-    dval,
-    darr,
-    packed,
-    row_start,
-    block_lo,
-    new_val,
-    span,
-    step,
-    row_bits,
-    ins_key,
-    ins_val,
-):  # pragma: no cover
-    """Refresh, in place, the main and delta rows of the block-sorted packed arrivals of
-    blocks ``b0 ≤ b < b1`` (of equal keys the last in input order wins); the arrivals
-    neither holds go to ``ins_key``/``ins_val`` from row 0; returns how many."""
-    n_main = key.size
-    n_d = dkey.size
-    low = (np.int64(1) << row_bits) - 1
+@numba.njit(cache=True, inline="always")
+def _slot_hash(local):  # pragma: no cover
+    """Hash of a key within its receiver (Fibonacci multiplier; wraps, then bits 29+)."""
+    return (local * np.int64(-7046029254386353131)) >> 29
+
+
+@numba.njit(cache=True)
+def _build_index(key, span):  # pragma: no cover
+    """Main's index: ``row_start`` (n+1,) each receiver's first row; ``slot_base`` (n+1,)
+    where its hash table starts in ``index`` (a power of two ≥ 2× its rows, so a lookup
+    probes ~1.5 slots); ``index`` the tables, main row per slot, −1 where empty."""
     span2 = span * span
-    i = np.searchsorted(key, block_lo[b0] * span2) if b0 < b1 else 0
-    d = np.searchsorted(dkey, block_lo[b0] * span2) if b0 < b1 else 0
-    m = 0
-    for b in range(b0, b1):
-        base = block_lo[b] * span2
-        first = row_start[b]
-        end = row_start[b + 1]
-        r = first
-        while r < end:
-            kk = (packed[r] >> row_bits) + base
-            while r + 1 < end and (packed[r + 1] >> row_bits) + base == kk:
-                r += 1
-            src = first + (packed[r] & low)
+    n_recv = key[-1] // span2 + 1 if key.size else 0
+    row_start = np.empty(n_recv + 1, np.int64)
+    r = 0
+    for i in range(n_recv):
+        while r < key.size and key[r] < i * span2:
             r += 1
-            while i < n_main and key[i] < kk:
-                i += 1
-            if i < n_main and key[i] == kk:
-                val[i, 0] = new_val[src, 0]
-                val[i, 1] = new_val[src, 1]
-                arr[i] = step
-                continue
-            while d < n_d and dkey[d] < kk:
-                d += 1
-            if d < n_d and dkey[d] == kk:
-                dval[d, 0] = new_val[src, 0]
-                dval[d, 1] = new_val[src, 1]
-                darr[d] = step
-                continue
-            ins_key[m] = kk
-            ins_val[m, 0] = new_val[src, 0]
-            ins_val[m, 1] = new_val[src, 1]
-            m += 1
-    return m
-
-
-def _refresh(args: tuple, parts: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """:func:`_refresh_blocks` over all blocks, split in ``parts`` ranges run on that
-    many threads (the kernel releases the GIL; the ranges touch disjoint rows); returns
-    the arrivals neither table holds, in key order."""
-    packed, row_start, block_lo = args[6], args[7], args[8]
-    n_blocks = block_lo.size
-    parts = max(1, min(parts, n_blocks))
-    cut = [n_blocks * h // parts for h in range(parts + 1)]
-    first = [int(row_start[c]) for c in cut]
-    ins_key = np.empty(packed.size, dtype=np.int64)
-    ins_val = np.empty((packed.size, 2))
-
-    def part(h: int) -> int:
-        out = ins_key[first[h] :], ins_val[first[h] :]
-        return _refresh_blocks(cut[h], cut[h + 1], *args, *out)
-
-    found = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
-    keys = [ins_key[first[h] : first[h] + found[h]] for h in range(parts)]
-    vals = [ins_val[first[h] : first[h] + found[h]] for h in range(parts)]
-    return np.concatenate(keys), np.concatenate(vals)
+        row_start[i] = r
+    row_start[n_recv] = key.size
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = row_start[i + 1] - row_start[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    index = np.full(total, -1, np.int32)
+    for i in range(n_recv):
+        base = slot_base[i]
+        mask = slot_base[i + 1] - base - 1
+        lo = i * span2
+        for r in range(row_start[i], row_start[i + 1]):
+            h = _slot_hash(key[r] - lo) & mask
+            while index[base + h] >= 0:
+                h = (h + 1) & mask
+            index[base + h] = r
+    return row_start, slot_base, index
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -226,146 +191,21 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return pool
 
 
-def _blocks(
-    receiver: NDArray[np.int64], span: int, limit_bits: int, key_bits: int = _ROW_BITS
-) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
-    """Cut receiver-grouped messages into blocks of whole receivers, at most
-    ``2**limit_bits`` messages each, whose packed keys (``key_bits`` low bits for the
-    row) fit int64: (first receiver, first message) per block, the end appended. None
-    when one receiver alone has more messages than a block holds."""
-    n_rows = receiver.size
-    limit = 1 << limit_bits
-    room = (1 << (63 - key_bits)) // (span * span)  # receiver indices per block
-    starts = np.flatnonzero(np.diff(receiver, prepend=-1))  # each receiver's first row
-    run_end = np.append(starts[1:], n_rows)
-    if room < 1 or np.any(run_end - starts > limit):
-        return None
-    run_rec = receiver[starts]
-    cuts, firsts = [0], []
-    g = 0
-    while g < starts.size:
-        firsts.append(int(run_rec[g]))
-        by_rows = int(np.searchsorted(run_end, starts[g] + limit, side="right"))
-        by_ids = int(np.searchsorted(run_rec, run_rec[g] + room, side="left"))
-        g = min(by_rows, by_ids)
-        cuts.append(int(starts[g]) if g < starts.size else n_rows)
-    return np.asarray(firsts, dtype=np.int64), np.asarray(cuts, dtype=np.int64)
-
-
-@numba.njit(cache=True)
-def _pack_chunks(
-    msg_rec, msg_relay, msg_chunk, reported, offsets, block_lo, block_start, span, row_bits
-):  # pragma: no cover
-    """Packed sort keys of every chunk entry, ``(local key << row_bits) | row in block`` (the
-    low bits give the row back and order ties by input), and the rows' offsets (D, 2)
-    in arrival order (consecutive rows share a chunk: read once, sequentially)."""
-    # Entries per chunk first (one pass over the chunks in order): counting per
-    # delivered message would read each chunk's row again at a random place.
-    per_chunk = np.zeros(reported.shape[0], dtype=np.int64)
-    for c in range(reported.shape[0]):
-        for j in range(reported.shape[1]):
-            per_chunk[c] += reported[c, j] >= 0
-    n_out = 0
-    for r in range(msg_rec.size):
-        n_out += per_chunk[msg_chunk[r]]
-    packed = np.empty(n_out, dtype=np.int64)
-    vals = np.empty((n_out, 2))
-    row_start = np.empty(block_start.size, dtype=np.int64)
-    m = 0
-    for b in range(block_start.size - 1):
-        lo = block_lo[b]
-        a = block_start[b]
-        row_start[b] = m
-        for r in range(a, block_start[b + 1]):
-            c = msg_chunk[r]
-            head = (msg_rec[r] - lo) * span
-            for j in range(reported.shape[1]):
-                k = reported[c, j]
-                if k >= 0:
-                    local = (head + k) * span + msg_relay[r]
-                    packed[m] = (local << row_bits) | (m - row_start[b])
-                    vals[m, 0] = offsets[c, j, 0]
-                    vals[m, 1] = offsets[c, j, 1]
-                    m += 1
-    row_start[block_start.size - 1] = m
-    return packed, row_start, vals
-
-
-def merge_chunks(
-    store: TwoHopStore,
-    message_receiver: NDArray[np.int64],
-    message_relay: NDArray[np.int64],
-    message_chunk: NDArray[np.int64],
-    reported: NDArray[np.int64],
-    offsets_m: NDArray[np.float64],
-    step: int,
-    max_age_steps: int,
-    threads: int = 1,
-) -> TwoHopStore:
-    """Store the chunks delivered at ``step``: one report row per entry (last wins
-    among equal ``(receiver, reported, relay)``), main rows refreshed in place, new
-    keys into the delta; rows older than ``step − max_age_steps`` are dropped at the
-    next compaction (they are never read again).
-
-    Args:
-        message_receiver, message_relay: (R,) each delivered chunk's receiver (grouped,
-            non-decreasing, as delivered) and sender id.
-        message_chunk: (R,) row of the chunk's decoded entries in ``reported``.
-        reported: (C, m) ids of the chunks' entries, −1 for empty slots.
-        offsets_m: (C, m, 2) the relay's east/north offset to each entry (m).
-        threads: the arrivals' blocks split over this many threads (same result).
-    """
-    rec = np.asarray(message_receiver, dtype=np.int64)
-    if rec.size == 0:
-        return store
-    if np.any(np.diff(rec) < 0):
-        raise ValueError("messages must be grouped by receiver (non-decreasing)")
-    span = store.span
-    rep = np.ascontiguousarray(reported, dtype=np.int64)
-    slot_bits = max(int(rep.shape[1]) - 1, 0).bit_length()
-    # Low key bits carry the row in its block: 16, or enough for the busiest receiver.
-    busiest = int(np.bincount(rec - rec[0]).max())
-    row_bits = max(_ROW_BITS, busiest.bit_length() + slot_bits)
-    blocks = _blocks(rec, span, row_bits - slot_bits, row_bits)
-    if blocks is None:
-        raise ValueError(
-            f"2-hop keys do not fit int64: {busiest} chunks to one robot in a step with "
-            f"ids below {span}"
-        )
-    lo, start = blocks
-    packed, row_start, vals = _pack_chunks(
-        rec,
-        np.asarray(message_relay, dtype=np.int64),
-        np.asarray(message_chunk, dtype=np.int64),
-        rep,
-        np.ascontiguousarray(offsets_m, dtype=np.float64),
-        lo,
-        start,
-        span,
-        row_bits,
-    )
-    for a, b in itertools.pairwise(row_start.tolist()):
-        packed[a:b].sort()
-    step = int(step)
-    cutoff = step - int(max_age_steps)
-    args = (
-        store.key, store.values, store.arrived,
-        store.delta_key, store.delta_values, store.delta_arrived,
-        packed, row_start, lo, vals, span, step, row_bits,
-    )  # fmt: skip
-    ins_key, ins_val = _refresh(args, int(threads))
-    dkey, dval, darr = store.delta_key, store.delta_values, store.delta_arrived
-    if ins_key.size:
-        arrived = np.full(ins_key.size, step, dtype=np.int64)
-        dkey, dval, darr = _union(dkey, dval, darr, ins_key, ins_val, arrived, cutoff)
-    out = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr)
-    if step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024:
-        out = out.compacted(cutoff)
-    return out
+@numba.njit(cache=True, inline="always")
+def _reported_of(k, lo, span, inv_span):  # pragma: no cover
+    """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
+    estimate, corrected by one step (exact: the offset is far below 2**53)."""
+    off = k - lo
+    rep = np.int64(off * inv_span)
+    if rep * span > off:
+        rep -= 1
+    elif (rep + 1) * span <= off:
+        rep += 1
+    return rep
 
 
 @numba.njit(cache=True, nogil=True)
-def _robustness_rows(
+def _advance_receivers(
     i0,
     i1,
     key,
@@ -374,8 +214,15 @@ def _robustness_rows(
     dkey,
     dval,
     darr,
+    msg_rec,
+    msg_relay,
+    msg_chunk,
+    reported,
+    offsets,
+    step,
     cutoff,
     span,
+    do_ur,
     tab_rec,
     tab_snd,
     tab_off,
@@ -386,27 +233,145 @@ def _robustness_rows(
     thresholds,
     single_rule,
     relay_fallback,
+    row_start,
+    slot_base,
+    index,
     mark,
+    ins_key,
+    ins_val,
+    ins_order,
+    out_key,
+    out_val,
+    out_arr,
     u_r,
     nu,
 ):  # pragma: no cover
-    """u_r and ν of receivers ``i0 ≤ i < i1`` into ``u_r``/``nu`` (see
-    robustness_from_store); ``mark`` is (span,) zeros, and zeros again on return.
+    """One step of receivers ``i0 ≤ i < i1``: store their arrivals, then (``do_ur``)
+    their u_r and ν from what they hold (see :func:`_advance`). Returns how many rows
+    of the new delta it wrote to ``out_*`` (from row 0, key order).
 
-    Main and delta rows are read as one sorted sequence (their keys are disjoint)."""
+    Per receiver: an arrival finds its main row through the store's index (an
+    open-addressing hash table per receiver, :func:`_build_index`: no search, no
+    sort) or its delta row by bisection (the delta is small).
+    Arrivals are applied in input order (of equal keys the last wins); keys neither
+    table holds are sorted (stable) and merged with the receiver's unexpired delta rows
+    into ``out_*``. u_r then reads main and the new delta as one sorted sequence:
+    grouped by reported robot, relays ascending — the order in which
+    :func:`swarmlink.law.robustness.robustness_control` adds the same numbers.
+    ``mark`` is (span,) zeros (zeros again on return).
+    """
     span2 = span * span
     big = np.iinfo(np.int64).max
-    p = np.searchsorted(key, i0 * span2)
-    dq = np.searchsorted(dkey, i0 * span2)
-    t = np.searchsorted(tab_rec, i0)
     n_rows = key.size
     n_d = dkey.size
+    n_msg = msg_rec.size
     n_tab = tab_rec.size
-    q = np.zeros(3)
+    slots = reported.shape[1]
     inv_span = 1.0 / span
+    n_index = row_start.size - 1
+    dq = np.searchsorted(dkey, i0 * span2)
+    r = np.searchsorted(msg_rec, i0)
+    t = np.searchsorted(tab_rec, i0)
+    o = 0
+    q = np.zeros(3)
     for i in range(i0, i1):
-        # Mark the receiver's table: +row+1 for in-range neighbours, -(row+1) for
-        # out-of-range entries (they locate relay offsets but are not 1-hop).
+        lo = i * span2
+        hi = lo + span2
+        # -- the receiver's rows: main from the index, delta by a walk (it is small).
+        if i < n_index:
+            p_beg = row_start[i]
+            p_end = row_start[i + 1]
+            base = slot_base[i]
+            mask = slot_base[i + 1] - base - 1
+        else:
+            p_beg = n_rows
+            p_end = n_rows
+            base = 0
+            mask = -1
+        d_beg = dq
+        while dq < n_d and dkey[dq] < hi:
+            dq += 1
+        d_end = dq
+        # -- this step's arrivals, in input order: refresh in place or collect.
+        n_ins = 0
+        while r < n_msg and msg_rec[r] == i:
+            c = msg_chunk[r]
+            head = lo + msg_relay[r]
+            for j in range(slots):
+                k = reported[c, j]
+                if k < 0:
+                    continue
+                target = head + k * span
+                v0 = offsets[c, j, 0]
+                v1 = offsets[c, j, 1]
+                if mask >= 0:
+                    h = _slot_hash(target - lo) & mask
+                    g = index[base + h]
+                    while g >= 0 and key[g] != target:
+                        h = (h + 1) & mask
+                        g = index[base + h]
+                    if g >= 0:
+                        val[g, 0] = v0
+                        val[g, 1] = v1
+                        arrived[g] = step
+                        continue
+                if d_end > d_beg:
+                    g = d_beg + np.searchsorted(dkey[d_beg:d_end], target)
+                    if g < d_end and dkey[g] == target:
+                        dval[g, 0] = v0
+                        dval[g, 1] = v1
+                        darr[g] = step
+                        continue
+                ins_key[n_ins] = target
+                ins_val[n_ins, 0] = v0
+                ins_val[n_ins, 1] = v1
+                n_ins += 1
+            r += 1
+        # -- new keys, sorted (stable: equal keys keep input order; the last is kept).
+        if n_ins > 32:
+            ins_order[:n_ins] = np.argsort(ins_key[:n_ins], kind="mergesort")
+        else:
+            for a in range(n_ins):
+                ka = ins_key[a]
+                b = a - 1
+                while b >= 0 and ins_key[ins_order[b]] > ka:
+                    ins_order[b + 1] = ins_order[b]
+                    b -= 1
+                ins_order[b + 1] = a
+        # -- the receiver's new delta: unexpired delta rows and the new keys, merged.
+        o_beg = o
+        a = d_beg
+        b = 0
+        while a < d_end or b < n_ins:
+            kb = big
+            ib = 0
+            if b < n_ins:
+                ib = ins_order[b]
+                kb = ins_key[ib]
+                while b + 1 < n_ins and ins_key[ins_order[b + 1]] == kb:
+                    b += 1
+                    ib = ins_order[b]
+            if a < d_end and dkey[a] < kb:
+                if darr[a] >= cutoff:
+                    out_key[o] = dkey[a]
+                    out_val[o, 0] = dval[a, 0]
+                    out_val[o, 1] = dval[a, 1]
+                    out_arr[o] = darr[a]
+                    o += 1
+                a += 1
+            else:
+                out_key[o] = kb
+                out_val[o, 0] = ins_val[ib, 0]
+                out_val[o, 1] = ins_val[ib, 1]
+                out_arr[o] = step
+                o += 1
+                b += 1
+        if not do_ur or i >= own.size:
+            continue
+        # -- u_r and ν. Mark the receiver's table: +row+1 for in-range neighbours,
+        # -(row+1) for out-of-range entries (they locate relay offsets, not 1-hop).
+        while t < n_tab and tab_rec[t] < i:
+            t += 1
         t0 = t
         n_nb = 0
         while t < n_tab and tab_rec[t] == i:
@@ -418,12 +383,8 @@ def _robustness_rows(
             t += 1
         t1 = t
         me = own[i]
-        lo = i * span2
-        hi = lo + span2
-        while p < n_rows and key[p] < lo:
-            p += 1
-        while dq < n_d and dkey[dq] < lo:
-            dq += 1
+        pm = p_beg
+        pd = o_beg
         n_two = 0
         n_path = 0
         qx = 0.0
@@ -431,25 +392,18 @@ def _robustness_rows(
         qz = 0.0
         q_cnt = 0
         while True:
-            km = key[p] if p < n_rows and key[p] < hi else big
-            kd = dkey[dq] if dq < n_d and dkey[dq] < hi else big
+            km = key[pm] if pm < p_end else big
+            kd = out_key[pd] if pd < o else big
             if km == big and kd == big:
                 break
-            # rep = (key − lo) // span without a 64-bit division (tens of cycles) per
-            # group: a float estimate, corrected by one step.
-            off = min(km, kd) - lo
-            rep = np.int64(off * inv_span)
-            if rep * span > off:
-                rep -= 1
-            elif (rep + 1) * span <= off:
-                rep += 1
+            rep = _reported_of(min(km, kd), lo, span, inv_span)
             first = lo + rep * span  # key of (i, rep, relay 0)
             end = first + span
             if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
-                while p < n_rows and key[p] < end:
-                    p += 1
-                while dq < n_d and dkey[dq] < end:
-                    dq += 1
+                while pm < p_end and key[pm] < end:
+                    pm += 1
+                while pd < o and out_key[pd] < end:
+                    pd += 1
                 continue
             # One reported robot: its rows, relays ascending (main and delta merged).
             c = 0
@@ -458,16 +412,16 @@ def _robustness_rows(
             py = 0.0
             pz = 0.0
             while True:
-                km = key[p] if p < n_rows and key[p] < end else big
-                kd = dkey[dq] if dq < n_d and dkey[dq] < end else big
+                km = key[pm] if pm < p_end and key[pm] < end else big
+                kd = out_key[pd] if pd < o and out_key[pd] < end else big
                 if km == big and kd == big:
                     break
                 if km < kd:
-                    kk, v0, v1, age_ok = km, val[p, 0], val[p, 1], arrived[p] >= cutoff
-                    p += 1
+                    kk, v0, v1, age_ok = km, val[pm, 0], val[pm, 1], arrived[pm] >= cutoff
+                    pm += 1
                 else:
-                    kk, v0, v1, age_ok = kd, dval[dq, 0], dval[dq, 1], darr[dq] >= cutoff
-                    dq += 1
+                    kk, v0, v1, age_ok = kd, out_val[pd, 0], out_val[pd, 1], out_arr[pd] >= cutoff
+                    pd += 1
                 if not age_ok:
                     continue
                 e = mark[kk - first]
@@ -505,16 +459,16 @@ def _robustness_rows(
         q[0] = qx
         q[1] = qy
         q[2] = qz
-        for r in range(t0, t1):
-            mark[tab_snd[r]] = 0
+        for rr in range(t0, t1):
+            mark[tab_snd[rr]] = 0
         n_pi = n_nb + n_two
         v = n_path / n_pi if n_pi > 0 else 0.0
         nu[i] = v
         if single_rule and n_nb == 1:
-            for r in range(t0, t1):
-                if tab_in[r]:
+            for rr in range(t0, t1):
+                if tab_in[rr]:
                     for d in range(dim):
-                        q[d] = 0.0 + tab_off[r, d]
+                        q[d] = 0.0 + tab_off[rr, d]
             q_cnt = 1
             triggered = True
         else:
@@ -539,24 +493,200 @@ def _robustness_rows(
         norm = np.sqrt(s)
         for d in range(dim):
             u_r[i, d] = (q[d] / biggest) / norm
+    return o
 
 
-def _robustness(args: tuple, n: int, dim: int, span: int, parts: int):
-    """:func:`_robustness_rows` over every receiver, split in ``parts`` ranges run on
-    that many threads (the kernel releases the GIL; receivers are independent: the same
-    numbers); returns (u_r, ν)."""
-    u_r = np.zeros((n, dim))
-    nu = np.zeros(n)
+@dataclass(frozen=True)
+class _Table:
+    """What u_r reads besides the store (see :func:`robustness_from_store`)."""
 
-    def part(h: int) -> None:
-        mark = np.zeros(span, dtype=np.int64)
-        _robustness_rows(n * h // parts, n * (h + 1) // parts, *args, mark, u_r, nu)
+    receiver: NDArray[np.int64]
+    sender: NDArray[np.int64]
+    offset_m: NDArray[np.float64]  # (E, 3)
+    in_range: NDArray[np.bool_]
+    own_id: NDArray[np.int64]
+    dim: int
+    beta: int
+    thresholds: NDArray[np.float64]
+    single_rule: bool
+    relay_fallback: bool
 
-    if parts == 1:
-        part(0)
+
+def _table(
+    span, table_receiver, table_sender, table_offset_m, in_range, own_id, dim, beta,
+    thresholds, single_neighbor_vulnerable, unknown_position,
+) -> _Table:  # fmt: skip
+    tab_rec = np.asarray(table_receiver, dtype=np.int64)
+    tab_snd = np.asarray(table_sender, dtype=np.int64)
+    if tab_snd.size and int(tab_snd.max()) >= span:
+        raise ValueError(f"neighbour ids must lie in [0, {span})")
+    tab_off = np.ascontiguousarray(table_offset_m, dtype=np.float64)
+    if tab_off.shape[1] < 3:
+        tab_off = np.column_stack([tab_off, np.zeros((tab_off.shape[0], 3 - tab_off.shape[1]))])
+    return _Table(
+        tab_rec, tab_snd, tab_off, np.asarray(in_range, dtype=np.bool_),
+        np.asarray(own_id, dtype=np.int64), int(dim), int(beta),
+        np.asarray(thresholds, dtype=np.float64), bool(single_neighbor_vulnerable),
+        unknown_position == "relay",
+    )  # fmt: skip
+
+
+_NO_MESSAGES = (
+    np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
+    np.zeros((0, 1), np.int64), np.zeros((0, 1, 2)),
+)  # fmt: skip
+
+
+def _advance(
+    store: TwoHopStore,
+    messages: tuple,
+    step: int,
+    max_age_steps: int,
+    table: _Table | None,
+    threads: int,
+) -> tuple[TwoHopStore, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """Store one step's chunks, and compute u_r and ν when ``table`` is given:
+    :func:`_advance_receivers` over every receiver, split in ``threads`` ranges run on
+    that many threads (the kernel releases the GIL; receivers are independent)."""
+    rec, relay, chunk, reported, offsets = messages
+    span = store.span
+    span2 = span * span
+    step = int(step)
+    cutoff = step - int(max_age_steps)
+    if rec.size and np.any(np.diff(rec) < 0):
+        raise ValueError("messages must be grouped by receiver (non-decreasing)")
+    n_recv = 0 if table is None else int(table.own_id.size)
+    if rec.size:
+        n_recv = max(n_recv, int(rec[-1]) + 1)
+    if store.delta_key.size:
+        n_recv = max(n_recv, int(store.delta_key[-1] // span2) + 1)
+    dim = 2 if table is None else table.dim
+    u_r = np.zeros((n_recv if table is not None else 0, dim))
+    nu = np.zeros(u_r.shape[0])
+    slots = int(reported.shape[1])
+    busiest = int(np.bincount(rec).max()) if rec.size else 0
+    if store.index is None and store.key.size >= 2**31:
+        raise ValueError("a 2-hop store holds at most 2**31 - 1 main rows")
+    index = store.index if store.index is not None else _build_index(store.key, span)
+    parts = max(1, min(int(threads), n_recv))
+    cut = [n_recv * h // parts for h in range(parts + 1)]
+    if table is None:
+        z = np.zeros(0, np.int64)
+        tab = (z, z, np.zeros((0, 3)), np.zeros(0, np.bool_), z, 2, 0, np.zeros(0), False, True)
     else:
-        list(_pool(parts).map(part, range(parts)))
-    return u_r, nu
+        t = table
+        tab = (
+            t.receiver, t.sender, t.offset_m, t.in_range, t.own_id, t.dim, t.beta,
+            t.thresholds, t.single_rule, t.relay_fallback,
+        )  # fmt: skip
+
+    def part(h: int):
+        i0, i1 = cut[h], cut[h + 1]
+        d_rows = int(np.searchsorted(store.delta_key, i1 * span2)) - int(
+            np.searchsorted(store.delta_key, i0 * span2)
+        )
+        n_msg = int(np.searchsorted(rec, i1)) - int(np.searchsorted(rec, i0))
+        room = d_rows + n_msg * slots  # pages never written are never touched
+        out = np.empty(room, np.int64), np.empty((room, 2)), np.empty(room, np.int64)
+        written = _advance_receivers(
+            i0, i1,
+            store.key, store.values, store.arrived,
+            store.delta_key, store.delta_values, store.delta_arrived,
+            rec, relay, chunk, reported, offsets, step, cutoff, span,
+            table is not None, *tab,
+            *index, np.zeros(span, np.int64),
+            np.empty(busiest * slots, np.int64), np.empty((busiest * slots, 2)),
+            np.empty(busiest * slots, np.int64),
+            *out, u_r, nu,
+        )  # fmt: skip
+        return tuple(a[:written] for a in out)
+
+    outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
+    dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
+    new = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr, index)
+    if rec.size and (step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024):
+        new = new.compacted(cutoff)
+    if table is None:
+        return new, None, None
+    return new, u_r, nu
+
+
+def _messages(message_receiver, message_relay, message_chunk, reported, offsets_m) -> tuple:
+    return (
+        np.ascontiguousarray(message_receiver, dtype=np.int64),
+        np.ascontiguousarray(message_relay, dtype=np.int64),
+        np.ascontiguousarray(message_chunk, dtype=np.int64),
+        np.ascontiguousarray(reported, dtype=np.int64),
+        np.ascontiguousarray(offsets_m, dtype=np.float64),
+    )
+
+
+def merge_chunks(
+    store: TwoHopStore,
+    message_receiver: NDArray[np.int64],
+    message_relay: NDArray[np.int64],
+    message_chunk: NDArray[np.int64],
+    reported: NDArray[np.int64],
+    offsets_m: NDArray[np.float64],
+    step: int,
+    max_age_steps: int,
+    threads: int = 1,
+) -> TwoHopStore:
+    """Store the chunks delivered at ``step``: one report row per entry (last wins
+    among equal ``(receiver, reported, relay)``), main rows refreshed in place, new
+    keys into the delta; rows older than ``step − max_age_steps`` are dropped from the
+    delta now and from main at the next compaction (they are never read again).
+
+    Args:
+        message_receiver, message_relay: (R,) each delivered chunk's receiver (grouped,
+            non-decreasing, as delivered) and sender id.
+        message_chunk: (R,) row of the chunk's decoded entries in ``reported``.
+        reported: (C, m) ids of the chunks' entries, −1 for empty slots.
+        offsets_m: (C, m, 2) the relay's east/north offset to each entry (m).
+        threads: the receivers split over this many threads (same result).
+    """
+    msgs = _messages(message_receiver, message_relay, message_chunk, reported, offsets_m)
+    if msgs[0].size == 0:
+        return store
+    return _advance(store, msgs, step, max_age_steps, None, threads)[0]
+
+
+def merge_chunks_and_robustness(
+    store: TwoHopStore,
+    message_receiver: NDArray[np.int64],
+    message_relay: NDArray[np.int64],
+    message_chunk: NDArray[np.int64],
+    reported: NDArray[np.int64],
+    offsets_m: NDArray[np.float64],
+    step: int,
+    max_age_steps: int,
+    table_receiver: NDArray[np.int64],
+    table_sender: NDArray[np.int64],
+    table_offset_m: NDArray[np.float64],
+    in_range: NDArray[np.bool_],
+    own_id: NDArray[np.int64],
+    *,
+    dim: int = 2,
+    beta: int = 1,
+    thresholds: NDArray[np.float64],
+    single_neighbor_vulnerable: bool = False,
+    unknown_position: str = "relay",
+    threads: int = 1,
+) -> tuple[TwoHopStore, NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`merge_chunks` then :func:`robustness_from_store` on the new store, in one
+    pass over each receiver's rows (the same numbers, bit for bit: one kernel does
+    both). Returns (store, u_r, ν)."""
+    msgs = _messages(message_receiver, message_relay, message_chunk, reported, offsets_m)
+    table = _table(
+        store.span, table_receiver, table_sender, table_offset_m, in_range, own_id, dim,
+        beta, thresholds, single_neighbor_vulnerable, unknown_position,
+    )  # fmt: skip
+    n = table.own_id.size
+    if msgs[0].size == 0:
+        _, u_r, nu = _advance(store, _NO_MESSAGES, step, max_age_steps, table, threads)
+        return store, u_r[:n], nu[:n]
+    new, u_r, nu = _advance(store, msgs, step, max_age_steps, table, threads)
+    return new, u_r[:n], nu[:n]
 
 
 def robustness_from_store(
@@ -592,20 +722,10 @@ def robustness_from_store(
         thresholds: (n,) the r each receiver compares ν with.
         threads: receivers split over this many threads (same result).
     """
-    n = int(own_id.size)
-    tab_rec = np.asarray(table_receiver, dtype=np.int64)
-    tab_snd = np.asarray(table_sender, dtype=np.int64)
-    if tab_snd.size and int(tab_snd.max()) >= store.span:
-        raise ValueError(f"neighbour ids must lie in [0, {store.span})")
-    tab_off = np.ascontiguousarray(table_offset_m, dtype=np.float64)
-    if tab_off.shape[1] < 3:
-        tab_off = np.column_stack([tab_off, np.zeros((tab_off.shape[0], 3 - tab_off.shape[1]))])
-    args = (
-        store.key, store.values, store.arrived,
-        store.delta_key, store.delta_values, store.delta_arrived,
-        int(step) - int(max_age_steps), store.span, tab_rec, tab_snd, tab_off,
-        np.asarray(in_range, dtype=np.bool_), np.asarray(own_id, dtype=np.int64),
-        int(dim), int(beta), np.asarray(thresholds, dtype=np.float64),
-        bool(single_neighbor_vulnerable), unknown_position == "relay",
+    table = _table(
+        store.span, table_receiver, table_sender, table_offset_m, in_range, own_id, dim,
+        beta, thresholds, single_neighbor_vulnerable, unknown_position,
     )  # fmt: skip
-    return _robustness(args, n, int(dim), store.span, max(1, int(threads)))
+    _, u_r, nu = _advance(store, _NO_MESSAGES, step, max_age_steps, table, threads)
+    n = table.own_id.size
+    return u_r[:n], nu[:n]

@@ -39,6 +39,7 @@ from swarmlink.law.guard import link_guard
 from swarmlink.law.two_hop import (
     TwoHopStore,
     merge_chunks,
+    merge_chunks_and_robustness,
     robustness_from_store,
 )
 from swarmlink.radio import codec
@@ -386,7 +387,13 @@ class LawProgram:
         in_range = table.range_m <= p.comm_range_m
         if own_pos is not None and getattr(est, "wants_positions", False):
             records = _with_position_records(records, state.ids, step_index, own_pos, table)
-        reports = self._store_reports(state, step_index, inbox_receiver, inbox, inbox_sender_id)
+        robustness_now = p.psi > 0 and step_index % p.robustness_every_steps == 0
+        # With the compiled store, u_r comes out of the same pass that stores this step's
+        # reports (its thresholds are drawn there: nothing else draws from rng between).
+        reports, terms = self._store_reports(
+            state, step_index, inbox_receiver, inbox, inbox_sender_id,
+            (table, in_range, rng) if robustness_now else None,
+        )  # fmt: skip
 
         # 2. estimator over the neighbour table (believed links, own range measurements).
         weights = gaussian_weights(table.range_m[in_range], p.width_m)
@@ -455,8 +462,9 @@ class LawProgram:
             dead_zone=p.dead_zone,
             cap_above_epsilon=p.cap_above_epsilon,
         )
-        if p.psi > 0 and step_index % p.robustness_every_steps == 0:
-            terms = self._robustness(state, reports, step_index, table, in_range, rng)
+        if robustness_now:
+            if terms is None:
+                terms = self._robustness(state, reports, step_index, table, in_range, rng)
             u_r, vulnerability = p.robustness_gain * terms.u_r, terms.vulnerability
         else:
             u_r, vulnerability = state.last_u_r, np.full(n, np.nan)
@@ -527,7 +535,12 @@ class LawProgram:
             values=packed[:, 2:],
         )
 
-    def _store_reports(self, state, step_index, inbox_receiver, inbox, inbox_sender_id):
+    def _store_reports(
+        self, state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness=None
+    ):
+        """This step's 2-hop reports stored: (reports, u_r terms or None). With the
+        compiled store and ``robustness = (table, in_range, rng)``, u_r and ν come from
+        the same kernel pass (:func:`merge_chunks_and_robustness`)."""
         rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
         reports = state.reports
         compiled = isinstance(reports, TwoHopStore)
@@ -536,20 +549,31 @@ class LawProgram:
             # it is done now and then.
             reports = reports.purge(step_index - self.params.report_max_age_steps)
         if rows.size == 0:
-            return reports
+            return reports, None
         which, reported, relay_to_k = self._decode_chunks(state, rows, inbox)
         if compiled:
-            return merge_chunks(
-                reports,
-                inbox_receiver[rows],
-                inbox_sender_id[rows],
-                which,
-                reported,
-                relay_to_k,
-                step_index,
-                self.params.report_max_age_steps,
+            chunks = (
+                reports, inbox_receiver[rows], inbox_sender_id[rows], which, reported,
+                relay_to_k, step_index, self.params.report_max_age_steps,
+            )  # fmt: skip
+            if robustness is None:
+                return merge_chunks(*chunks, threads=self.threads), None
+            table, in_range, rng = robustness
+            p = self.params
+            new, u_r, nu = merge_chunks_and_robustness(
+                *chunks,
+                table.receiver,
+                table.sender,
+                table.offset_m,
+                in_range,
+                state.ids,
+                dim=p.dimension,
+                beta=p.beta,
+                thresholds=self._thresholds(state.ids.size, rng),
+                single_neighbor_vulnerable=p.single_neighbor_vulnerable,
                 threads=self.threads,
             )
+            return new, _RobustnessOut(u_r, nu)
         # The reference: one report row per entry (message, then entry order).
         valid = (reported[which] >= 0).ravel()
         m = reported.shape[1]
@@ -557,7 +581,13 @@ class LawProgram:
         relay = np.repeat(inbox_sender_id[rows], m)[valid]
         rep = reported[which].ravel()[valid]
         vals = relay_to_k[which].reshape(-1, 2)[valid]
-        return reports.merge(rec, relay * state.id_span + rep, vals, step_index)
+        return reports.merge(rec, relay * state.id_span + rep, vals, step_index), None
+
+    def _thresholds(self, n: int, rng) -> NDArray[np.float64]:
+        """The r each robot compares ν with: the draws robustness_control would make."""
+        if self.params.threshold is None:
+            return rng.random(n)
+        return np.full(n, float(self.params.threshold))
 
     def _decode_chunks(self, state, rows, inbox):
         """The distinct 2-hop chunks among the delivered messages ``rows``: each row's
@@ -597,10 +627,7 @@ class LawProgram:
         n = state.ids.size
         dim = p.dimension
         if isinstance(reports, TwoHopStore):
-            if p.threshold is None:
-                thresholds = rng.random(n)  # the draws robustness_control would make
-            else:
-                thresholds = np.full(n, float(p.threshold))
+            thresholds = self._thresholds(n, rng)
             u_r, nu = robustness_from_store(
                 reports,
                 step_index,
