@@ -110,9 +110,10 @@ PHASES = {
     "channel draws": ("_channel",),
     "neighbour table": ("receive", "entries"),
     "estimate cache": ("merge<step",),
-    "2-hop reports": ("_store_reports@law_program",),  # sort, refresh, decode
+    # decode, store and (on the steps that compute it) u_r: one kernel pass since issue 9
+    "2-hop reports + u_r": ("_store_reports@law_program",),
     "estimator": ("step@estimation",),
-    "u_r": ("_robustness@law_program",),
+    "u_r alone": ("_robustness@law_program",),  # only a step without 2-hop chunks
     "u_LJ": ("coverage_control",),
     "u_c": ("connectivity_control",),
     "outgoing + pack": ("_outgoing", "pack", "enqueue"),
