@@ -43,6 +43,7 @@ field, the common engine step here), so a receiver knows a record's age.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -330,6 +331,10 @@ class FloodedState:
         count = held.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             mean_age = np.where(count > 0, ages.sum(axis=1) / np.maximum(count, 1), np.nan)
+        if np.count_nonzero(count >= 2) <= 1:
+            # At most one graph to decompose (a robot process: one live row): nothing
+            # to share, so no fingerprints.
+            return (*self._decompose_rows(stamp, position), mean_age)
         bits = np.where(held[:, :, None], position, 0.0).view(np.uint64)
         weights = _slot_weights(held.shape[1] * position.shape[2]).reshape(held.shape[1], -1)
         fingerprint = (bits * weights[None]).sum(axis=(1, 2), dtype=np.uint64)
@@ -443,6 +448,10 @@ def _lowest_eigenpairs(lap: NDArray[np.float64], top: int) -> tuple[NDArray, NDA
         return w[: top + 1], v[:, : top + 1]
 
 
+@functools.lru_cache(maxsize=16)
 def _slot_weights(span: int) -> NDArray[np.uint64]:
-    """A fixed pseudo-random 64-bit weight per id slot (set fingerprints)."""
-    return mix64(np.arange(span, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+    """A fixed pseudo-random 64-bit weight per id slot (set fingerprints); computed once
+    per span (read-only)."""
+    weights = mix64(np.arange(span, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+    weights.setflags(write=False)
+    return weights
