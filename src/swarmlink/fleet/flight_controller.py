@@ -335,7 +335,8 @@ def extended_sys_state(
 
 
 def _cm_s(value_mps: float) -> int:
-    return int(np.clip(round(value_mps * 100.0), -_INT16_MAX, _INT16_MAX))
+    # Plain Python: np.clip on a scalar cost ~10 µs, three times per vehicle and message.
+    return max(-_INT16_MAX, min(_INT16_MAX, round(value_mps * 100.0)))
 
 
 def global_position_int(
