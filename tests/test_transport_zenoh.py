@@ -164,6 +164,55 @@ def test_air_key_expressions() -> None:
             t.close()
 
 
+def test_an_air_learns_senders_keys_and_publishes_per_receiver() -> None:
+    # What a world's air needs: which key each frame came on (receive_from), and a
+    # publication on one receiver's key (send_to); max_frames keeps the rest queued.
+    air = ZenohTransport("air", publish_key="swarmlink/rx/none", subscribe_key="swarmlink/tx/*")
+    nodes = {
+        n: ZenohTransport(
+            n,
+            connect=air.locators,
+            publish_key=f"swarmlink/tx/{n}",
+            subscribe_key=f"swarmlink/rx/{n}",
+        )
+        for n in ("24", "25")
+    }
+    try:
+        for node in nodes.values():
+            until_heard(node, air)
+        nodes["24"].send(b"one")
+        nodes["25"].send(b"two")
+        nodes["24"].send(b"three")
+        deadline = time.monotonic() + WAIT_S
+        while len(air._inbox._frames) < 3:  # all three queued
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        first = air.receive_from(0.0, max_frames=1)
+        r, _, _ = select.select([air], [], [], 0)
+        assert r == [air]  # two still queued: still readable
+        got = first + air.receive_from(0.0)
+        assert sorted(got) == [
+            ("swarmlink/tx/24", b"one"),
+            ("swarmlink/tx/24", b"three"),
+            ("swarmlink/tx/25", b"two"),
+        ]
+        assert select.select([air], [], [], 0)[0] == []
+        probe = time.monotonic() + WAIT_S
+        while not nodes["25"].receive(0.05):  # the publisher's route appears asynchronously
+            assert time.monotonic() < probe, "no route to swarmlink/rx/25"
+            air.send_to("swarmlink/rx/25", b"probe")
+        while nodes["25"].receive(0.05):
+            pass
+        air.send_to("swarmlink/rx/25", b"for 25")
+        assert collect(nodes["25"], 1) == [b"for 25"]
+        assert nodes["24"].receive(0.2) == []
+        with pytest.raises(TransportConfigError, match="not a valid key expression"):
+            air.send_to("a//b", b"x")
+    finally:
+        for t in (air, *nodes.values()):
+            t.close()
+
+
 def test_oversized_samples_are_dropped_and_fileno_selects() -> None:
     a = ZenohTransport("big")
     b = ZenohTransport("small", connect=a.locators, max_frame_bytes=100)

@@ -182,7 +182,7 @@ class FrameInbox:
             raise TransportConfigError(f"max_queue_frames must be ≥ 1, got {max_frames}")
         self._stats = stats
         self._max = max_frames
-        self._frames: deque[bytes] = deque()
+        self._frames: deque[tuple[str | None, bytes]] = deque()
         self._cond = threading.Condition()
         self._rfd, self._wfd = os.pipe()
         os.set_blocking(self._rfd, False)
@@ -190,15 +190,16 @@ class FrameInbox:
         self._signalled = False
         self._closed = False
 
-    def put(self, frame: bytes) -> None:
-        """Queue one frame (any thread)."""
+    def put(self, frame: bytes, source: str | None = None) -> None:
+        """Queue one frame (any thread); ``source`` names where it came from (e.g. the
+        Zenoh key expression it was published on), for :meth:`take_from`."""
         with self._cond:
             if self._closed:
                 return
             if len(self._frames) >= self._max:
                 self._stats.dropped["queue_full"] += 1
                 return
-            self._frames.append(frame)
+            self._frames.append((source, frame))
             if not self._signalled:
                 self._signalled = True
                 try:
@@ -209,18 +210,28 @@ class FrameInbox:
 
     def take(self, timeout_s: float) -> list[bytes]:
         """All queued frames, waiting up to ``timeout_s`` seconds for the first."""
+        return [frame for _, frame in self.take_from(timeout_s)]
+
+    def take_from(
+        self, timeout_s: float, max_frames: int | None = None
+    ) -> list[tuple[str | None, bytes]]:
+        """Queued ``(source, frame)`` pairs (all, or the oldest ``max_frames``: the
+        descriptor stays readable while some remain), waiting up to ``timeout_s`` s."""
         with self._cond:
             if not self._frames and timeout_s > 0.0:
                 self._cond.wait_for(lambda: self._frames or self._closed, timeout_s)
-            frames = list(self._frames)
-            self._frames.clear()
-            if self._signalled:
+            if max_frames is None or max_frames >= len(self._frames):
+                frames = list(self._frames)
+                self._frames.clear()
+            else:
+                frames = [self._frames.popleft() for _ in range(max(max_frames, 0))]
+            if self._signalled and not self._frames:
                 self._signalled = False
                 try:
                     os.read(self._rfd, 64)
                 except OSError:  # pragma: no cover - nothing to read
                     pass
-        for frame in frames:
+        for _, frame in frames:
             self._stats.frames_received += 1
             self._stats.bytes_received += len(frame)
         return frames

@@ -10,7 +10,9 @@ Key expressions (defaults; both can be set):
 A simulated air that forwards frames through channel models uses two prefixes instead:
 nodes publish on ``swarmlink/tx/{node}`` and subscribe to ``swarmlink/rx/{node}``; the
 air subscribes to ``swarmlink/tx/*`` and publishes what each receiver hears on its
-``swarmlink/rx/{node}`` (``publish_key=`` / ``subscribe_key=``).
+``swarmlink/rx/{node}`` (``publish_key=`` / ``subscribe_key=``), using
+:meth:`ZenohTransport.receive_from` to learn which key each frame was published on and
+:meth:`ZenohTransport.send_to` to publish on a receiver's key.
 
 Discovery is explicit: multicast scouting is off, and the session listens on and
 connects to the given ``tcp/…`` endpoints (default: listen on ``tcp/127.0.0.1:0``, an
@@ -185,9 +187,11 @@ class ZenohTransport(Transport):
                 "block": zenoh.CongestionControl.BLOCK,
                 "drop": zenoh.CongestionControl.DROP,
             }[congestion_control]
+            self._congestion = congestion
             self._publisher = self._session.declare_publisher(
                 pub_ke, express=True, congestion_control=congestion
             )
+            self._publishers: dict[str, Any] = {self.publish_key: self._publisher}
             self._matching = self._publisher.declare_matching_listener(self._on_matching)
             if self._publisher.matching_status.matching:
                 self._matched.set()
@@ -225,7 +229,7 @@ class ZenohTransport(Transport):
         if not data:
             self.stats.dropped["empty"] += 1
             return
-        self._inbox.put(data)
+        self._inbox.put(data, str(sample.key_expr))
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` seconds until some remote subscriber matches
@@ -240,9 +244,26 @@ class ZenohTransport(Transport):
 
     def send(self, frame: bytes) -> None:
         """Publish one frame on :attr:`publish_key`."""
+        self.send_to(self.publish_key, frame)
+
+    def send_to(self, key: str, frame: bytes) -> None:
+        """Publish one frame on the key expression ``key`` instead of :attr:`publish_key`
+        (an air forwarding to one receiver); its publisher is declared on first use."""
         data = self._check_send(frame)
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            key_expr = _key_expr(key, "key")
+            try:
+                publisher = self._session.declare_publisher(
+                    key_expr, express=True, congestion_control=self._congestion
+                )
+            except Exception as err:  # pragma: no cover - a closed session
+                raise TransportError(
+                    f"zenoh transport: cannot declare a publisher on {key!r}: {_why(err)}"
+                ) from None
+            self._publishers[key] = publisher
         try:
-            self._publisher.put(data)
+            publisher.put(data)
         except Exception:
             self.stats.send_errors += 1
         else:
@@ -252,6 +273,14 @@ class ZenohTransport(Transport):
     def receive(self, timeout_s: float = 0.0) -> list[bytes]:
         """Frames received on :attr:`subscribe_key`, oldest first."""
         return self._inbox.take(self._check_receive(timeout_s))
+
+    def receive_from(
+        self, timeout_s: float = 0.0, max_frames: int | None = None
+    ) -> list[tuple[str, bytes]]:
+        """Like :meth:`receive`, as ``(key expression it was published on, frame)``
+        pairs; at most ``max_frames`` (the rest stay queued, :meth:`fileno` readable)."""
+        taken = self._inbox.take_from(self._check_receive(timeout_s), max_frames)
+        return taken  # type: ignore[return-value]  # every sample has its key
 
     def fileno(self) -> int:
         """Readable while received frames are queued."""
