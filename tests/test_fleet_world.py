@@ -328,3 +328,44 @@ def test_hello_and_welcome_encoding():
     welcome = fw.Welcome(300, 2, 3, 14552)
     assert fw.decode_welcome(fw.encode_welcome(welcome)) == welcome
     assert fw.decode_welcome(fw.encode_hello(5)) is None
+
+
+def test_the_air_over_zenoh():
+    # The same registration and channel models with the air on Zenoh key expressions:
+    # the world listens on tcp loopback, each node publishes on tx/<id>, hears rx/<id>.
+    pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+    from swarmlink.fleet.air import node_air_transport, tx_key
+
+    with fw.World(scenario(), transport="zenoh") as world:
+        assert world.air_address[0] == "127.0.0.1" and world.air_address[1] > 0
+        nodes = {rid: node_air_transport("zenoh", rid, world.air_address) for rid in (7, 24, 300)}
+        try:
+            for index, (robot_id, node) in enumerate(nodes.items()):
+                welcome = None
+                for _ in range(round(TIMEOUT_S / 0.05)):  # routes appear asynchronously
+                    node.send(fw.encode_hello(robot_id))
+                    world.wait_for_input(0.05)
+                    world.step_once()
+                    got = node.receive(0.05)
+                    if got:
+                        welcome = fw.decode_welcome(got[0])
+                        break
+                port = world.mavlink_addresses[index][1]
+                assert welcome == fw.Welcome(robot_id, index, index + 1, port)
+                while node.receive(0.05):  # welcomes answering the later hellos
+                    world.step_once()
+            assert world.node_address[1] == (tx_key(24),)
+
+            # 7 (x = 0) → 24 (x = 5): delivered; 300 (x = 30) is out of range.
+            nodes[7].send(b"frame one")
+            assert world.wait_for_input(TIMEOUT_S)
+            world.step_once()
+            world.step_once()
+            assert nodes[24].receive(TIMEOUT_S) == [b"frame one"]
+            assert nodes[300].receive(0.2) == [] and nodes[7].receive(0) == []
+            assert world.medium_state.attempts == 1 and world.medium_state.delivered == 1
+            assert world.counters["deliveries_sent"] == 1
+            assert world.counters["air_unregistered"] == 0
+        finally:
+            for node in nodes.values():
+                node.close()

@@ -1,10 +1,10 @@
-"""The world process's socket layer: vehicles, air and truth behind UDP sockets.
+"""The world process's socket layer: vehicles, air and truth behind sockets.
 
 A :class:`World` owns the vehicles (:mod:`swarmlink.fleet.vehicle`), their flight
 controllers (:mod:`swarmlink.fleet.flight_controller`) and the air
 (:mod:`swarmlink.fleet.medium`), and steps them at a fixed physics rate.
 
-**Sockets** (all UDP on ``host``, 127.0.0.1 by default):
+**Sockets** (on ``host``, 127.0.0.1 by default; UDP but for a Zenoh air):
 
 * one MAVLink socket per vehicle, port ``mavlink_base_port + index`` (0 = any free port;
   :attr:`World.mavlink_addresses` lists them): the companion link. Every datagram is
@@ -23,7 +23,10 @@ controllers (:mod:`swarmlink.fleet.flight_controller`) and the air
   positions; each delivery is sent to the receiving node's registered address, as the
   same bytes, at its deliver time. A hello from a new address moves the registration;
   datagrams from unregistered addresses are counted and dropped. Only registered nodes
-  listen (an unregistered vehicle's radio is off).
+  listen (an unregistered vehicle's radio is off). With ``transport="zenoh"`` the air
+  "socket" is a Zenoh session listening on ``tcp/host:air_port`` and a node's address
+  is the key expression it publishes on (:class:`~swarmlink.fleet.air.ZenohAirSocket`);
+  everything else is the same.
 
 **Time**: world time starts at 0. :meth:`World.step_once` advances it by one physics
 step without waiting (tests), :meth:`World.run` paces the steps on a monotonic clock and
@@ -67,6 +70,7 @@ from swarmlink import geo, graph
 from swarmlink.fleet import flight_controller as fc
 from swarmlink.fleet import medium as fleet_medium
 from swarmlink.fleet import vehicle as fleet_vehicle
+from swarmlink.fleet.air import ZenohAirSocket, check_air_kind
 from swarmlink.fleet.medium import Medium
 from swarmlink.fleet.vehicle import VehicleParams
 from swarmlink.logs.rundir import LINKS_SCHEMA, TRUTH_SCHEMA
@@ -97,6 +101,8 @@ _MAX_READS = 256
 _MAX_DATAGRAM = 65535
 #: A run that falls this far behind the clock stops catching up and re-bases its time.
 _MAX_LAG_S = 1.0
+#: What the world reads and sends datagrams on: UDP sockets, or the Zenoh air.
+_Socket = socket.socket | ZenohAirSocket
 
 TRUTH_EXTRA_FIELDS = [
     ("vx_mps", pa.float64()),
@@ -172,11 +178,15 @@ class World:
         medium: the air (None: :func:`~swarmlink.fleet.medium.medium_from_scenario`).
         peer_timeout_s: a MAVLink peer silent this long gets no more telemetry.
         clock: monotonic clock in seconds (for :meth:`run`).
+        transport: the air's transport, ``"udp"`` or ``"zenoh"``
+            (:data:`~swarmlink.fleet.air.AIR_KINDS`).
 
     Raises:
         ValueError: more than :data:`~swarmlink.fleet.flight_controller.MAX_VEHICLES`
             vehicles, or a bad rate.
         OSError: a port cannot be bound (nothing stays open).
+        swarmlink.transport.TransportError: an unknown air transport, or a Zenoh
+            session that cannot listen (nothing stays open).
     """
 
     def __init__(
@@ -195,7 +205,9 @@ class World:
         medium: Medium | None = None,
         peer_timeout_s: float = 10.0,
         clock: Callable[[], float] = time.monotonic,
+        transport: str = "udp",
     ) -> None:
+        check_air_kind(transport)
         n = scenario.robots.count
         fc.check_vehicle_count(n)
         truth_hz = scenario.loop_rate_hz if truth_rate_hz is None else truth_rate_hz
@@ -256,17 +268,22 @@ class World:
             )
             for i in range(n)
         ]
+        self.transport = transport
         self.node_address: list[tuple | None] = [None] * n
         self._node_of_address: dict[tuple, int] = {}
 
-        self._sockets: list[socket.socket] = []
+        self._sockets: list[_Socket] = []
         self._selector = selectors.DefaultSelector()
         try:
             self._mav_sockets = [
                 self._bind(host, mavlink_base_port + i if mavlink_base_port else 0)
                 for i in range(n)
             ]
-            self._air = self._bind(host, air_port)
+            if transport == "udp":
+                self._air = self._bind(host, air_port)
+            else:
+                self._air = ZenohAirSocket(host, air_port)
+                self._sockets.append(self._air)
         except BaseException:
             self.close()
             raise
@@ -276,7 +293,7 @@ class World:
 
     # -- sockets -------------------------------------------------------------------------
 
-    def _bind(self, host: str, port: int) -> socket.socket:
+    def _bind(self, host: str, port: int) -> socket.socket:  # UDP
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sockets.append(sock)
         sock.setblocking(False)
@@ -290,7 +307,7 @@ class World:
 
     @property
     def air_address(self) -> tuple[str, int]:
-        """(host, port) of the air socket."""
+        """(host, port) of the air socket (of the Zenoh session's tcp endpoint)."""
         return self._air.getsockname()[:2]
 
     @property
@@ -324,13 +341,13 @@ class World:
         """Block until a datagram is waiting on any socket (True) or ``timeout_s`` passes."""
         return bool(self._selector.select(max(float(timeout_s), 0.0)))
 
-    def _send(self, sock: socket.socket, data: bytes, address) -> None:
+    def _send(self, sock: _Socket, data: bytes, address) -> None:
         try:
             sock.sendto(data, address)
         except OSError:  # a peer gone (ICMP unreachable), a full buffer
             self.counters["send_errors"] += 1
 
-    def _read(self, sock: socket.socket):
+    def _read(self, sock: _Socket):
         """Pending datagrams of one socket, up to _MAX_READS."""
         for _ in range(_MAX_READS):
             try:
