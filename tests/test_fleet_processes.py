@@ -4,7 +4,8 @@ One fleet run does the user's whole story: every vehicle takes off and flies the
 mid-flight a node is SIGKILLed (the rest keep flying and stay connected) and restarted
 (it rejoins); a forged packet and a replay are sent at a node (rejected, counted); the
 ground station stops the law and lands every vehicle; the run directory is analysed.
-A second run restarts the world under the nodes.
+A second run restarts the world under the nodes (over Zenoh too: marked slow). A third
+flies over a Zenoh air.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from swarmlink.analysis import analyze
 from swarmlink.fleet.launch import run_fleet
@@ -89,7 +91,10 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     assert len(report.table1) == 3
 
 
-def test_a_world_restart_does_not_crash_the_nodes(tmp_path):
+@pytest.mark.parametrize("transport", ["udp", pytest.param("zenoh", marks=pytest.mark.slow)])
+def test_a_world_restart_does_not_crash_the_nodes(tmp_path, transport):
+    if transport == "zenoh":
+        pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
     sc = load_scenario("ghedini-2017", FLEET)
     events: dict = {}
 
@@ -108,6 +113,36 @@ def test_a_world_restart_does_not_crash_the_nodes(tmp_path):
         events["back"] = ok is not None
         events["alive"] = [p.poll() is None for p in procs.nodes.values()]
 
-    result = run_fleet(sc, tmp_path / "fleet", duration_s=2.0, on_airborne=restart_world)
+    result = run_fleet(
+        sc, tmp_path / "fleet", duration_s=2.0, on_airborne=restart_world, transport=transport
+    )
     assert events["back"] and all(events["alive"])
     assert np.isfinite(result.summary["wall_s"])
+
+
+def test_a_fleet_flies_over_zenoh(tmp_path):
+    # The air between nodes and world over Zenoh (tcp on loopback, no multicast): the
+    # same registration, the same channel models, a run directory analyze accepts.
+    pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+    sc = load_scenario("ghedini-2017", FLEET)
+    result = run_fleet(sc, tmp_path / "fleet", duration_s=2.0, transport="zenoh")
+    out = result.out_dir
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["transport"] == "zenoh" and summary["robots"] == 3
+    for robot, node in summary["nodes"].items():
+        assert node["packets_sent"] > 0 and node["packets_received"] > 0, robot
+        assert sum(node["rejected"].values()) == 0, robot
+    world = json.loads((out / "world" / "world.json").read_text())
+    counters = world["counters"]
+    assert world["transport"] == "zenoh"
+    assert counters["hellos"] >= 3 and counters["air_unregistered"] == 0
+    assert counters["air_frames"] > 0 and counters["deliveries_sent"] > 0
+    assert counters["send_errors"] == 0
+    truth = pq.read_table(out / "truth.parquet").to_pandas()
+    assert truth["z_m"].max() > 1.0  # they flew
+    last = truth[truth["step"] == truth["step"].max()]
+    assert not last["alive"].any()  # and landed on the ground's command
+    links = pq.read_table(out / "links.parquet").to_pandas()
+    assert links["delivered"].any() and not links["delivered"].all()  # 10 % loss
+    report = analyze(out, out / "report", make_figures=False)
+    assert len(report.table1) == 3

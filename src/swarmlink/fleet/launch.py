@@ -2,13 +2,18 @@
 
 * :func:`world_main` — the world process (vehicles, autopilots, the air) until SIGTERM
   or its duration; it writes ``truth.parquet`` and ``links.parquet`` on the way out.
-* :func:`node_main` — one robot process: registers with the world's air socket, opens
-  its autopilot and control links, runs :class:`~swarmlink.fleet.node.Node`.
+* :func:`node_main` — one robot process (:func:`build_node`): registers with the
+  world's air endpoint, opens its autopilot and control links, runs
+  :class:`~swarmlink.fleet.node.Node`; or, with a real radio (``radio=``), broadcasts
+  through it to its neighbours and flies the flight controller at ``autopilot=``.
 * :func:`run_fleet` — world + one node process per robot + the ground station (in this
   process), for the scenario's duration once every vehicle is airborne; then it lands
   them, stops the processes and assembles a run directory in the simulator's format
   (truth from the world, field logs and radio rows from the nodes), so
   ``swarmlink analyze`` reads it unchanged.
+
+The air between nodes and world is UDP or Zenoh (``transport=``, see
+:mod:`swarmlink.fleet.air`); the autopilot links are UDP.
 
 The swarm key: a fleet makes a fresh one per run, hands it to its processes through a
 private file named in ``$SWARMLINK_SWARM_KEY_FILE`` (mode 0600, outside the run
@@ -19,6 +24,7 @@ run directory. ``swarmlink node``/``world`` run alone read the key the same way
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import shutil
@@ -30,31 +36,42 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 import pyarrow.compute
 import pyarrow.parquet as pq
 
 from swarmlink.errors import SwarmlinkError
+from swarmlink.fleet.air import (
+    AIR_KINDS,
+    RadioSpec,
+    check_air_kind,
+    node_air_transport,
+    radio_transport,
+)
 from swarmlink.sim.scenario import Scenario, load_scenario, scenario_to_toml
 
-__all__ = ["FleetResult", "node_main", "run_fleet", "world_main"]
+if TYPE_CHECKING:
+    from swarmlink.fleet.node import Node
+
+__all__ = ["FleetResult", "build_node", "node_main", "run_fleet", "world_main"]
 
 
-def _address(text: str) -> tuple[str, int]:
+def _address(text: str, what: str = "") -> tuple[str, int]:
     host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise SwarmlinkError(f"{text!r}: expected host:port")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SwarmlinkError(f"{what + ' ' if what else ''}{text!r}: expected host:port")
     return host, int(port)
 
 
-def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
-    """``count`` distinct UDP ports free right now (bound, read, released)."""
+def free_ports(count: int, host: str = "127.0.0.1", kind: int = socket.SOCK_DGRAM) -> list[int]:
+    """``count`` distinct UDP (or ``kind=socket.SOCK_STREAM``: TCP) ports free right now
+    (bound, read, released)."""
     socks = []
     try:
         for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s = socket.socket(socket.AF_INET, kind)
             s.bind((host, 0))
             socks.append(s)
         return [s.getsockname()[1] for s in socks]
@@ -74,12 +91,20 @@ def world_main(
     out: Path | None,
     duration_s: float | None = None,
     physics_hz: float = 50.0,
+    transport: str = "udp",
 ) -> dict[str, Any]:
-    """Run the world until SIGTERM (or ``duration_s``); write its tables to ``out``."""
+    """Run the world until SIGTERM (or ``duration_s``); write its tables to ``out``.
+
+    ``transport``: the air's, ``"udp"`` (``air_port`` is a UDP port) or ``"zenoh"`` (a
+    tcp port its Zenoh session listens on)."""
     from swarmlink.fleet.world import World
 
     world = World(
-        scenario, air_port=air_port, mavlink_base_port=mavlink_base_port, physics_hz=physics_hz
+        scenario,
+        air_port=air_port,
+        mavlink_base_port=mavlink_base_port,
+        physics_hz=physics_hz,
+        transport=transport,
     )
     stop = {"now": False}
 
@@ -98,7 +123,11 @@ def world_main(
             pq.write_table(world.links_table(), out / "links.parquet")
             (out / "world.json").write_text(
                 json.dumps(
-                    {"counters": dict(world.counters), "time_s": world.time_s},
+                    {
+                        "transport": world.transport,
+                        "counters": dict(world.counters),
+                        "time_s": world.time_s,
+                    },
                     indent=1,
                     default=str,
                 ),
@@ -111,47 +140,123 @@ def world_main(
 # ------------------------------------------------------------------------------- node
 
 
-def node_main(
+def build_node(
     scenario: Scenario,
     *,
     robot_id: int,
-    air: tuple[str, int],
-    out: Path | None,
-    duration_s: float,
+    air: tuple[str, int] | None = None,
+    transport: str | None = None,
+    radio: RadioSpec | None = None,
+    autopilot: tuple[str, int] | None = None,
+    sysid: int | None = None,
+    out: Path | None = None,
     control_port: int = 0,
     ground: tuple[str, int] | None = None,
     autostart: bool = True,
     key_file: Path | None = None,
-) -> dict[str, Any]:
-    """One robot process (see the module docstring)."""
+    register_timeout_s: float = 30.0,
+) -> Node:
+    """One robot's :class:`~swarmlink.fleet.node.Node`, wired to its medium.
+
+    * A world's air (default): ``air`` is the world's air endpoint (default
+      127.0.0.1:14550), ``transport`` ``"udp"`` (default) or ``"zenoh"``; the node
+      registers there and the welcome names its autopilot.
+    * A real radio: ``radio`` (:func:`~swarmlink.fleet.air.parse_radio`) carries its
+      frames to its neighbours, ``autopilot`` is the flight controller's MAVLink UDP
+      endpoint (host, port) and ``sysid`` its system id (default: what a world would
+      give this robot, its index + 1). ``air`` and ``transport`` do not apply.
+
+    Bad combinations and values are one-line :class:`~swarmlink.errors.SwarmlinkError`.
+    """
+    from swarmlink.fleet import flight_controller as fc
     from swarmlink.fleet.node import AirFilter, Autopilot, Node, register
     from swarmlink.transport import PacketLink, load_swarm_key
     from swarmlink.transport.udp import UdpTransport
 
-    key = load_swarm_key(key_file)
-    air_udp = UdpTransport(port=0, peers=[air])
-    welcome = register(air_udp, robot_id)
-    autopilot = Autopilot((air[0], welcome.mavlink_port), welcome.sysid)
-    link = PacketLink(AirFilter(air_udp), key, robot_id)
-    control = None
-    if ground is not None or control_port:
-        control = PacketLink(
-            UdpTransport(port=control_port, peers=[ground] if ground else []),
-            key,
-            robot_id,
-            check_sender=False,
+    ids = [int(r) for r in scenario.robot_ids]
+    if robot_id not in ids:
+        raise SwarmlinkError(f"robot id {robot_id} is not in the scenario (ids {ids[:8]}…)")
+    if radio is not None:
+        if air is not None or transport is not None:
+            raise SwarmlinkError(
+                "--radio flies without a world: --air and --transport do not apply"
+            )
+        if autopilot is None:
+            raise SwarmlinkError(
+                "--radio needs --autopilot HOST:PORT (the flight controller's MAVLink UDP endpoint)"
+            )
+        if sysid is not None and not 1 <= sysid <= 255:
+            raise SwarmlinkError(f"--sysid {sysid}: a MAVLink system id lies in [1, 255]")
+    elif autopilot is not None or sysid is not None:
+        raise SwarmlinkError(
+            "--autopilot and --sysid are for --radio nodes (a world's welcome names the autopilot)"
         )
-    node = Node(
-        scenario,
-        robot_id,
-        link,
-        autopilot,
-        out_dir=out,
-        autostart=autostart,
-        control_link=control,
-        air_transport=air_udp,
-    )
-    return node.run(duration_s)
+    else:
+        transport = check_air_kind(transport or "udp")
+        air = air or ("127.0.0.1", 14550)
+    key = load_swarm_key(key_file)
+    opened: list[Any] = []
+    try:
+        if radio is None:
+            air_transport = node_air_transport(transport, robot_id, air)
+            opened.append(air_transport)
+            try:
+                welcome = register(air_transport, robot_id, timeout_s=register_timeout_s)
+            except TimeoutError as exc:
+                raise SwarmlinkError(
+                    f"{exc} (is 'swarmlink world --transport {transport}' running with its "
+                    f"air at {air[0]}:{air[1]}?)"
+                ) from None
+            ap = Autopilot((air[0], welcome.mavlink_port), welcome.sysid)
+            opened.append(ap)
+            link = PacketLink(AirFilter(air_transport), key, robot_id)
+        else:
+            air_transport = None
+            if sysid is None:
+                sysid = fc.sysid_for_index(ids.index(robot_id))
+            ap = Autopilot(autopilot, sysid, bind_host=_bind_host_for(autopilot[0]))
+            opened.append(ap)
+            radio_link = radio_transport(radio)
+            opened.append(radio_link)
+            link = PacketLink(radio_link, key, robot_id)
+        control = None
+        if ground is not None or control_port:
+            control = PacketLink(
+                UdpTransport(port=control_port, peers=[ground] if ground else []),
+                key,
+                robot_id,
+                check_sender=False,
+            )
+            opened.append(control)
+        return Node(
+            scenario,
+            robot_id,
+            link,
+            ap,
+            out_dir=out,
+            autostart=autostart,
+            control_link=control,
+            air_transport=air_transport,
+        )
+    except BaseException:
+        for thing in reversed(opened):
+            thing.close()
+        raise
+
+
+def _bind_host_for(host: str) -> str:
+    """Where a socket talking to ``host`` binds: loopback for a local host, else any."""
+    try:
+        address = socket.gethostbyname(host)
+    except OSError as exc:
+        raise SwarmlinkError(f"--autopilot host {host!r}: cannot resolve it ({exc})") from None
+    return "127.0.0.1" if ipaddress.ip_address(address).is_loopback else "0.0.0.0"
+
+
+def node_main(scenario: Scenario, *, duration_s: float, **options: Any) -> dict[str, Any]:
+    """One robot process: :func:`build_node` with ``options``, run for ``duration_s``
+    (or until SIGTERM); its summary (``node.json``)."""
+    return build_node(scenario, **options).run(duration_s)
 
 
 # ------------------------------------------------------------------------------ fleet
@@ -200,13 +305,17 @@ class FleetProcesses:
         env: dict[str, str],
         ground_port: int,
         autostart: bool = True,
+        transport: str = "udp",
     ) -> None:
         self.scenario_path = scenario_path
         self.scenario = scenario
         self.out = out
         self.env = env
+        self.transport = check_air_kind(transport)
         self.ids = [int(r) for r in scenario.robot_ids]
         self.air_port, *control = free_ports(len(self.ids) + 1)
+        if transport == "zenoh":  # the tcp port the world's Zenoh session listens on
+            self.air_port = free_ports(1, kind=socket.SOCK_STREAM)[0]
         self.mav_base = _contiguous_base(len(self.ids))
         self.control_ports = dict(zip(self.ids, control, strict=True))
         self.ground_port = ground_port
@@ -226,6 +335,8 @@ class FleetProcesses:
                 str(self.mav_base),
                 "--out",
                 str(self.out / "world"),
+                "--transport",
+                self.transport,
             ],
             self.env,
             self.out / "logs" / "world.log",
@@ -249,6 +360,8 @@ class FleetProcesses:
             f"127.0.0.1:{self.ground_port}",
             "--duration",
             "1e6",
+            "--transport",
+            self.transport,
         ]
         if not self.autostart:
             args.append("--no-autostart")
@@ -383,10 +496,13 @@ def run_fleet(
     progress: bool = True,
     live: bool = False,
     on_airborne=None,
+    transport: str = "udp",
 ) -> FleetResult:
-    """World + nodes + ground for ``duration_s`` (default the scenario's) of flight."""
+    """World + nodes + ground for ``duration_s`` (default the scenario's) of flight;
+    ``transport``: the air between nodes and world, ``"udp"`` or ``"zenoh"``."""
     from swarmlink.fleet.ground import GroundStation
 
+    check_air_kind(transport)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.toml"
@@ -397,7 +513,7 @@ def run_fleet(
     with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
         env = fleet_key_env(Path(tmp))
         ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
-        procs = FleetProcesses(scenario_path, scenario, out, env, ground.port)
+        procs = FleetProcesses(scenario_path, scenario, out, env, ground.port, transport=transport)
         ground.set_nodes(procs.control_ports)
         try:
             procs.start_world()
@@ -436,6 +552,7 @@ def run_fleet(
         "scenario": scenario.name,
         "kind": "fleet",
         "robots": len(procs.ids),
+        "transport": transport,
         "flight_s": flight_s,
         "wall_s": time.monotonic() - start,
         "robot_ids": procs.ids,
@@ -462,6 +579,7 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--mavlink-base-port", type=int, default=14600)
     w.add_argument("--out", type=Path)
     w.add_argument("--duration", type=float)
+    w.add_argument("--transport", choices=AIR_KINDS, default="udp")
     n = sub.add_parser("node")
     n.add_argument("scenario")
     n.add_argument("--id", type=int, required=True)
@@ -471,6 +589,7 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--control-port", type=int, default=0)
     n.add_argument("--ground")
     n.add_argument("--no-autostart", action="store_true")
+    n.add_argument("--transport", choices=AIR_KINDS, default="udp")
     args = parser.parse_args(argv)
     sc = load_scenario(args.scenario)
     if args.what == "world":
@@ -480,6 +599,7 @@ def main(argv: list[str] | None = None) -> int:
             mavlink_base_port=args.mavlink_base_port,
             out=args.out,
             duration_s=args.duration,
+            transport=args.transport,
         )
     else:
         node_main(
@@ -491,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
             control_port=args.control_port,
             ground=_address(args.ground) if args.ground else None,
             autostart=not args.no_autostart,
+            transport=args.transport,
         )
     return 0
 

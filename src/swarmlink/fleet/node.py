@@ -156,13 +156,16 @@ class NodeEngine(Engine):
 
 
 class Autopilot:
-    """The companion's MAVLink link to its flight controller (UDP)."""
+    """The companion's MAVLink link to its flight controller (UDP; ``bind_host``:
+    where its socket binds, ``"0.0.0.0"`` for a flight controller on another host)."""
 
-    def __init__(self, address: tuple[str, int], sysid: int) -> None:
+    def __init__(
+        self, address: tuple[str, int], sysid: int, *, bind_host: str = "127.0.0.1"
+    ) -> None:
         self.address = address
         self.sysid = int(sysid)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind((bind_host, 0))
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION_COMPONENT)
         self.lat_lon_alt: tuple[float, float, float] | None = None
