@@ -270,3 +270,43 @@ def test_a_scenario_file_with_a_utf8_bom_loads(tmp_path):
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbfseed = 3\n")
     assert load_scenario(path).seed == 3
+
+
+NODE = ["node", "khepera-lab", "--id", "1"]
+RADIO = [*NODE, "--radio", "xbee:/dev/ttyUSB0"]
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        ([*NODE, "--transport", "pigeon"], "error: unknown air transport 'pigeon' (choose from"),
+        (["world", "khepera-lab", "--transport", "xbee"], "error: unknown air transport 'xbee'"),
+        (["fleet", "khepera-lab", "--transport", "tcp"], "error: unknown air transport 'tcp'"),
+        ([*NODE, "--radio", "xbee"], "error: --radio 'xbee': expected xbee:PORT[@BAUD]"),
+        ([*NODE, "--radio", "xbee:"], "error: --radio 'xbee:': no serial port"),
+        ([*NODE, "--radio", "xbee:/dev/ttyUSB0@fast"], "error: --radio 'xbee:/dev/ttyUSB0@fast'"),
+        ([*NODE, "--radio", "lora:/dev/ttyUSB0"], "error: --radio 'lora:/dev/ttyUSB0': unknown"),
+        (RADIO, "error: --radio needs --autopilot HOST:PORT"),
+        ([*RADIO, "--autopilot", "fc"], "error: --autopilot 'fc': expected host:port"),
+        ([*RADIO, "--autopilot", "127.0.0.1:5760", "--transport", "zenoh"], "error: --radio"),
+        ([*RADIO, "--autopilot", "127.0.0.1:5760", "--sysid", "0"], "error: --sysid 0"),
+        ([*NODE, "--autopilot", "127.0.0.1:5760"], "error: --autopilot and --sysid are for"),
+        ([*NODE, "--air", "127.0.0.1"], "error: --air '127.0.0.1': expected host:port"),
+    ],
+)
+def test_bad_transports_and_radios_are_one_line_exit_2(args, expected):
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert len(lines(result.output)) == 1, result.output
+    assert lines(result.output)[0].startswith(expected), result.output
+
+
+def test_a_radio_port_that_is_not_there_is_one_line(tmp_path, monkeypatch):
+    pytest.importorskip("digi.xbee", reason="digi-xbee is not installed")
+    monkeypatch.setenv("SWARMLINK_SWARM_KEY", "ab" * 32)
+    port = tmp_path / "no-such-tty"
+    args = [*NODE, "--radio", f"xbee:{port}@9600", "--autopilot", "127.0.0.1:5760"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    (line,) = lines(result.output)
+    assert line.startswith(f"error: xbee transport: cannot open the XBee on {port}")

@@ -443,6 +443,9 @@ def tune(
     )
 
 
+_TRANSPORT_HELP = "The air between nodes and world: udp or zenoh"
+
+
 @app.command()
 def fleet(
     scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
@@ -458,20 +461,26 @@ def fleet(
     ] = None,
     live: Annotated[bool, typer.Option("--live", help="Show the ground station's view")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an earlier run there")] = False,
+    transport: Annotated[str, typer.Option("--transport", help=_TRANSPORT_HELP)] = "udp",
 ) -> None:
     """Fly a scenario as a fleet: a world process, one node process per robot, a ground station.
 
     Writes a run directory in the simulator's format (truth from the world, field logs
     from the nodes): ``swarmlink analyze`` reads it unchanged.
     """
+    from swarmlink.fleet.air import check_air_kind
     from swarmlink.fleet.launch import run_fleet
     from swarmlink.logs.rundir import run_directory
 
+    check_air_kind(transport)
     sc = _load(scenario, set_, None)
     out_dir = out if out is not None else _default_run_dir(f"{sc.name}-fleet")
-    console.print(f"flying [bold]{sc.name}[/bold] as a fleet: {sc.robots.count} node processes")
+    console.print(
+        f"flying [bold]{sc.name}[/bold] as a fleet: {sc.robots.count} node processes "
+        f"over {transport}"
+    )
     with run_directory(out_dir, force=force) as stage:
-        result = run_fleet(sc, stage, duration_s=duration, live=live)
+        result = run_fleet(sc, stage, duration_s=duration, live=live, transport=transport)
     nodes = result.summary["nodes"]
     table = Table(title=f"{sc.name}: nodes", title_justify="left")
     for col in ("robot", "steps", "loop dev. median", "p99", "sent", "received", "rejected", "CPU"):
@@ -495,9 +504,30 @@ def fleet(
 def node(
     scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
     robot_id: Annotated[int, typer.Option("--id", help="Which robot this process is")],
-    air: Annotated[str, typer.Option("--air", help="The world's air socket host:port")] = (
-        "127.0.0.1:14550"
-    ),
+    air: Annotated[
+        str | None,
+        typer.Option("--air", help="The world's air endpoint host:port (default 127.0.0.1:14550)"),
+    ] = None,
+    transport: Annotated[
+        str | None, typer.Option("--transport", help=f"{_TRANSPORT_HELP} (default udp)")
+    ] = None,
+    radio: Annotated[
+        str | None,
+        typer.Option(
+            "--radio",
+            help="No world: a real radio, xbee:PORT or xbee:PORT@BAUD (needs --autopilot)",
+        ),
+    ] = None,
+    autopilot: Annotated[
+        str | None,
+        typer.Option(
+            "--autopilot", help="With --radio: the flight controller's MAVLink UDP host:port"
+        ),
+    ] = None,
+    sysid: Annotated[
+        int | None,
+        typer.Option("--sysid", help="With --radio: its MAVLink system id (default: index + 1)"),
+    ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Where to write its logs")] = None,
     duration: Annotated[float, typer.Option("--duration", help="Seconds to run")] = 1e6,
     control_port: Annotated[int, typer.Option("--control-port", help="Ground link port")] = 0,
@@ -508,18 +538,30 @@ def node(
         bool, typer.Option("--no-autostart", help="Wait for the ground station's commands")
     ] = False,
 ) -> None:
-    """Run one robot as its own process (key: $SWARMLINK_SWARM_KEY or _FILE)."""
+    """Run one robot as its own process (key: $SWARMLINK_SWARM_KEY or _FILE).
+
+    It flies in a world's air (--air, --transport), or with --radio and --autopilot
+    through a real radio to its neighbours and a real flight controller, without a world.
+    """
+    from swarmlink.fleet.air import check_air_kind, parse_radio
     from swarmlink.fleet.launch import _address, node_main
 
+    radio_spec = parse_radio(radio) if radio is not None else None
+    if transport is not None:
+        check_air_kind(transport)
     sc = _load(scenario, None, None)
     summary = node_main(
         sc,
         robot_id=robot_id,
-        air=_address(air),
+        air=_address(air, "--air") if air is not None else None,
+        transport=transport,
+        radio=radio_spec,
+        autopilot=_address(autopilot, "--autopilot") if autopilot is not None else None,
+        sysid=sysid,
         out=out,
         duration_s=duration,
         control_port=control_port,
-        ground=_address(ground) if ground else None,
+        ground=_address(ground, "--ground") if ground else None,
         autostart=not no_autostart,
     )
     typer.echo(json.dumps(summary))
@@ -528,7 +570,9 @@ def node(
 @app.command()
 def world(
     scenario: Annotated[str, typer.Argument(help="Preset name or scenario TOML file")],
-    air_port: Annotated[int, typer.Option("--air-port", help="The air socket's port")] = 14550,
+    air_port: Annotated[
+        int, typer.Option("--air-port", help="The air's port (UDP, or tcp for zenoh)")
+    ] = 14550,
     mavlink_base_port: Annotated[
         int, typer.Option("--mavlink-base-port", help="Autopilot of robot k: this + k")
     ] = 14600,
@@ -538,13 +582,25 @@ def world(
     duration: Annotated[
         float | None, typer.Option("--duration", help="Seconds (default: until Ctrl-C)")
     ] = None,
+    transport: Annotated[str, typer.Option("--transport", help=_TRANSPORT_HELP)] = "udp",
 ) -> None:
-    """Simulate the vehicles' flight controllers (MAVLink over UDP) and the air between nodes."""
+    """Simulate the vehicles' flight controllers (MAVLink over UDP) and the air between nodes.
+
+    The air is a UDP socket on --air-port, or (--transport zenoh) a Zenoh session
+    listening on tcp/127.0.0.1:PORT that the nodes connect to.
+    """
+    from swarmlink.fleet.air import check_air_kind
     from swarmlink.fleet.launch import world_main
 
+    check_air_kind(transport)
     sc = _load(scenario, None, None)
     world_main(
-        sc, air_port=air_port, mavlink_base_port=mavlink_base_port, out=out, duration_s=duration
+        sc,
+        air_port=air_port,
+        mavlink_base_port=mavlink_base_port,
+        out=out,
+        duration_s=duration,
+        transport=transport,
     )
 
 
