@@ -57,9 +57,18 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
         time.sleep(2.0)
         ground.poll(0.2)
         events["status_while_dead"] = {k: dict(v) for k, v in ground.status.items()}
+        restarted_at = time.monotonic()
         procs.start_node(victim)
+        # A status from the new process (the dead one's last status said in_air too):
+        # waiting for it keeps the ground's stop and land from going out before the
+        # restarted node listens.
         ok = ground.wait_until(
-            lambda s: s.get(victim, {}).get("in_air") and s[victim]["t_s"] > 1.0, 40.0
+            lambda s: (
+                s.get(victim, {}).get("received_s", 0.0) > restarted_at
+                and s[victim]["in_air"]
+                and s[victim]["t_s"] > 1.0
+            ),
+            40.0,
         )
         events["rejoined"] = ok is not None
         ground.send("stop")
