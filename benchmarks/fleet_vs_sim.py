@@ -4,10 +4,10 @@ Scenario: three robots in a 12 m triangle flying the law (flooded-state λ2, gai
 (2, 1, 1)) with the field study's traffic (alg, rob, lej, tel) over the field's bursty
 XBee channel (Gilbert–Elliott, 1 packet in 6 lost in bursts) and the 190-byte stack,
 ``--duration`` seconds, with unaligned loops (random phases, 1 ms period jitter: the
-fleet's loops are real processes; the simulator models them). The simulator runs it at ``--seeds`` seeds (its run-to-run
-spread); the fleet flies it at ``--fleet-seeds`` seeds (world + 3 node processes +
-ground, UDP on loopback, signed frames). Both kinds of run directory are analysed by
-``swarmlink analyze``'s code. Per Table I cell:
+fleet's loops are real processes; the simulator models them). The simulator runs it
+at ``--seeds`` seeds (its run-to-run spread); the fleet flies it at ``--fleet-seeds``
+seeds (world + 3 node processes + ground, UDP on loopback, signed frames). Both kinds of
+run directory are analysed by ``swarmlink analyze``'s code. Per Table I cell:
 
 * ``within``: each fleet run's value lies within the simulator's min–max over seeds.
   If fleet and simulator draw from one distribution, a single fleet run falls outside
