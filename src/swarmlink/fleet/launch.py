@@ -113,6 +113,9 @@ def world_main(
         world.stop()
 
     old = signal.signal(signal.SIGTERM, on_term)
+    from swarmlink.fleet.node import freeze_heap
+
+    freeze_heap()  # no collector pauses in the 50 Hz physics and air loop
     try:
         world.run(duration_s if duration_s is not None else 1e9)
     finally:

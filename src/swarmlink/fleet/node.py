@@ -28,6 +28,7 @@ the simulator's logs for its robot (field CSV logs, ``radio.parquet``) and a
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -615,6 +616,7 @@ class Node:
 
     def run(self, duration_s: float) -> dict[str, Any]:
         """Loop at the scenario's rate for ``duration_s`` (or until SIGTERM/stop)."""
+        freeze_heap()
         cpu0, wall0 = time.process_time(), self.clock()
         next_tick = self.clock()
         last = None
@@ -671,6 +673,18 @@ class Node:
         if self.out_dir is not None:
             summary = self.stats.summary(self.period_s)
             (self.out_dir / "node.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+
+
+def freeze_heap() -> None:
+    """Collect once, then leave everything alive out of the garbage collector's scans.
+
+    A process that imported numpy, scipy, pandas and pyarrow holds ~120 000 tracked
+    objects; a full collection of them took 66 ms here — a 10 Hz loop that the
+    collector pauses at random misses its tick. What the loop allocates later is still
+    collected.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def _main_thread() -> bool:
