@@ -44,7 +44,7 @@ Counters (per robot, cumulative) satisfy
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -313,6 +313,10 @@ def enqueue(
     if size.shape != (n,) or refs.shape != (n,):
         raise ValueError("owner, size_bytes and ref must have the same length")
     prio = _int_array("priority", priority, n)
+    if np.ndim(priority) == 0:
+        prio_arg = int(prio[0]) if n else 0
+    else:
+        prio_arg = prio
     step = int(step)
     if step < 0:
         raise ValueError(f"step must be >= 0, got {step}")
@@ -324,46 +328,101 @@ def enqueue(
     if n and (prio.min() < 0 or prio.max() > _MAX_PRIORITY):
         raise ValueError(f"priority must lie in [0, {_MAX_PRIORITY}]")
 
+    return _enqueue_checked(state, own, size, refs, prio_arg, step)
+
+
+def _enqueue_checked(
+    state: StackState,
+    own: NDArray[np.int64],
+    size: NDArray[np.int64],
+    refs: NDArray[np.int64],
+    prio: NDArray[np.int64] | int,
+    step: int,
+) -> tuple[StackState, EnqueueResult]:
+    """:func:`enqueue` on validated (n,) int64 arrays (``prio``: an array or an int).
+
+    The engine calls it directly with the arrays it built (owners in range, sizes ≥ 1).
+    """
+    n = own.size
+    big_n = state.n_robots
     cfg = state.config
     oversize = size > cfg.max_message_bytes
-    candidate = ~oversize
+    any_oversize = bool(oversize.any()) if n else False
     dropped = np.zeros(n, dtype=bool)
-    if cfg.max_queue_messages is not None and candidate.any():
+    if cfg.max_queue_messages is not None and n and not oversize.all():
+        candidate = ~oversize
         cand_idx = np.flatnonzero(candidate)
         _, rank = _rank_within_owner(own[cand_idx])
         position = state.queue_length()[own[cand_idx]] + rank
         dropped[cand_idx[position >= cfg.max_queue_messages]] = True
-    accepted = candidate & ~dropped
-
-    acc_idx = np.flatnonzero(accepted)
-    n_acc = acc_idx.size
+        any_dropped = bool(dropped.any())
+    else:
+        any_dropped = False
+    if any_oversize or any_dropped:
+        accepted = ~oversize & ~dropped
+        acc_idx = np.flatnonzero(accepted)
+        a_own, a_size, a_ref = own[acc_idx], size[acc_idx], refs[acc_idx]
+        a_prio = prio[acc_idx] if isinstance(prio, np.ndarray) else prio
+    else:
+        # Copies: the queue must not share the caller's arrays.
+        accepted = ~oversize
+        a_own, a_size, a_ref = own.copy(), size.copy(), refs.copy()
+        a_prio = prio.copy() if isinstance(prio, np.ndarray) else prio
+    n_acc = a_own.size
     if state.next_seq + n_acc > _MAX_SEQ:
         raise OverflowError("message sequence counter exhausted (2^39 messages)")
-    new = {
-        "owner": own[acc_idx],
-        "priority": prio[acc_idx],
-        "seq": state.next_seq + np.arange(n_acc, dtype=np.int64),
-        "size_bytes": size[acc_idx],
-        "ref": refs[acc_idx],
-        "enqueue_step": np.full(n_acc, step, dtype=np.int64),
-    }
-    new["sort_key"] = (
-        (new["owner"] << (_PRIORITY_BITS + _SEQ_BITS)) | (new["priority"] << _SEQ_BITS) | new["seq"]
+    a_prio = (
+        a_prio if isinstance(a_prio, np.ndarray) else np.full(n_acc, int(a_prio), dtype=np.int64)
     )
-    order = np.argsort(new["sort_key"], kind="stable")
-    # New keys are unique and larger than any old key of the same (owner, priority), so a
-    # searchsorted merge keeps the arrays sorted without re-sorting the backlog.
-    at = np.searchsorted(state.sort_key, new["sort_key"][order])
-    merged = {f: np.insert(getattr(state, f), at, new[f][order]) for f in _QUEUE_FIELDS}
+    seq = np.arange(state.next_seq, state.next_seq + n_acc, dtype=np.int64)
+    key = (a_own << (_PRIORITY_BITS + _SEQ_BITS)) | (a_prio << _SEQ_BITS) | seq
+    new = (key, a_own, a_prio, seq, a_size, a_ref, np.full(n_acc, step, dtype=np.int64))
+    if n_acc > 1 and np.any(key[1:] < key[:-1]):
+        order = np.argsort(key, kind="stable")
+        new = tuple(a[order] for a in new)
+    if n_acc == 0:
+        merged = tuple(getattr(state, f) for f in _QUEUE_FIELDS)
+    elif state.sort_key.size == 0:
+        merged = new
+    else:
+        # New keys are unique and larger than any old key of the same (owner, priority),
+        # so a searchsorted merge keeps the arrays sorted without re-sorting the backlog.
+        at = np.searchsorted(state.sort_key, new[0])
+        merged = tuple(
+            np.insert(getattr(state, f), at, a) for f, a in zip(_QUEUE_FIELDS, new, strict=True)
+        )
 
     c = state.counters
-    counters = replace(
-        c,
-        enqueued=c.enqueued + np.bincount(own, minlength=big_n),
-        rejected_oversize=c.rejected_oversize + np.bincount(own[oversize], minlength=big_n),
-        dropped_queue_full=c.dropped_queue_full + np.bincount(own[dropped], minlength=big_n),
+    enqueued = c.enqueued + np.bincount(own, minlength=big_n)
+    rejected = c.rejected_oversize
+    if any_oversize:
+        rejected = rejected + np.bincount(own[oversize], minlength=big_n)
+    else:
+        rejected = rejected.copy()
+    dropped_full = c.dropped_queue_full
+    if any_dropped:
+        dropped_full = dropped_full + np.bincount(own[dropped], minlength=big_n)
+    else:
+        dropped_full = dropped_full.copy()
+    counters = StackCounters(
+        enqueued,
+        c.sent,
+        rejected,
+        dropped_full,
+        c.packets_sent,
+        c.frames_sent,
+        c.frame_bytes_sent,
+        c.message_bytes_sent,
+        c.sends_skipped_pacing,
     )
-    new_state = replace(state, **merged, next_seq=state.next_seq + n_acc, counters=counters)
+    new_state = StackState(
+        state.config,
+        big_n,
+        *merged,
+        state.next_seq + n_acc,
+        state.next_send_time_s,
+        counters,
+    )
     return new_state, EnqueueResult(accepted, oversize, dropped)
 
 
@@ -443,18 +502,36 @@ def pack(
         raise ValueError(f"step {step} precedes a queued message's enqueue step")
 
     owner = state.owner
+    size_bytes = state.size_bytes
     counts = np.bincount(owner, minlength=big_n)
-    cost = state.size_bytes + cfg.message_overhead_bytes
+    cost = size_bytes + cfg.message_overhead_bytes
     cum = np.cumsum(cost)
     before_group = np.concatenate(([0], cum))[np.cumsum(counts) - counts]
     within = cum - np.repeat(before_group, counts)
     # Costs are positive, so `within` increases along each owner's FIFO and the messages
     # that fit form a prefix: the packet stops at the first message that does not fit.
     fits = (within <= cfg.effective_budget_bytes - cfg.buffer_header_bytes) & allowed[owner]
+    all_fit = bool(fits.all())
 
-    sent_owner = owner[fits]
+    if all_fit:
+        # The usual case (the queues drain every step): nothing to select or keep.
+        sent_owner, sent_cost, sent_size = owner, cost, size_bytes
+        sent_ref, sent_priority, sent_enqueue = state.ref, state.priority, state.enqueue_step
+        z = np.zeros(0, dtype=np.int64)
+        remaining = (z,) * len(_QUEUE_FIELDS)
+        q_len = np.zeros(big_n, dtype=np.int64)
+        q_bytes = np.zeros(big_n, dtype=np.int64)
+    else:
+        sent_owner, sent_cost, sent_size = owner[fits], cost[fits], size_bytes[fits]
+        sent_ref, sent_priority = state.ref[fits], state.priority[fits]
+        sent_enqueue = state.enqueue_step[fits]
+        keep = ~fits
+        remaining = tuple(getattr(state, f)[keep] for f in _QUEUE_FIELDS)
+        rest_owner, rest_size = remaining[1], remaining[4]
+        q_len = np.bincount(rest_owner, minlength=big_n).astype(np.int64)
+        q_bytes = np.bincount(rest_owner, weights=rest_size, minlength=big_n).astype(np.int64)
     n_messages = np.bincount(sent_owner, minlength=big_n).astype(np.int64)
-    msg_bytes = np.bincount(sent_owner, weights=cost[fits], minlength=big_n).astype(np.int64)
+    msg_bytes = np.bincount(sent_owner, weights=sent_cost, minlength=big_n).astype(np.int64)
     transmitted = allowed & (cfg.send_empty_packets | (n_messages > 0))
     payload = np.where(transmitted, cfg.buffer_header_bytes + msg_bytes, 0)
     frame_bytes = np.where(transmitted, cfg.packet_header_bytes + payload, 0)
@@ -463,41 +540,38 @@ def pack(
     if now is not None:
         next_send = np.where(transmitted, now + n_frames * cfg.min_frame_interval_s, next_send)
 
-    keep = ~fits
-    remaining = {f: getattr(state, f)[keep] for f in _QUEUE_FIELDS}
-    q_len = np.bincount(remaining["owner"], minlength=big_n).astype(np.int64)
-    q_bytes = np.bincount(
-        remaining["owner"], weights=remaining["size_bytes"], minlength=big_n
-    ).astype(np.int64)
-
     c = state.counters
-    counters = replace(
-        c,
-        sent=c.sent + n_messages,
-        packets_sent=c.packets_sent + transmitted,
-        frames_sent=c.frames_sent + n_frames,
-        frame_bytes_sent=c.frame_bytes_sent + frame_bytes,
-        message_bytes_sent=c.message_bytes_sent
-        + np.bincount(sent_owner, weights=state.size_bytes[fits], minlength=big_n).astype(np.int64),
-        sends_skipped_pacing=c.sends_skipped_pacing + skipped,
+    counters = StackCounters(
+        c.enqueued,
+        c.sent + n_messages,
+        c.rejected_oversize,
+        c.dropped_queue_full,
+        c.packets_sent + transmitted,
+        c.frames_sent + n_frames,
+        c.frame_bytes_sent + frame_bytes,
+        c.message_bytes_sent
+        + np.bincount(sent_owner, weights=sent_size, minlength=big_n).astype(np.int64),
+        c.sends_skipped_pacing + skipped,
     )
+    offsets = np.zeros(big_n + 1, dtype=np.int64)
+    np.cumsum(n_messages, out=offsets[1:])
     result = PackResult(
-        transmitted=transmitted,
-        skipped_pacing=skipped,
-        n_messages=n_messages,
-        payload_bytes=payload.astype(np.int64),
-        frame_bytes=frame_bytes.astype(np.int64),
-        n_frames=n_frames.astype(np.int64),
-        queue_length=q_len,
-        queue_bytes=q_bytes,
-        sent_owner=sent_owner,
-        sent_ref=state.ref[fits],
-        sent_size_bytes=state.size_bytes[fits],
-        sent_priority=state.priority[fits],
-        sent_wait_steps=step - state.enqueue_step[fits],
-        message_offsets=np.concatenate(([0], np.cumsum(n_messages))).astype(np.int64),
+        transmitted,
+        skipped,
+        n_messages,
+        payload.astype(np.int64, copy=False),
+        frame_bytes.astype(np.int64, copy=False),
+        n_frames.astype(np.int64, copy=False),
+        q_len,
+        q_bytes,
+        sent_owner,
+        sent_ref,
+        sent_size,
+        sent_priority,
+        step - sent_enqueue,
+        offsets,
     )
-    new_state = replace(state, **remaining, next_send_time_s=next_send, counters=counters)
+    new_state = StackState(cfg, big_n, *remaining, state.next_seq, next_send, counters)
     return new_state, result
 
 
