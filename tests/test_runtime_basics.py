@@ -131,3 +131,55 @@ def test_message_batch_is_immutable_and_keeps_its_constructor():
     refs = b.take(np.array([2, 1])).with_refs(10)
     assert refs.ref.tolist() == [10, 11]
     np.testing.assert_array_equal(refs.values, b.values[[2, 1]])
+
+
+_BATCH_FIELDS = ("sender", "kind", "origin", "epoch", "values", "n_values", "size", "ref")
+
+
+def _assert_same_batch(a: MessageBatch, b: MessageBatch) -> None:
+    for f in _BATCH_FIELDS:
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.dtype == y.dtype and x.shape == y.shape, f
+        np.testing.assert_array_equal(x, y, err_msg=f)
+
+
+@pytest.mark.parametrize("n", [0, 1, 4])
+def test_owned_batch_is_build_without_the_copies(n):
+    # The law program hands its fresh arrays to MessageBatch._owned; it must give what
+    # build() gives, scalar or per-message n_values and size alike.
+    rng = np.random.default_rng(n)
+    sender = np.arange(n, dtype=np.int64)
+    origin = sender * 3 + 1
+    values = rng.normal(size=(n, 5))
+    for n_values, size in ((5, np.int64(33)), (np.arange(n, dtype=np.int64) + 1, 7)):
+        ref = MessageBatch.build(
+            sender=sender,
+            kind=MessageKind.FLOOD,
+            origin=origin,
+            values=values,
+            size=size,
+            n_values=n_values,
+        )
+        got = MessageBatch._owned(sender, MessageKind.FLOOD, origin, values, n_values, size)
+        _assert_same_batch(got, ref)
+    with pytest.raises(ValueError):
+        MessageBatch._owned(sender, 4, origin, np.zeros((n, 97)), 1, 1)
+
+
+def test_concat_of_equal_widths_matches_the_padded_path():
+    parts = [_batch(2, 3), _batch(1, 3, MessageKind.FLOOD), _batch(3, 3)]
+    merged = MessageBatch.concat(parts)
+    # The padded path (one narrower batch) on the same rows, then the narrow one cut.
+    padded = MessageBatch.concat([*parts, _batch(1, 1)]).take(np.arange(6))
+    _assert_same_batch(merged, padded)
+
+
+def test_payload_store_get_of_the_whole_last_batch_is_that_batch():
+    store = PayloadStore()
+    store.add(_batch(2, 2))
+    last = store.add(_batch(3, 4, MessageKind.FLOOD))
+    got = store.get(last.ref)
+    _assert_same_batch(got, last)
+    # Any other selection of it still goes through take().
+    _assert_same_batch(store.get(last.ref[::-1]), last.take(np.array([2, 1, 0])))
+    _assert_same_batch(store.get(last.ref[:2]), last.take(np.array([0, 1])))

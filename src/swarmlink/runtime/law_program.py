@@ -19,7 +19,7 @@ Everything it reads is its own state or something it received.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -203,6 +203,17 @@ class LawProgram:
             estimator = estimator.with_record_budget(self.plan.records_per_step)
         self.estimator = estimator
         self.goals_m = None if goals_m is None else np.asarray(goals_m, dtype=np.float64)
+        # kind -> (layout, message sizes of 0..VALUE_WIDTH rows): sizes are looked up, not
+        # recomputed every step.
+        self._size_tables: dict = {}
+
+    def _row_sizes(self, kind: MessageKind, layout: RecordLayout, rows):
+        """``layout.message_size(len(SUFFIX[kind]), rows)`` for row counts 0..VALUE_WIDTH."""
+        entry = self._size_tables.get(kind)
+        if entry is None or entry[0] is not layout:
+            table = layout.message_size(len(SUFFIX[kind]), np.arange(VALUE_WIDTH + 1))
+            entry = self._size_tables[kind] = (layout, table)
+        return entry[1][rows]
 
     # -- the packet budget ------------------------------------------------------------
 
@@ -493,8 +504,8 @@ class LawProgram:
         # 4. outgoing messages.
         messages = self._outgoing(state, est_state, table, alive)
         cursor = state.chunk_cursor + state.chunk_size
-        new_state = replace(
-            state,
+        new_state = LawState(
+            ids=state.ids,
             estimator=est_state,
             estimates=(
                 estimates.purge(step_index - 4 * max(p.max_age_steps, 1))
@@ -503,6 +514,10 @@ class LawProgram:
             ),
             reports=reports,
             chunk_cursor=cursor,
+            id_span=state.id_span,
+            record_width=state.record_width,
+            chunk_size=state.chunk_size,
+            records_per_step=state.records_per_step,
             last_u_r=u_r,
         )
         return new_state, LawStepOutput(messages, u, lambda2, fiedler, vulnerability, valid)
@@ -686,18 +701,24 @@ class LawProgram:
             topic = len(SUFFIX[MessageKind.ESTIMATE])
             if p.compact_payloads:
                 layout = float32_layout(k)
-                values, size = layout.quantize(values), layout.message_size(topic, 1)
+                values = layout.quantize(values)
+                size = self._row_sizes(MessageKind.ESTIMATE, layout, 1)
             else:
                 size = codec.float_table_message_size(topic, k)
-            batches.append(
-                MessageBatch.build(
+            if p.compact_payloads:
+                # Fresh arrays (quantize copies): handed over without build()'s copies.
+                batch = MessageBatch._owned(
+                    senders, MessageKind.ESTIMATE, state.ids[senders], values, k, size
+                )
+            else:
+                batch = MessageBatch.build(
                     sender=senders,
                     kind=MessageKind.ESTIMATE,
                     origin=state.ids[senders],
                     values=values,
                     size=size,
                 )
-            )
+            batches.append(batch)
         rec = out.records
         if rec.n_records and state.records_per_step:
             batches.append(self._record_messages(state, rec, alive))
@@ -745,13 +766,13 @@ class LawProgram:
         packed = np.full((who.size, most, layout.width), np.nan)
         slot = np.arange(sender.size) - (np.cumsum(per) - per)[sender]
         packed[np.searchsorted(who, sender), slot] = rows
-        return MessageBatch.build(
-            sender=who,
-            kind=MessageKind.FLOOD,
-            origin=state.ids[who],
-            values=packed.reshape(who.size, most * layout.width),
-            n_values=per[who] * layout.width,
-            size=layout.message_size(len(topic), per[who]),
+        return MessageBatch._owned(
+            who,
+            MessageKind.FLOOD,
+            state.ids[who],
+            packed.reshape(who.size, most * layout.width),
+            per[who] * layout.width,
+            self._row_sizes(MessageKind.FLOOD, layout, per[who]),
         )
 
     def _neighbor_chunks(self, state, table, senders) -> MessageBatch:
@@ -780,7 +801,7 @@ class LawProgram:
             ids = layout.quantize_column(0, ids)
             rng_m = layout.quantize_column(1, rng_m)
             azimuth = layout.quantize_column(2, azimuth)
-            size = layout.message_size(len(topic), take)
+            size = self._row_sizes(MessageKind.NEIGHBORS, layout, take)
         else:
             size = codec.float_table_message_size(len(topic), 3 * take)
         values = np.empty((has.size, m, 3))
@@ -789,13 +810,13 @@ class LawProgram:
         values[:, :, 2] = azimuth
         if not valid.all():
             values[~valid] = np.nan
-        return MessageBatch.build(
-            sender=has,
-            kind=MessageKind.NEIGHBORS,
-            origin=state.ids[has],
-            values=values.reshape(has.size, 3 * m),
-            n_values=3 * take,
-            size=size,
+        return MessageBatch._owned(
+            has,
+            MessageKind.NEIGHBORS,
+            state.ids[has],
+            values.reshape(has.size, 3 * m),
+            3 * take,
+            np.asarray(size, dtype=np.int64),
         )
 
 

@@ -172,17 +172,39 @@ class MessageBatch:
         vals = vals.reshape(n, -1) if n else vals.reshape(0, vals.shape[-1] if vals.ndim else 0)
         if vals.shape[1] > VALUE_WIDTH:
             raise ValueError(f"a message carries at most {VALUE_WIDTH} floats")
-        padded = vals.copy()
         nv = vals.shape[1] if n_values is None else n_values
-        return cls(
-            sender=np.asarray(sender, dtype=np.int64),
-            kind=np.broadcast_to(np.asarray(kind, dtype=np.int64), (n,)).copy(),
-            origin=np.asarray(origin, dtype=np.int64).reshape(n),
-            epoch=np.zeros(n, np.int64) if epoch is None else np.asarray(epoch, np.int64),
-            values=padded,
-            n_values=np.broadcast_to(np.asarray(nv, dtype=np.int64), (n,)).copy(),
-            size=np.broadcast_to(np.asarray(size, dtype=np.int64), (n,)).copy(),
-            ref=np.full(n, -1, dtype=np.int64),
+        return cls._gathered(
+            vals.copy(),
+            None,
+            np.asarray(sender, dtype=np.int64),
+            _column(kind, n),
+            np.asarray(origin, dtype=np.int64).reshape(n),
+            np.zeros(n, np.int64) if epoch is None else np.asarray(epoch, np.int64),
+            _column(nv, n),
+            _column(size, n),
+            np.full(n, -1, dtype=np.int64),
+        )
+
+    @classmethod
+    def _owned(cls, sender, kind: int, origin, values, n_values, size) -> MessageBatch:
+        """:meth:`build` for arrays the caller made for this batch and hands over: no
+        copies, no checks. ``sender``, ``origin``: (n,) int64; ``values``: (n, w)
+        float64, w ≤ VALUE_WIDTH; ``kind`` an int; ``n_values``, ``size``: ints or (n,)
+        int64 arrays. Epochs are 0 and refs −1, as :meth:`build` makes them (a test
+        binds the two)."""
+        n = sender.size
+        if values.shape[1] > VALUE_WIDTH:
+            raise ValueError(f"a message carries at most {VALUE_WIDTH} floats")
+        return cls._gathered(
+            values,
+            None,
+            sender,
+            np.full(n, kind, dtype=np.int64),
+            origin,
+            np.zeros(n, dtype=np.int64),
+            n_values if np.ndim(n_values) == 1 else np.full(n, n_values, dtype=np.int64),
+            size if np.ndim(size) == 1 else np.full(n, size, dtype=np.int64),
+            np.full(n, -1, dtype=np.int64),
         )
 
     @property
@@ -212,14 +234,28 @@ class MessageBatch:
             return MessageBatch.empty()
         if len(batches) == 1:
             return batches[0]
-        width = max(b.width for b in batches)
-        values = np.full((sum(b.count for b in batches), width), np.nan)
-        row = 0
-        for b in batches:
-            values[row : row + b.count, : b.width] = b.values
-            row += b.count
-        cols = {f: np.concatenate([getattr(b, f) for b in batches]) for f in _INT_FIELDS}
-        return MessageBatch(values=values, **cols)
+        widths = [b._src.shape[1] for b in batches]
+        width = max(widths)
+        if min(widths) == width:
+            values = np.concatenate([b.values for b in batches], dtype=np.float64)
+        else:
+            values = np.full((sum(b.count for b in batches), width), np.nan)
+            row = 0
+            for b in batches:
+                values[row : row + b.count, : b.width] = b.values
+                row += b.count
+        cat = np.concatenate
+        return MessageBatch._gathered(
+            values,
+            None,
+            cat([b.sender for b in batches]),
+            cat([b.kind for b in batches]),
+            cat([b.origin for b in batches]),
+            cat([b.epoch for b in batches]),
+            cat([b.n_values for b in batches]),
+            cat([b.size for b in batches]),
+            cat([b.ref for b in batches]),
+        )
 
     def with_refs(self, first_ref: int) -> MessageBatch:
         """This batch with refs ``first_ref, first_ref + 1, …`` (values shared)."""
@@ -235,6 +271,15 @@ class MessageBatch:
             self.size,
             ref,
         )
+
+
+def _column(value, n: int) -> NDArray[np.int64]:
+    """(n,) int64 copy of a scalar or (n,) value (``np.broadcast_to(...).copy()``)."""
+    if isinstance(value, (int, np.integer)) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        return np.full(n, value, dtype=np.int64)
+    if isinstance(value, np.ndarray) and value.shape == (n,):
+        return value.astype(np.int64)  # a copy
+    return np.broadcast_to(np.asarray(value, dtype=np.int64), (n,)).copy()
 
 
 _FIELDS = ("sender", "kind", "origin", "epoch", "values", "n_values", "size", "ref")
@@ -270,6 +315,12 @@ class PayloadStore:
             return MessageBatch.empty()
         if not self._batches:
             raise KeyError("no stored messages")
+        last = self._batches[-1]
+        same = refs.size == last.count and refs[0] == self._first[-1]
+        if same and np.array_equal(refs, last.ref):
+            # Exactly the last batch stored, in its order (a robot process whose queue
+            # drains every step): that batch itself.
+            return last
         which = np.searchsorted(np.asarray(self._first), refs, side="right") - 1
         if np.any(which < 0):
             raise KeyError("message ref was released")
