@@ -539,3 +539,45 @@ def test_schema_of_the_engine_matches_its_programs():
     assert field.schema.traffic and not field.schema.law and not field.schema.user
     assert script.schema == WireSchema(user=True)
     assert SUFFIX[K.ESTIMATE] == "lambda"  # the topics the sizes count
+
+
+_ENCODE_LAYOUTS = [
+    CHUNK_LAYOUT,
+    WIDE_CHUNK_LAYOUT,
+    RecordLayout(("u2", "u2", "f4", "f4"), wrap=(False, True, False, False)),
+    RecordLayout(("u4", "u2", "f4")),
+    RecordLayout(("i2", "f4")),
+    float32_layout(3),
+]
+
+
+def _encode_outcome(fn, *args):
+    try:
+        return fn(*args)
+    except (ValueError, TypeError) as err:
+        return type(err), str(err)
+
+
+@pytest.mark.parametrize("layout", _ENCODE_LAYOUTS, ids=lambda lay: "-".join(lay.columns))
+def test_rows_bytes_is_layout_encode(layout):
+    # The wire's direct encoding must give RecordLayout.encode's bytes, and its errors.
+    rng = np.random.default_rng(7)
+    ints = {"u2": (0, 65536), "u4": (0, 2**32), "i2": (-32768, 32768)}
+    for trial in range(60):
+        r = int(rng.integers(0, 5))
+        rows = np.empty((r, layout.width))
+        for c, kind in enumerate(layout.columns):
+            if kind == "f4":
+                rows[:, c] = rng.normal(scale=10.0 ** rng.integers(-40, 40), size=r)
+            else:
+                lo, hi = ints[kind]
+                rows[:, c] = rng.integers(lo, hi, size=r)
+        if r and trial % 3 == 0:
+            # One odd cell: NaN, inf, a fraction, out of range, a wrap, float32 overflow.
+            odd = [np.nan, np.inf, -np.inf, 0.5, -1.0, 70000.0, 2.0**33, 1e300]
+            rows[int(rng.integers(r)), int(rng.integers(layout.width))] = odd[trial % len(odd)]
+        assert _encode_outcome(wire._rows_bytes, layout, rows) == _encode_outcome(
+            layout.encode, rows
+        )
+        if layout.columns == ("f4",) * layout.width and r:
+            assert wire._f4_bytes(rows[0]) == float32_layout(layout.width).encode(rows[0])
