@@ -154,7 +154,10 @@ class NodeEngine(Engine):
         me = self.me
         if packed.transmitted[me]:
             lo, hi = packed.message_offsets[me], packed.message_offsets[me + 1]
-            rows = sent_payload.take(np.arange(lo, hi))
+            if lo == 0 and hi == sent_payload.count:
+                rows = sent_payload  # this node's packet is all that was sent
+            else:
+                rows = sent_payload.take(np.arange(lo, hi))
             lat, lon, alt = geo.enu_to_geodetic(self.positions[me], *self.geo_origin)
             header = codec.PacketHeader(
                 sender_id=int(self.ids[me]),

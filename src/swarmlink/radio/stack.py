@@ -484,16 +484,19 @@ def pack(
     big_n = state.n_robots
     cfg = state.config
     step = int(step)
-    allowed = (
-        np.ones(big_n, dtype=bool)
-        if can_send is None
-        else np.broadcast_to(np.asarray(can_send, dtype=bool), (big_n,)).copy()
-    )
+    if can_send is None:
+        allowed = np.ones(big_n, dtype=bool)
+    elif isinstance(can_send, np.ndarray) and can_send.shape == (big_n,):
+        allowed = can_send.astype(bool)  # a copy
+    else:
+        allowed = np.broadcast_to(np.asarray(can_send, dtype=bool), (big_n,)).copy()
     skipped = np.zeros(big_n, dtype=bool)
     now = None
     if now_s is not None:
-        now = np.broadcast_to(np.asarray(now_s, dtype=np.float64), (big_n,))
-        if not np.all(np.isfinite(now)):
+        now = np.asarray(now_s, dtype=np.float64)
+        if now.shape != (big_n,):
+            now = np.broadcast_to(now, (big_n,))
+        if not np.isfinite(now).all():
             raise ValueError("now_s must be finite")
         too_soon = now < state.next_send_time_s - _PACING_TOLERANCE_S
         skipped = allowed & too_soon

@@ -331,8 +331,8 @@ class Engine:
         )
         entries = self.table_policy.entries(self.table, k)
         # Dead robots hear nothing and keep no table.
-        if not alive.all():
-            keep = alive[entries.receiver]
+        keep = None if alive.all() else alive[entries.receiver]
+        if keep is not None and not keep.all():
             entries = NeighborEntries(
                 entries.receiver[keep],
                 entries.sender[keep],
