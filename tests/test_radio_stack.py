@@ -308,3 +308,50 @@ def test_bad_input_is_rejected():
         sk.StackConfig(frame_policy="split")
     with pytest.raises(ValueError, match="n_robots"):
         sk.init_stack(0)
+
+
+def _assert_same(a, b, where):
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x) and not isinstance(x, sk.StackConfig):
+            _assert_same(x, y, f"{where}.{f.name}")
+        elif isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape, f"{where}.{f.name}"
+            assert np.array_equal(x, y), f"{where}.{f.name}"
+        else:
+            assert x == y, f"{where}.{f.name}"
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    offer_lists,
+    st.sampled_from([60, 190, 250]),
+    st.sampled_from([None, 4]),
+    st.lists(st.integers(0, 15), min_size=12, max_size=12),
+    st.integers(0, 15),
+)
+def test_enqueue_and_pack_shortcuts_match_the_general_path(offers, budget, bound, masks, prio):
+    # enqueue's shortcuts (empty queue, keys already sorted, nothing dropped) and pack's
+    # all-fit shortcut must give what the general selection/sort/insert gives.
+    cfg = sk.StackConfig(payload_budget_bytes=budget, max_queue_messages=bound)
+    fast = slow = sk.init_stack(4, cfg)
+    ref = 0
+    for t, step in enumerate(offers):
+        owner = np.array([o for o, _ in step], dtype=np.int64)
+        size = np.array([s for _, s in step], dtype=np.int64)
+        refs = np.arange(ref, ref + owner.size, dtype=np.int64)
+        ref += owner.size
+        p = prio if t % 2 else np.arange(owner.size, dtype=np.int64) % 3
+        fast, got = sk.enqueue(fast, owner, size, refs, step=t, priority=p)
+        p_arr = np.broadcast_to(np.asarray(p, dtype=np.int64), owner.shape).copy()
+        slow, want = sk._enqueue_checked(slow, owner, size, refs, p_arr, t, fast=False)
+        _assert_same(got, want, f"enqueue {t}")
+        _assert_same(fast, slow, f"state after enqueue {t}")
+        can_send = np.array([(masks[t] >> r) & 1 == 0 for r in range(4)])
+        now = np.full(4, 0.1 * t) if t % 3 else None
+        fast, got = sk.pack(fast, step=t, now_s=now, can_send=can_send)
+        slow, want = sk._pack(slow, t, now, can_send, fast=False)
+        _assert_same(got, want, f"pack {t}")
+        _assert_same(fast, slow, f"state after pack {t}")

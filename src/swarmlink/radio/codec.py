@@ -490,7 +490,12 @@ def encode_packet(
     fits (:mod:`swarmlink.radio.stack`).
     """
     _check_header(header)
-    encoded = [_message_bytes(m) for m in messages]
+    return _encode_packet_of(header, [_message_bytes(m) for m in messages])
+
+
+def _encode_packet_of(header: PacketHeader, encoded: list[bytes]) -> bytes:
+    """:func:`encode_packet` of a checked header and messages already encoded by
+    :func:`encode_message` (:mod:`.wire` encodes its rows itself: no decode check)."""
     if any(len(m) > 0xFFFF for m in encoded):
         raise ValueError("a message longer than 65535 bytes cannot be length-prefixed")
     buf_len = BUFFER_HEADER_BYTES + sum(len(m) + MESSAGE_LENGTH_BYTES for m in encoded)

@@ -338,10 +338,12 @@ def _enqueue_checked(
     refs: NDArray[np.int64],
     prio: NDArray[np.int64] | int,
     step: int,
+    *,
+    fast: bool = True,
 ) -> tuple[StackState, EnqueueResult]:
     """:func:`enqueue` on validated (n,) int64 arrays (``prio``: an array or an int).
 
-    The engine calls it directly with the arrays it built (owners in range, sizes ≥ 1).
+    ``fast=False`` always sorts, selects and inserts (tests bind the shortcuts to it).
     """
     n = own.size
     big_n = state.n_robots
@@ -358,7 +360,7 @@ def _enqueue_checked(
         any_dropped = bool(dropped.any())
     else:
         any_dropped = False
-    if any_oversize or any_dropped:
+    if any_oversize or any_dropped or not fast:
         accepted = ~oversize & ~dropped
         acc_idx = np.flatnonzero(accepted)
         a_own, a_size, a_ref = own[acc_idx], size[acc_idx], refs[acc_idx]
@@ -377,12 +379,12 @@ def _enqueue_checked(
     seq = np.arange(state.next_seq, state.next_seq + n_acc, dtype=np.int64)
     key = (a_own << (_PRIORITY_BITS + _SEQ_BITS)) | (a_prio << _SEQ_BITS) | seq
     new = (key, a_own, a_prio, seq, a_size, a_ref, np.full(n_acc, step, dtype=np.int64))
-    if n_acc > 1 and np.any(key[1:] < key[:-1]):
+    if n_acc > 1 and (not fast or np.any(key[1:] < key[:-1])):
         order = np.argsort(key, kind="stable")
         new = tuple(a[order] for a in new)
-    if n_acc == 0:
+    if n_acc == 0 and fast:
         merged = tuple(getattr(state, f) for f in _QUEUE_FIELDS)
-    elif state.sort_key.size == 0:
+    elif state.sort_key.size == 0 and fast:
         merged = new
     else:
         # New keys are unique and larger than any old key of the same (owner, priority),
@@ -481,6 +483,12 @@ def pack(
         can_send: (N,) bool, robots that send this step (default all; e.g. False for a
             failed robot). Robots that do not send keep their queues intact.
     """
+    return _pack(state, step, now_s, can_send, fast=True)
+
+
+def _pack(state, step, now_s, can_send, *, fast: bool) -> tuple[StackState, PackResult]:
+    """:func:`pack`; ``fast=False`` always takes the general selection (tests bind the
+    all-fit shortcut to it)."""
     big_n = state.n_robots
     cfg = state.config
     step = int(step)
@@ -508,23 +516,28 @@ def pack(
     size_bytes = state.size_bytes
     counts = np.bincount(owner, minlength=big_n)
     cost = size_bytes + cfg.message_overhead_bytes
-    cum = np.cumsum(cost)
-    before_group = np.concatenate(([0], cum))[np.cumsum(counts) - counts]
-    within = cum - np.repeat(before_group, counts)
-    # Costs are positive, so `within` increases along each owner's FIFO and the messages
-    # that fit form a prefix: the packet stops at the first message that does not fit.
-    fits = (within <= cfg.effective_budget_bytes - cfg.buffer_header_bytes) & allowed[owner]
-    all_fit = bool(fits.all())
-
+    room = cfg.effective_budget_bytes - cfg.buffer_header_bytes
+    owner_cost = np.bincount(owner, weights=cost, minlength=big_n)
+    # Every owner's whole queue fits and may go: the usual case (the queues drain every
+    # step), with nothing to select or keep.
+    all_fit = fast and bool((owner_cost <= room).all()) and bool(allowed[owner].all())
     if all_fit:
-        # The usual case (the queues drain every step): nothing to select or keep.
-        sent_owner, sent_cost, sent_size = owner, cost, size_bytes
+        fits = None
+        sent_owner, sent_size = owner, size_bytes
         sent_ref, sent_priority, sent_enqueue = state.ref, state.priority, state.enqueue_step
         z = np.zeros(0, dtype=np.int64)
         remaining = (z,) * len(_QUEUE_FIELDS)
         q_len = np.zeros(big_n, dtype=np.int64)
         q_bytes = np.zeros(big_n, dtype=np.int64)
+        n_messages = counts.astype(np.int64)
+        msg_bytes = owner_cost.astype(np.int64)
     else:
+        cum = np.cumsum(cost)
+        before_group = np.concatenate(([0], cum))[np.cumsum(counts) - counts]
+        within = cum - np.repeat(before_group, counts)
+        # Costs are positive, so `within` increases along each owner's FIFO and the
+        # messages that fit form a prefix: the packet stops at the first that does not.
+        fits = (within <= room) & allowed[owner]
         sent_owner, sent_cost, sent_size = owner[fits], cost[fits], size_bytes[fits]
         sent_ref, sent_priority = state.ref[fits], state.priority[fits]
         sent_enqueue = state.enqueue_step[fits]
@@ -533,8 +546,8 @@ def pack(
         rest_owner, rest_size = remaining[1], remaining[4]
         q_len = np.bincount(rest_owner, minlength=big_n).astype(np.int64)
         q_bytes = np.bincount(rest_owner, weights=rest_size, minlength=big_n).astype(np.int64)
-    n_messages = np.bincount(sent_owner, minlength=big_n).astype(np.int64)
-    msg_bytes = np.bincount(sent_owner, weights=sent_cost, minlength=big_n).astype(np.int64)
+        n_messages = np.bincount(sent_owner, minlength=big_n).astype(np.int64)
+        msg_bytes = np.bincount(sent_owner, weights=sent_cost, minlength=big_n).astype(np.int64)
     transmitted = allowed & (cfg.send_empty_packets | (n_messages > 0))
     payload = np.where(transmitted, cfg.buffer_header_bytes + msg_bytes, 0)
     frame_bytes = np.where(transmitted, cfg.packet_header_bytes + payload, 0)

@@ -473,7 +473,9 @@ def encode_packet_bytes(
         raise WireError("a packet carries one robot's messages; the batch has several senders")
     messages = encode_messages(batch, header.sender_id, schema, user=user)
     try:
-        packet = codec.encode_packet(header, messages)
+        # The rows are codec.encode_message's bytes: no need to decode them again.
+        codec._check_header(header)
+        packet = codec._encode_packet_of(header, messages)
     except (TypeError, ValueError) as err:
         raise WireError(f"packet of robot {header.sender_id}: {err}") from err
     buffer = len(packet) - codec.PACKET_HEADER_BYTES
