@@ -117,7 +117,7 @@ class NodeEngine(Engine):
         rx = np.full(len(got), self.me, dtype=np.int64)
         tx = np.array([p.sender_index for p in got], dtype=np.int64)
         batches = [p.messages for p in got]
-        counts = np.array([b.count for b in batches], dtype=np.int64)
+        n_messages = sum(b.count for b in batches)
         return (
             rx,
             tx,
@@ -126,7 +126,7 @@ class NodeEngine(Engine):
             np.array([p.frame_bytes for p in got], dtype=np.int64),
             np.array([p.number for p in got], dtype=np.int64),
             np.stack([p.header_position_m for p in got]),
-            np.repeat(rx, counts),
+            np.full(n_messages, self.me, dtype=np.int64),  # every message is this robot's
             MessageBatch.concat(batches),
         )
 

@@ -629,12 +629,15 @@ class LawProgram:
         triples = inbox.value_columns(rows[first], 3 * state.chunk_size).reshape(first.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
-        if np.any(reported[valid] >= state.id_span) or np.any(reported[valid] < 0):
+        named = reported[valid]
+        if named.size and (named.max() >= state.id_span or named.min() < 0):
             raise ValueError(f"2-hop chunks name robot ids outside [0, {state.id_span})")
         # Stored as the relay's east/north offset to the reported robot (bearing from
         # north toward east), converted once on receipt rather than every step.
         rng_m, azimuth = triples[:, :, 1], triples[:, :, 2]
-        relay_to_k = np.stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)], axis=-1)
+        relay_to_k = np.empty((*rng_m.shape, 2))
+        np.multiply(rng_m, np.sin(azimuth), out=relay_to_k[:, :, 0])
+        np.multiply(rng_m, np.cos(azimuth), out=relay_to_k[:, :, 1])
         return which, reported, relay_to_k
 
     def _robustness(self, state, reports, step_index, table, in_range, rng):
@@ -741,9 +744,10 @@ class LawProgram:
         rank = np.empty(rec.n_records, dtype=np.int64)
         rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
         send = (alive[rec.receiver] & (rank < state.records_per_step))[order]
-        sender = rec.receiver[order][send]
-        origin, epoch = rec.origin[order][send], rec.epoch[order][send]
-        values = rec.values[order][send]
+        pick = order[send]
+        sender = rec.receiver[pick]
+        origin, epoch = rec.origin[pick], rec.epoch[pick]
+        values = rec.values[pick]
         topic = SUFFIX[MessageKind.FLOOD]
         if not self.params.compact_payloads:
             # Topic "<origin>lflood", value a table of epoch + the record's floats.
@@ -759,7 +763,9 @@ class LawProgram:
             )
         # One message per robot: its records as binary rows (origin, epoch, floats).
         layout = self.record_layout()
-        rows = layout.quantize(np.column_stack([origin, epoch, values]))
+        table = np.empty((sender.size, 2 + values.shape[1]))
+        table[:, 0], table[:, 1], table[:, 2:] = origin, epoch, values
+        rows = layout.quantize(table)
         per = np.bincount(sender, minlength=n)
         who = np.flatnonzero(per)
         most = int(per.max(initial=0))

@@ -411,8 +411,10 @@ class Engine:
         batch = self.store.add(MessageBatch.concat(outgoing))
         rejected_before = self.stack_state.counters.rejected_oversize.copy()
         dropped_before = self.stack_state.counters.dropped_queue_full.copy()
-        self.stack_state, _ = radio_stack.enqueue(
-            self.stack_state, batch.sender, batch.size, batch.ref, step=k
+        # The programs' batches: (n,) int64 senders in [0, N), sizes ≥ 1 (codec sizes),
+        # fresh refs; enqueue's input checks are for outside callers.
+        self.stack_state, _ = radio_stack._enqueue_checked(
+            self.stack_state, batch.sender, batch.size, batch.ref, 0, k
         )
         # Pacing runs on the nominal tick: XbeeMav queues frames instead of dropping a
         # loop's packet when the OS wakes the loop a millisecond early.
