@@ -279,3 +279,21 @@ def test_decode_message_rejects_trailing_and_truncated_bytes():
     )
     with pytest.raises(CorruptPacketError, match="duplicate"):
         codec.decode_message(dup)
+
+
+@pytest.mark.parametrize("topic", ["lambda", "lflood", "nbrs", "", "24floatcounter", "é"])
+@pytest.mark.parametrize("size", [0, 1, 5, 255, 256, 1000, 0xFFFF])
+def test_blob_message_is_encode_message(topic, size):
+    # The wire's shortcut for a str topic and a bytes value: encode_message's bytes.
+    blob = bytes(range(256)) * (size // 256) + bytes(range(size % 256))
+    assert codec._encode_blob_message(topic, blob) == codec.encode_message(topic, blob)
+    assert codec._encode_blob_message(topic, blob) == codec.encode_message(topic, blob)
+
+
+def test_blob_message_refuses_what_encode_message_refuses():
+    for topic, blob in (("a\x00b", b"x"), ("t", bytes(0x10000))):
+        with pytest.raises(ValueError) as want:
+            codec.encode_message(topic, blob)
+        with pytest.raises(ValueError) as got:
+            codec._encode_blob_message(topic, blob)
+        assert str(got.value) == str(want.value)

@@ -388,6 +388,23 @@ def encode_message(topic: str, value: BuzzValue) -> bytes:
     return bytes(out)
 
 
+_TOPIC_HEADS: dict[str, bytes] = {}
+
+
+def _encode_blob_message(topic: str, blob: bytes) -> bytes:
+    """:func:`encode_message` of a str topic and a ``bytes`` value (the compact rows the
+    wire sends), without the generic value dispatch; the same bytes (a test binds them)."""
+    head = _TOPIC_HEADS.get(topic)
+    if head is None:
+        raw = _string_bytes(_check_topic(topic))
+        head = bytes([MSG_BROADCAST, TYPE_STRING]) + _U16.pack(len(raw)) + raw
+        if len(_TOPIC_HEADS) < 256:
+            _TOPIC_HEADS[topic] = head
+    if len(blob) > _MAX_STRING_BYTES:
+        raise ValueError(f"binary string of {len(blob)} bytes exceeds its uint16 length")
+    return head + bytes((TYPE_BYTES,)) + _U16.pack(len(blob)) + blob
+
+
 def _read_message(reader: _Reader) -> Message:
     kind = reader.u8()
     if kind != MSG_BROADCAST:

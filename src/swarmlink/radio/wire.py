@@ -275,6 +275,10 @@ def _opaque_value(kind: MessageKind, origin: int, size: int) -> BuzzValue:
     return bytes(room - codec.STRING_OVERHEAD)
 
 
+#: MessageKind by code (a dict lookup per row instead of the enum's call).
+_KIND_OF = {int(k): k for k in MessageKind}
+
+
 def _f4_bytes(vals: NDArray[np.float64]) -> bytes:
     """``float32_layout(width).encode(vals)``, the same bytes: float64 cast straight to
     big-endian float32 (the layout rounds through float32 first, which changes nothing)."""
@@ -419,10 +423,9 @@ def encode_messages(
     values = batch.values if batch.count else np.zeros((0, 0))
     for row in range(batch.count):
         origin, size = int(origins[row]), int(sizes[row])
-        try:
-            kind = MessageKind(int(kinds[row]))
-        except ValueError:
-            raise WireError(f"row {row}: {int(kinds[row])} is no MessageKind") from None
+        kind = _KIND_OF.get(int(kinds[row]))
+        if kind is None:
+            raise WireError(f"row {row}: {int(kinds[row])} is no MessageKind")
         nv = int(n_values[row])
         if not 0 <= nv <= values.shape[1]:
             raise _fail(kind, origin, f"n_values = {nv} but the row has {values.shape[1]}")
@@ -431,7 +434,10 @@ def encode_messages(
             topic, value = _row_message(
                 schema, kind, origin, int(epochs[row]), vals, size, int(sender_id), user
             )
-            msg = codec.encode_message(topic, value)
+            if type(value) is bytes and type(topic) is str:
+                msg = codec._encode_blob_message(topic, value)  # compact rows
+            else:
+                msg = codec.encode_message(topic, value)
         except WireError:
             raise
         except (TypeError, ValueError, OverflowError) as err:

@@ -50,6 +50,11 @@ from swarmlink.runtime.neighbors import NeighborEntries
 
 __all__ = ["BudgetPlan", "LawParams", "LawProgram", "LawState", "LawStepOutput"]
 
+#: The kinds' codes as plain ints (compared with inbox kinds every step).
+_ESTIMATE = int(MessageKind.ESTIMATE)
+_FLOOD = int(MessageKind.FLOOD)
+_NEIGHBORS = int(MessageKind.NEIGHBORS)
+
 #: How often old entries are dropped from the received-value caches (they are ignored
 #: by age in between).
 _PURGE_EVERY_STEPS = 10
@@ -385,7 +390,7 @@ class LawProgram:
         # 1. store receptions.
         width = state.estimates.width
         if width:
-            est_rows = np.flatnonzero(inbox.kind == MessageKind.ESTIMATE)
+            est_rows = np.flatnonzero(inbox.kind == _ESTIMATE)
             estimates = state.estimates.merge(
                 inbox_receiver[est_rows],
                 inbox_sender_id[est_rows],
@@ -526,7 +531,7 @@ class LawProgram:
 
     def _received_records(self, state, inbox_receiver, inbox) -> FloodRecords:
         """Flood records delivered this step (one per message, or packed rows)."""
-        rows = np.flatnonzero(inbox.kind == MessageKind.FLOOD)
+        rows = np.flatnonzero(inbox.kind == _FLOOD)
         rec_width = state.record_width
         if rows.size == 0 or rec_width == 0:
             return FloodRecords.empty(max(rec_width, 1))
@@ -556,7 +561,7 @@ class LawProgram:
         """This step's 2-hop reports stored: (reports, u_r terms or None). With the
         compiled store and ``robustness = (table, in_range, rng)``, u_r and ν come from
         the same kernel pass (:func:`merge_chunks_and_robustness`)."""
-        rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
+        rows = np.flatnonzero(inbox.kind == _NEIGHBORS)
         reports = state.reports
         compiled = isinstance(reports, TwoHopStore)
         if not compiled and step_index % _PURGE_EVERY_STEPS == 0:
