@@ -553,7 +553,7 @@ def _advance(
     span2 = span * span
     step = int(step)
     cutoff = step - int(max_age_steps)
-    if rec.size and np.any(np.diff(rec) < 0):
+    if rec.size > 1 and (rec[1:] < rec[:-1]).any():
         raise ValueError("messages must be grouped by receiver (non-decreasing)")
     n_recv = 0 if table is None else int(table.own_id.size)
     if rec.size:
@@ -602,7 +602,10 @@ def _advance(
         return tuple(a[:written] for a in out)
 
     outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
-    dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
+    if len(outs) == 1:
+        dkey, dval, darr = outs[0]  # one thread: its (fresh) rows as they are
+    else:
+        dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
     new = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr, index)
     if rec.size and (step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024):
         new = new.compacted(cutoff)
