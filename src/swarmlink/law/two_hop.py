@@ -602,10 +602,8 @@ def _advance(
         return tuple(a[:written] for a in out)
 
     outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
-    if len(outs) == 1:
-        dkey, dval, darr = outs[0]  # one thread: its (fresh) rows as they are
-    else:
-        dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
+    # Copies even from one thread: views would keep the kernel's whole buffers alive.
+    dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
     new = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr, index)
     if rec.size and (step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024):
         new = new.compacted(cutoff)
