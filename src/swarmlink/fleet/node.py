@@ -118,7 +118,7 @@ class NodeEngine(Engine):
         rx = np.full(len(got), self.me, dtype=np.int64)
         tx = np.array([p.sender_index for p in got], dtype=np.int64)
         batches = [p.messages for p in got]
-        counts = np.array([b.count for b in batches], dtype=np.int64)
+        n_messages = sum(b.count for b in batches)
         return (
             rx,
             tx,
@@ -127,7 +127,7 @@ class NodeEngine(Engine):
             np.array([p.frame_bytes for p in got], dtype=np.int64),
             np.array([p.number for p in got], dtype=np.int64),
             np.stack([p.header_position_m for p in got]),
-            np.repeat(rx, counts),
+            np.full(n_messages, self.me, dtype=np.int64),  # every message is this robot's
             MessageBatch.concat(batches),
         )
 
@@ -155,7 +155,10 @@ class NodeEngine(Engine):
         me = self.me
         if packed.transmitted[me]:
             lo, hi = packed.message_offsets[me], packed.message_offsets[me + 1]
-            rows = sent_payload.take(np.arange(lo, hi))
+            if lo == 0 and hi == sent_payload.count:
+                rows = sent_payload  # this node's packet is all that was sent
+            else:
+                rows = sent_payload.take(np.arange(lo, hi))
             lat, lon, alt = geo.enu_to_geodetic(self.positions[me], *self.geo_origin)
             header = codec.PacketHeader(
                 sender_id=int(self.ids[me]),

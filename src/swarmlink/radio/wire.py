@@ -275,6 +275,46 @@ def _opaque_value(kind: MessageKind, origin: int, size: int) -> BuzzValue:
     return bytes(room - codec.STRING_OVERHEAD)
 
 
+#: MessageKind by code (a dict lookup per row instead of the enum's call).
+_KIND_OF = {int(k): k for k in MessageKind}
+
+
+def _f4_bytes(vals: NDArray[np.float64]) -> bytes:
+    """``float32_layout(width).encode(vals)``, the same bytes: float64 cast straight to
+    big-endian float32 (the layout rounds through float32 first, which changes nothing)."""
+    with np.errstate(over="ignore"):
+        return np.asarray(vals, dtype=np.float64).astype(">f4").tobytes()
+
+
+def _rows_bytes(layout: RecordLayout, rows: NDArray[np.float64]) -> bytes:
+    """``layout.encode(rows)``: the same bytes, and its errors (bad rows go to it), with
+    the integer columns checked once and no quantized copy of the rows (a test binds
+    the two)."""
+    if rows.ndim != 2 or rows.shape[1] != layout.width or rows.dtype != np.float64:
+        return layout.encode(rows)
+    plan = layout._plan
+    if plan.all_f4:
+        return _f4_bytes(rows)
+    ints = rows[:, plan.ints]
+    if not (np.isfinite(ints).all() and (ints == np.rint(ints)).all()):
+        return layout.encode(rows)  # raises, naming the column
+    if plan.ranged.size and rows.shape[0]:
+        ranged = rows[:, plan.ranged]
+        if ((ranged.min(axis=0) < plan.low) | (ranged.max(axis=0) > plan.high)).any():
+            return layout.encode(rows)  # raises, naming the column
+    rec = np.empty(rows.shape[0], dtype=layout.dtype)
+    wrap = plan.wrap.tolist()
+    with np.errstate(over="ignore"):
+        for i, kind in enumerate(layout.columns):
+            if kind == "f4":
+                rec[plan.names[i]] = rows[:, i]
+            elif i in wrap:
+                rec[plan.names[i]] = np.mod(rows[:, i], 65536.0).astype(np.int64)
+            else:
+                rec[plan.names[i]] = rows[:, i].astype(np.int64)
+    return rec.tobytes()
+
+
 def _row_message(
     schema: WireSchema,
     kind: MessageKind,
@@ -315,7 +355,7 @@ def _row_message(
         return OPAQUE_TOPICS[kind], _opaque_value(kind, origin, size)
     if kind == MessageKind.ESTIMATE:
         if schema.compact:
-            return SUFFIX[kind], float32_layout(vals.size).encode(vals)
+            return SUFFIX[kind], _f4_bytes(vals)
         return SUFFIX[kind], _float_table(vals)
     if kind == MessageKind.FLOOD:
         if schema.compact:
@@ -324,7 +364,7 @@ def _row_message(
                 raise _fail(kind, origin, "the schema has no flood-record layout")
             if vals.size % layout.width:
                 raise _fail(kind, origin, f"{vals.size} values are not whole {layout.width}-rows")
-            return SUFFIX[kind], layout.encode(vals.reshape(-1, layout.width))
+            return SUFFIX[kind], _rows_bytes(layout, vals.reshape(-1, layout.width))
         stamp = _integers(kind, origin, np.array([float(epoch)]), "epoch", _FLOAT32_EXACT)[0]
         return f"{origin}{SUFFIX[kind]}", _float_table(np.r_[float(stamp), vals])
     if kind == MessageKind.NEIGHBORS:
@@ -334,7 +374,7 @@ def _row_message(
         if schema.compact:
             if schema.chunk_layout is None:
                 raise _fail(kind, origin, "the schema has no chunk layout")
-            return SUFFIX[kind], schema.chunk_layout.encode(triples)
+            return SUFFIX[kind], _rows_bytes(schema.chunk_layout, triples)
         _integers(kind, origin, triples[:, 0], "ids", _FLOAT32_EXACT)
         return SUFFIX[kind], _float_table(vals)
     if kind == MessageKind.USER:
@@ -383,10 +423,9 @@ def encode_messages(
     values = batch.values if batch.count else np.zeros((0, 0))
     for row in range(batch.count):
         origin, size = int(origins[row]), int(sizes[row])
-        try:
-            kind = MessageKind(int(kinds[row]))
-        except ValueError:
-            raise WireError(f"row {row}: {int(kinds[row])} is no MessageKind") from None
+        kind = _KIND_OF.get(int(kinds[row]))
+        if kind is None:
+            raise WireError(f"row {row}: {int(kinds[row])} is no MessageKind")
         nv = int(n_values[row])
         if not 0 <= nv <= values.shape[1]:
             raise _fail(kind, origin, f"n_values = {nv} but the row has {values.shape[1]}")
@@ -395,7 +434,10 @@ def encode_messages(
             topic, value = _row_message(
                 schema, kind, origin, int(epochs[row]), vals, size, int(sender_id), user
             )
-            msg = codec.encode_message(topic, value)
+            if type(value) is bytes and type(topic) is str:
+                msg = codec._encode_blob_message(topic, value)  # compact rows
+            else:
+                msg = codec.encode_message(topic, value)
         except WireError:
             raise
         except (TypeError, ValueError, OverflowError) as err:
@@ -437,7 +479,9 @@ def encode_packet_bytes(
         raise WireError("a packet carries one robot's messages; the batch has several senders")
     messages = encode_messages(batch, header.sender_id, schema, user=user)
     try:
-        packet = codec.encode_packet(header, messages)
+        # The rows are codec.encode_message's bytes: no need to decode them again.
+        codec._check_header(header)
+        packet = codec._encode_packet_of(header, messages)
     except (TypeError, ValueError) as err:
         raise WireError(f"packet of robot {header.sender_id}: {err}") from err
     buffer = len(packet) - codec.PACKET_HEADER_BYTES

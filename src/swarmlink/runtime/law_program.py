@@ -19,7 +19,7 @@ Everything it reads is its own state or something it received.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +49,11 @@ from swarmlink.runtime.messages import SUFFIX, VALUE_WIDTH, MessageBatch, Messag
 from swarmlink.runtime.neighbors import NeighborEntries
 
 __all__ = ["BudgetPlan", "LawParams", "LawProgram", "LawState", "LawStepOutput"]
+
+#: The kinds' codes as plain ints (compared with inbox kinds every step).
+_ESTIMATE = int(MessageKind.ESTIMATE)
+_FLOOD = int(MessageKind.FLOOD)
+_NEIGHBORS = int(MessageKind.NEIGHBORS)
 
 #: How often old entries are dropped from the received-value caches (they are ignored
 #: by age in between).
@@ -203,6 +208,17 @@ class LawProgram:
             estimator = estimator.with_record_budget(self.plan.records_per_step)
         self.estimator = estimator
         self.goals_m = None if goals_m is None else np.asarray(goals_m, dtype=np.float64)
+        # kind -> (layout, message sizes of 0..VALUE_WIDTH rows): sizes are looked up, not
+        # recomputed every step.
+        self._size_tables: dict = {}
+
+    def _row_sizes(self, kind: MessageKind, layout: RecordLayout, rows):
+        """``layout.message_size(len(SUFFIX[kind]), rows)`` for row counts 0..VALUE_WIDTH."""
+        entry = self._size_tables.get(kind)
+        if entry is None or entry[0] is not layout:
+            table = layout.message_size(len(SUFFIX[kind]), np.arange(VALUE_WIDTH + 1))
+            entry = self._size_tables[kind] = (layout, table)
+        return entry[1][rows]
 
     # -- the packet budget ------------------------------------------------------------
 
@@ -374,7 +390,7 @@ class LawProgram:
         # 1. store receptions.
         width = state.estimates.width
         if width:
-            est_rows = np.flatnonzero(inbox.kind == MessageKind.ESTIMATE)
+            est_rows = np.flatnonzero(inbox.kind == _ESTIMATE)
             estimates = state.estimates.merge(
                 inbox_receiver[est_rows],
                 inbox_sender_id[est_rows],
@@ -493,8 +509,8 @@ class LawProgram:
         # 4. outgoing messages.
         messages = self._outgoing(state, est_state, table, alive)
         cursor = state.chunk_cursor + state.chunk_size
-        new_state = replace(
-            state,
+        new_state = LawState(
+            ids=state.ids,
             estimator=est_state,
             estimates=(
                 estimates.purge(step_index - 4 * max(p.max_age_steps, 1))
@@ -503,6 +519,10 @@ class LawProgram:
             ),
             reports=reports,
             chunk_cursor=cursor,
+            id_span=state.id_span,
+            record_width=state.record_width,
+            chunk_size=state.chunk_size,
+            records_per_step=state.records_per_step,
             last_u_r=u_r,
         )
         return new_state, LawStepOutput(messages, u, lambda2, fiedler, vulnerability, valid)
@@ -511,7 +531,7 @@ class LawProgram:
 
     def _received_records(self, state, inbox_receiver, inbox) -> FloodRecords:
         """Flood records delivered this step (one per message, or packed rows)."""
-        rows = np.flatnonzero(inbox.kind == MessageKind.FLOOD)
+        rows = np.flatnonzero(inbox.kind == _FLOOD)
         rec_width = state.record_width
         if rows.size == 0 or rec_width == 0:
             return FloodRecords.empty(max(rec_width, 1))
@@ -541,7 +561,7 @@ class LawProgram:
         """This step's 2-hop reports stored: (reports, u_r terms or None). With the
         compiled store and ``robustness = (table, in_range, rng)``, u_r and ν come from
         the same kernel pass (:func:`merge_chunks_and_robustness`)."""
-        rows = np.flatnonzero(inbox.kind == MessageKind.NEIGHBORS)
+        rows = np.flatnonzero(inbox.kind == _NEIGHBORS)
         reports = state.reports
         compiled = isinstance(reports, TwoHopStore)
         if not compiled and step_index % _PURGE_EVERY_STEPS == 0:
@@ -614,12 +634,15 @@ class LawProgram:
         triples = inbox.value_columns(rows[first], 3 * state.chunk_size).reshape(first.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
-        if np.any(reported[valid] >= state.id_span) or np.any(reported[valid] < 0):
+        named = reported[valid]
+        if named.size and (named.max() >= state.id_span or named.min() < 0):
             raise ValueError(f"2-hop chunks name robot ids outside [0, {state.id_span})")
         # Stored as the relay's east/north offset to the reported robot (bearing from
         # north toward east), converted once on receipt rather than every step.
         rng_m, azimuth = triples[:, :, 1], triples[:, :, 2]
-        relay_to_k = np.stack([rng_m * np.sin(azimuth), rng_m * np.cos(azimuth)], axis=-1)
+        relay_to_k = np.empty((*rng_m.shape, 2))
+        np.multiply(rng_m, np.sin(azimuth), out=relay_to_k[:, :, 0])
+        np.multiply(rng_m, np.cos(azimuth), out=relay_to_k[:, :, 1])
         return which, reported, relay_to_k
 
     def _robustness(self, state, reports, step_index, table, in_range, rng):
@@ -686,18 +709,24 @@ class LawProgram:
             topic = len(SUFFIX[MessageKind.ESTIMATE])
             if p.compact_payloads:
                 layout = float32_layout(k)
-                values, size = layout.quantize(values), layout.message_size(topic, 1)
+                values = layout.quantize(values)
+                size = self._row_sizes(MessageKind.ESTIMATE, layout, 1)
             else:
                 size = codec.float_table_message_size(topic, k)
-            batches.append(
-                MessageBatch.build(
+            if p.compact_payloads:
+                # Fresh arrays (quantize copies): handed over without build()'s copies.
+                batch = MessageBatch._owned(
+                    senders, MessageKind.ESTIMATE, state.ids[senders], values, k, size
+                )
+            else:
+                batch = MessageBatch.build(
                     sender=senders,
                     kind=MessageKind.ESTIMATE,
                     origin=state.ids[senders],
                     values=values,
                     size=size,
                 )
-            )
+            batches.append(batch)
         rec = out.records
         if rec.n_records and state.records_per_step:
             batches.append(self._record_messages(state, rec, alive))
@@ -720,9 +749,10 @@ class LawProgram:
         rank = np.empty(rec.n_records, dtype=np.int64)
         rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
         send = (alive[rec.receiver] & (rank < state.records_per_step))[order]
-        sender = rec.receiver[order][send]
-        origin, epoch = rec.origin[order][send], rec.epoch[order][send]
-        values = rec.values[order][send]
+        pick = order[send]
+        sender = rec.receiver[pick]
+        origin, epoch = rec.origin[pick], rec.epoch[pick]
+        values = rec.values[pick]
         topic = SUFFIX[MessageKind.FLOOD]
         if not self.params.compact_payloads:
             # Topic "<origin>lflood", value a table of epoch + the record's floats.
@@ -738,20 +768,22 @@ class LawProgram:
             )
         # One message per robot: its records as binary rows (origin, epoch, floats).
         layout = self.record_layout()
-        rows = layout.quantize(np.column_stack([origin, epoch, values]))
+        table = np.empty((sender.size, 2 + values.shape[1]))
+        table[:, 0], table[:, 1], table[:, 2:] = origin, epoch, values
+        rows = layout.quantize(table)
         per = np.bincount(sender, minlength=n)
         who = np.flatnonzero(per)
         most = int(per.max(initial=0))
         packed = np.full((who.size, most, layout.width), np.nan)
         slot = np.arange(sender.size) - (np.cumsum(per) - per)[sender]
         packed[np.searchsorted(who, sender), slot] = rows
-        return MessageBatch.build(
-            sender=who,
-            kind=MessageKind.FLOOD,
-            origin=state.ids[who],
-            values=packed.reshape(who.size, most * layout.width),
-            n_values=per[who] * layout.width,
-            size=layout.message_size(len(topic), per[who]),
+        return MessageBatch._owned(
+            who,
+            MessageKind.FLOOD,
+            state.ids[who],
+            packed.reshape(who.size, most * layout.width),
+            per[who] * layout.width,
+            self._row_sizes(MessageKind.FLOOD, layout, per[who]),
         )
 
     def _neighbor_chunks(self, state, table, senders) -> MessageBatch:
@@ -780,7 +812,7 @@ class LawProgram:
             ids = layout.quantize_column(0, ids)
             rng_m = layout.quantize_column(1, rng_m)
             azimuth = layout.quantize_column(2, azimuth)
-            size = layout.message_size(len(topic), take)
+            size = self._row_sizes(MessageKind.NEIGHBORS, layout, take)
         else:
             size = codec.float_table_message_size(len(topic), 3 * take)
         values = np.empty((has.size, m, 3))
@@ -789,13 +821,13 @@ class LawProgram:
         values[:, :, 2] = azimuth
         if not valid.all():
             values[~valid] = np.nan
-        return MessageBatch.build(
-            sender=has,
-            kind=MessageKind.NEIGHBORS,
-            origin=state.ids[has],
-            values=values.reshape(has.size, 3 * m),
-            n_values=3 * take,
-            size=size,
+        return MessageBatch._owned(
+            has,
+            MessageKind.NEIGHBORS,
+            state.ids[has],
+            values.reshape(has.size, 3 * m),
+            3 * take,
+            np.asarray(size, dtype=np.int64),
         )
 
 
