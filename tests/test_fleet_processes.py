@@ -155,3 +155,15 @@ def test_a_fleet_flies_over_zenoh(tmp_path):
     assert links["delivered"].any() and not links["delivered"].all()  # 10 % loss
     report = analyze(out, out / "report", make_figures=False)
     assert len(report.table1) == 3
+
+
+def test_node_json_paths_are_one_robots_runs_in_restart_order(tmp_path):
+    from swarmlink.fleet.launch import node_json_paths
+
+    for name in ("1", "1-2", "1-1", "10", "11-1", "1-x", "2"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "node.json").write_text("{}")
+    got = [p.parent.name for p in node_json_paths(tmp_path, 1)]
+    # Robot 1's runs only, restarts in order; robot 10's and 11's folders are not its.
+    assert got == ["1", "1-1", "1-2"]
+    assert [p.parent.name for p in node_json_paths(tmp_path, 10)] == ["10"]

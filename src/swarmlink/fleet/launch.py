@@ -467,6 +467,20 @@ def fleet_key_env(tmp: Path) -> dict[str, str]:
     return env
 
 
+def node_json_paths(nodes_dir: Path, robot_id: int) -> list[Path]:
+    """``node.json`` of each run of robot ``robot_id``: ``<id>/`` then its restarts
+    ``<id>-1/``, ``<id>-2/``, … (not robot 1's neighbours 10…19)."""
+    found = []
+    for path in nodes_dir.glob(f"{robot_id}*/node.json"):
+        name = path.parent.name
+        restart = name[len(str(robot_id)) + 1 :]
+        if name == str(robot_id):
+            found.append((0, path))
+        elif name.startswith(f"{robot_id}-") and restart.isdigit():
+            found.append((int(restart), path))
+    return [path for _, path in sorted(found)]
+
+
 def assemble_run_directory(out: Path, scenario: Scenario, summary: dict[str, Any]) -> None:
     """Truth and links from the world, field logs and radio rows from the nodes."""
     from swarmlink.logs.rundir import RADIO_SCHEMA, write_summary
@@ -559,7 +573,7 @@ def run_fleet(
             ground.close()
     nodes, ticks, latency = {}, {}, {}
     for robot_id in procs.ids:
-        for path in sorted((out / "nodes").glob(f"{robot_id}*/node.json")):
+        for path in node_json_paths(out / "nodes", robot_id):
             doc = json.loads(path.read_text())
             ticks.setdefault(robot_id, []).extend(doc.pop("ticks_monotonic_s", []))
             latency.setdefault(robot_id, []).extend(doc.pop("latency_samples", []))
