@@ -167,3 +167,23 @@ def test_node_json_paths_are_one_robots_runs_in_restart_order(tmp_path):
     # Robot 1's runs only, restarts in order; robot 10's and 11's folders are not its.
     assert got == ["1", "1-1", "1-2"]
     assert [p.parent.name for p in node_json_paths(tmp_path, 10)] == ["10"]
+
+
+def test_fleet_ports_come_from_outside_the_ephemeral_range():
+    import socket
+
+    from swarmlink.fleet.launch import ephemeral_port_range, reserve_port_block
+
+    low, high = ephemeral_port_range()
+    base = reserve_port_block(101, tcp_first=True)
+    assert not (low <= base <= high) and not (low <= base + 100 <= high)
+    # ... and free: every one of them binds.
+    socks = []
+    try:
+        for k in range(101):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind(("127.0.0.1", base + k))
+    finally:
+        for s in socks:
+            s.close()

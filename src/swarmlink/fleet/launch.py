@@ -65,21 +65,6 @@ def _address(text: str, what: str = "") -> tuple[str, int]:
     return host, int(port)
 
 
-def free_ports(count: int, host: str = "127.0.0.1", kind: int = socket.SOCK_DGRAM) -> list[int]:
-    """``count`` distinct UDP (or ``kind=socket.SOCK_STREAM``: TCP) ports free right now
-    (bound, read, released)."""
-    socks = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, kind)
-            s.bind((host, 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 # ------------------------------------------------------------------------------ world
 
 
@@ -318,10 +303,15 @@ class FleetProcesses:
         self.env = env
         self.transport = check_air_kind(transport)
         self.ids = [int(r) for r in scenario.robot_ids]
-        self.air_port, *control = free_ports(len(self.ids) + 1)
-        if transport == "zenoh":  # the tcp port the world's Zenoh session listens on
-            self.air_port = free_ports(1, kind=socket.SOCK_STREAM)[0]
-        self.mav_base = _contiguous_base(len(self.ids))
+        # Every port a process is told to bind comes from one block outside the OS's
+        # ephemeral range, so no socket bound to port 0 (the nodes' own, the ground's)
+        # can take one of them between now and the bind. The air port is also free for
+        # TCP (the world's Zenoh session listens on it).
+        n = len(self.ids)
+        base = reserve_port_block(2 * n + 1, tcp_first=transport == "zenoh")
+        self.air_port = base
+        control = list(range(base + 1, base + 1 + n))
+        self.mav_base = base + 1 + n
         self.control_ports = dict(zip(self.ids, control, strict=True))
         self.ground_port = ground_port
         self.autostart = autostart
@@ -414,25 +404,53 @@ class FleetProcesses:
             _wait_all([self.world], grace_s)
 
 
-def _contiguous_base(count: int) -> int:
-    # The world binds base + index for every vehicle: find a run of free ports.
-    for _ in range(50):
-        base = free_ports(1)[0]
-        if base + count >= 65535:
-            continue
+def ephemeral_port_range() -> tuple[int, int]:
+    """The ports the OS hands to sockets bound to port 0 (Linux: its sysctl; else IANA's)."""
+    try:
+        low, high = (
+            int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        )
+    except (OSError, ValueError):
+        low, high = 49152, 65535
+    return low, high
+
+
+def reserve_port_block(count: int, *, tcp_first: bool = False, host: str = "127.0.0.1") -> int:
+    """First port of ``count`` consecutive UDP ports free now and outside the ephemeral
+    range (``tcp_first``: the first one also free for TCP).
+
+    A port found by binding port 0 is ephemeral: released, it can be handed to another
+    socket bound to port 0 before its process binds it (seen at 20 nodes: a node's
+    control port taken). The block is drawn at random outside the ephemeral range.
+    """
+    import random
+
+    low, high = ephemeral_port_range()
+    spans = [(10_000, low - count), (high + 1, 65_535 - count)]
+    spans = [(a, b) for a, b in spans if b > a]
+    if not spans:
+        raise SwarmlinkError(f"no room for {count} ports outside the ephemeral range {low}-{high}")
+    pick = random.SystemRandom()
+    for _ in range(100):
+        a, b = pick.choice(spans)
+        base = pick.randrange(a, b)
         socks = []
         try:
+            if tcp_first:
+                t = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(t)
+                t.bind((host, base))
             for k in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("127.0.0.1", base + k))
-                socks.append(s)
+                u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(u)
+                u.bind((host, base + k))
             return base
         except OSError:
             continue
         finally:
-            for s in socks:
-                s.close()
-    raise SwarmlinkError("no run of free UDP ports on 127.0.0.1 for the autopilots")
+            for sock in socks:
+                sock.close()
+    raise SwarmlinkError(f"no block of {count} free UDP ports on {host}")
 
 
 def _wait_all(procs: list[subprocess.Popen], timeout_s: float) -> None:
