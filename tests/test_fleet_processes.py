@@ -89,6 +89,7 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     assert summary["kind"] == "fleet" and summary["robots"] == 3
     for robot, node in summary["nodes"].items():
         assert node["packets_received"] > 0, robot
+        assert node["last_unsendable"] is None and "unsendable" not in node["rejected"]
     # The key never reaches the run directory (nor the processes' logs in it).
     key = events["key"]
     assert len(key) == 64

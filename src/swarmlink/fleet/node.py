@@ -310,6 +310,8 @@ class NodeStats:
     #: Monotonic clock (system-wide) at each latency sample: lets a benchmark keep a window.
     latency_at_s: list[float] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)
+    #: Why the last packet the wire could not carry was lost (None: none was).
+    last_unsendable: str | None = None
     cpu_s: float = 0.0
     wall_s: float = 0.0
     #: Per loop, seconds of wall time in: receiving (verify + decode), the engine step,
@@ -335,6 +337,7 @@ class NodeStats:
             "latency_median_s": float(np.median(lat)) if lat.size else None,
             "latency_p99_s": float(np.quantile(lat, 0.99)) if lat.size else None,
             "rejected": self.rejected,
+            "last_unsendable": self.last_unsendable,
             "cpu_s": self.cpu_s,
             "wall_s": self.wall_s,
             "cpu_fraction": self.cpu_s / self.wall_s if self.wall_s > 0 else None,
@@ -655,6 +658,7 @@ class Node:
         self.stats.packets_sent = self.engine.packets_sent
         if self.engine.wire_errors:
             self.stats.rejected["unsendable"] = self.engine.wire_errors
+            self.stats.last_unsendable = self.engine.last_wire_error
         self.stats.bytes_sent = self.engine.bytes_sent
         self.stats.rejected.update(
             {k: v for k, v in self.link.counters.as_dict().items() if v and k != "accepted"}
