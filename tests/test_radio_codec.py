@@ -283,17 +283,20 @@ def test_decode_message_rejects_trailing_and_truncated_bytes():
 
 @pytest.mark.parametrize("topic", ["lambda", "lflood", "nbrs", "", "24floatcounter", "é"])
 @pytest.mark.parametrize("size", [0, 1, 5, 255, 256, 1000, 0xFFFF])
-def test_blob_message_is_encode_message(topic, size):
-    # The wire's shortcut for a str topic and a bytes value: encode_message's bytes.
+def test_a_blob_message_round_trips_through_the_cached_topic_head(topic, size):
+    # encode_message keeps each topic's encoded head: a second call, from the cache,
+    # must give the same bytes, which decode back to the topic and the blob.
     blob = bytes(range(256)) * (size // 256) + bytes(range(size % 256))
-    assert codec._encode_blob_message(topic, blob) == codec.encode_message(topic, blob)
-    assert codec._encode_blob_message(topic, blob) == codec.encode_message(topic, blob)
+    first = codec.encode_message(topic, blob)
+    assert codec.encode_message(topic, blob) == first
+    assert len(first) == codec.message_size(topic, blob)
+    msg = codec.decode_message(first)
+    assert (msg.topic, msg.value) == (topic, blob)
 
 
-def test_blob_message_refuses_what_encode_message_refuses():
+def test_a_refused_topic_is_refused_every_time():
+    # A topic the cache could not take (an error inside it) is refused again, not cached.
     for topic, blob in (("a\x00b", b"x"), ("t", bytes(0x10000))):
-        with pytest.raises(ValueError) as want:
-            codec.encode_message(topic, blob)
-        with pytest.raises(ValueError) as got:
-            codec._encode_blob_message(topic, blob)
-        assert str(got.value) == str(want.value)
+        for _ in range(2):
+            with pytest.raises(ValueError):
+                codec.encode_message(topic, blob)

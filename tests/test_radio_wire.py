@@ -559,8 +559,9 @@ def _encode_outcome(fn, *args):
 
 
 @pytest.mark.parametrize("layout", _ENCODE_LAYOUTS, ids=lambda lay: "-".join(lay.columns))
-def test_rows_bytes_is_layout_encode(layout):
-    # The wire's direct encoding must give RecordLayout.encode's bytes, and its errors.
+def test_layout_encode_writes_quantize(layout):
+    # RecordLayout.encode writes the rows without quantize's rounded copy: its bytes must
+    # decode to quantize's values, and it must refuse what quantize refuses, alike.
     rng = np.random.default_rng(7)
     ints = {"u2": (0, 65536), "u4": (0, 2**32), "i2": (-32768, 32768)}
     for trial in range(60):
@@ -576,8 +577,9 @@ def test_rows_bytes_is_layout_encode(layout):
             # One odd cell: NaN, inf, a fraction, out of range, a wrap, float32 overflow.
             odd = [np.nan, np.inf, -np.inf, 0.5, -1.0, 70000.0, 2.0**33, 1e300]
             rows[int(rng.integers(r)), int(rng.integers(layout.width))] = odd[trial % len(odd)]
-        assert _encode_outcome(wire._rows_bytes, layout, rows) == _encode_outcome(
-            layout.encode, rows
-        )
-        if layout.columns == ("f4",) * layout.width and r:
-            assert wire._f4_bytes(rows[0]) == float32_layout(layout.width).encode(rows[0])
+        encoded = _encode_outcome(layout.encode, rows)
+        quantized = _encode_outcome(layout.quantize, rows)
+        if isinstance(encoded, bytes):
+            np.testing.assert_array_equal(layout.decode(encoded), quantized)
+        else:
+            assert encoded == quantized

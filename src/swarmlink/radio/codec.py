@@ -52,6 +52,7 @@ Unlike ROSBuzz, the buffer is not padded to 8-byte words.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import zlib
@@ -382,27 +383,17 @@ def message_size(topic: str, value: BuzzValue) -> int:
 
 def encode_message(topic: str, value: BuzzValue) -> bytes:
     """Serialize a broadcast message (type byte, topic string object, value object)."""
-    out = bytearray([MSG_BROADCAST])
-    _encode_into(out, _check_topic(topic), 0)
+    out = bytearray(_message_head(_check_topic(topic)))
     _encode_into(out, value, 0)
     return bytes(out)
 
 
-_TOPIC_HEADS: dict[str, bytes] = {}
-
-
-def _encode_blob_message(topic: str, blob: bytes) -> bytes:
-    """:func:`encode_message` of a str topic and a ``bytes`` value (the compact rows the
-    wire sends), without the generic value dispatch; the same bytes (a test binds them)."""
-    head = _TOPIC_HEADS.get(topic)
-    if head is None:
-        raw = _string_bytes(_check_topic(topic))
-        head = bytes([MSG_BROADCAST, TYPE_STRING]) + _U16.pack(len(raw)) + raw
-        if len(_TOPIC_HEADS) < 256:
-            _TOPIC_HEADS[topic] = head
-    if len(blob) > _MAX_STRING_BYTES:
-        raise ValueError(f"binary string of {len(blob)} bytes exceeds its uint16 length")
-    return head + bytes((TYPE_BYTES,)) + _U16.pack(len(blob)) + blob
+@functools.lru_cache(maxsize=256)
+def _message_head(topic: str) -> bytes:
+    # The same few topics go out every step: their type byte + string object, once.
+    out = bytearray([MSG_BROADCAST])
+    _encode_into(out, topic, 0)
+    return bytes(out)
 
 
 def _read_message(reader: _Reader) -> Message:

@@ -45,12 +45,15 @@ class _LayoutPlan:
     f4: NDArray[np.intp]  #: float32 columns
     ints: NDArray[np.intp]  #: integer columns
     wrap: NDArray[np.intp]  #: u2 counters that wrap
-    ranged: NDArray[np.intp]  #: integer columns with a range check
-    low: NDArray[np.float64]
+    low: NDArray[np.float64]  #: per integer column: its range (±inf for counters)
     high: NDArray[np.float64]
     names: tuple[str, ...]
     all_f4: bool
     f4_bits: np.dtype  #: the rows' dtype with float32 columns read as raw u4 bits
+
+
+#: Ranges of the id columns; ``u2`` counters that wrap take any integer.
+_BOUNDS = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}
 
 
 @dataclass(frozen=True)
@@ -93,18 +96,18 @@ class RecordLayout:
         # Column groups, computed once per layout: quantize/encode/decode run per message
         # (hundreds of times a step), and per-column Python loops dominated their cost.
         kinds = self.columns
-        f4 = np.array([i for i, c in enumerate(kinds) if c == "f4"], dtype=np.intp)
         ints = [i for i, c in enumerate(kinds) if c != "f4"]
-        wrap = [i for i in ints if kinds[i] == "u2" and self._wraps(i)]
-        ranged = [i for i in ints if i not in wrap]
-        bounds = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}
+        # Wrapping counters take any integer (mod 2^16); the other integers their range.
+        bounds = [
+            (-np.inf, np.inf) if kinds[i] == "u2" and self._wraps(i) else _BOUNDS[kinds[i]]
+            for i in ints
+        ]
         return _LayoutPlan(
-            f4=f4,
+            f4=np.array([i for i, c in enumerate(kinds) if c == "f4"], dtype=np.intp),
             ints=np.array(ints, dtype=np.intp),
-            wrap=np.array(wrap, dtype=np.intp),
-            ranged=np.array(ranged, dtype=np.intp),
-            low=np.array([bounds[kinds[i]][0] for i in ranged], dtype=np.float64),
-            high=np.array([bounds[kinds[i]][1] for i in ranged], dtype=np.float64),
+            wrap=np.array([i for i in ints if kinds[i] == "u2" and self._wraps(i)], np.intp),
+            low=np.array([b[0] for b in bounds], dtype=np.float64),
+            high=np.array([b[1] for b in bounds], dtype=np.float64),
             names=tuple(f"c{i}" for i in range(len(kinds))),
             all_f4=len(ints) == 0,
             f4_bits=np.dtype(
@@ -115,71 +118,90 @@ class RecordLayout:
     def _wraps(self, col: int) -> bool:
         return bool(self.wrap[col]) if self.wrap is not None else False
 
-    def quantize(self, values: ArrayLike) -> NDArray[np.float64]:
-        """(R, width) the values a receiver decodes: float32-rounded, counters mod 2^16.
-
-        Raises ValueError for an id outside [0, 65 535] (``u4``: [0, 2^32 − 1]), a
-        non-integer in an integer column, or a non-finite value in an integer column
-        (NaN/inf floats pass as such). Column by column it is :meth:`quantize_column`
-        (the test binds the two).
-        """
+    def _rows(self, values: ArrayLike) -> NDArray[np.float64]:
+        """(R, width) float64 view or copy of ``values``; ValueError for another shape."""
         vals = np.asarray(values, dtype=np.float64)
         if vals.ndim == 1:
             vals = vals.reshape(1, -1) if vals.size else vals.reshape(0, self.width)
         if vals.ndim != 2 or vals.shape[1] != self.width:
             raise ValueError(f"values must be (R, {self.width}), got shape {vals.shape}")
+        return vals
+
+    def _check_integers(self, vals: NDArray[np.float64], names: tuple[int, ...] | None) -> None:
+        """ValueError naming the first integer column of ``vals`` (R, width) that holds a
+        non-integer or a non-finite value, else the first (not a wrapping counter) with
+        a value outside its range. ``names``: the column numbers errors give (default:
+        this layout's)."""
         plan = self._plan
         if plan.all_f4:
-            with np.errstate(over="ignore"):
-                return vals.astype(np.float32).astype(np.float64)
-        out = vals.copy()
-        if plan.f4.size:
-            with np.errstate(over="ignore"):
-                out[:, plan.f4] = vals[:, plan.f4].astype(np.float32).astype(np.float64)
+            return
         ints = vals[:, plan.ints]
-        if not (np.all(np.isfinite(ints)) and np.all(ints == np.rint(ints))):
-            bad = ~np.isfinite(ints) | (ints != np.rint(ints))
-            col = int(plan.ints[np.flatnonzero(bad.any(axis=0))[0]])
-            raise ValueError(f"column {col} ({self.columns[col]}) must hold finite integers")
+        if not (np.isfinite(ints).all() and (ints == np.rint(ints)).all()):
+            bad = (~np.isfinite(ints) | (ints != np.rint(ints))).any(axis=0)
+            what = "must hold finite integers"
+        elif ints.shape[0]:
+            bad = (ints.min(axis=0) < plan.low) | (ints.max(axis=0) > plan.high)
+            what = None
+        else:
+            return
+        if not bad.any():
+            return
+        j = int(np.flatnonzero(bad)[0])
+        col = int(plan.ints[j])
+        if what is None:
+            what = f"must lie in [{int(plan.low[j])}, {int(plan.high[j])}]"
+        name = col if names is None else names[col]
+        raise ValueError(f"column {name} ({self.columns[col]}) {what}")
+
+    def _quantize(self, vals: NDArray[np.float64], names: tuple[int, ...] | None = None):
+        self._check_integers(vals, names)
+        plan = self._plan
+        with np.errstate(over="ignore"):
+            if plan.all_f4:
+                return vals.astype(np.float32).astype(np.float64)
+            out = vals.copy()
+            if plan.f4.size:
+                out[:, plan.f4] = vals[:, plan.f4].astype(np.float32).astype(np.float64)
         if plan.wrap.size:
             out[:, plan.wrap] = np.mod(vals[:, plan.wrap], 65536.0)
-        if plan.ranged.size and vals.shape[0]:
-            ranged = vals[:, plan.ranged]
-            outside = (ranged.min(axis=0) < plan.low) | (ranged.max(axis=0) > plan.high)
-            if outside.any():
-                j = int(np.flatnonzero(outside)[0])
-                col, kind = int(plan.ranged[j]), self.columns[int(plan.ranged[j])]
-                raise ValueError(
-                    f"column {col} ({kind}) must lie in [{int(plan.low[j])}, {int(plan.high[j])}]"
-                )
         return out
+
+    def quantize(self, values: ArrayLike) -> NDArray[np.float64]:
+        """(R, width) the values a receiver decodes: float32-rounded, counters mod 2^16.
+
+        Raises ValueError for an id outside [0, 65 535] (``u4``: [0, 2^32 − 1]), a
+        non-integer in an integer column, or a non-finite value in an integer column
+        (NaN/inf floats pass as such).
+        """
+        return self._quantize(self._rows(values))
+
+    @cached_property
+    def _column_layouts(self) -> tuple[RecordLayout, ...]:
+        return tuple(RecordLayout((c,), wrap=(self._wraps(i),)) for i, c in enumerate(self.columns))
 
     def quantize_column(self, col: int, values: ArrayLike) -> NDArray[np.float64]:
         """Column ``col`` of :meth:`quantize` for an array of that column's values (any
         shape; a contiguous array is much faster than a column of a row-major table)."""
-        kind = self.columns[col]
         vals = np.asarray(values, dtype=np.float64)
-        if kind == "f4":
-            with np.errstate(over="ignore"):
-                return vals.astype(np.float32).astype(np.float64)
-        if not np.all(np.isfinite(vals)) or np.any(vals != np.rint(vals)):
-            raise ValueError(f"column {col} ({kind}) must hold finite integers")
-        if kind == "u2" and self._wraps(col):
-            return np.mod(vals, 65536.0)
-        low, high = {"u2": (0, 65535), "u4": (0, 2**32 - 1), "i2": (-32768, 32767)}[kind]
-        if vals.size and (vals.min() < low or vals.max() > high):
-            raise ValueError(f"column {col} ({kind}) must lie in [{low}, {high}]")
-        return vals.copy()
+        one = self._column_layouts[col]
+        return one._quantize(vals.reshape(-1, 1), names=(col,)).reshape(vals.shape)
 
     def encode(self, values: ArrayLike) -> bytes:
-        """Rows as big-endian bytes (``rows × itemsize``)."""
-        vals = self.quantize(values)
+        """Rows as big-endian bytes (``rows × itemsize``): :meth:`quantize`'s values (its
+        errors), written without its rounded copy — float64 cast to float32 once rounds
+        as quantize does."""
+        vals = self._rows(values)
+        self._check_integers(vals, None)
         plan = self._plan
-        if plan.all_f4:
-            return vals.astype(">f4").tobytes()
-        rec = np.empty(vals.shape[0], dtype=self.dtype)
-        for i, kind in enumerate(self.columns):
-            rec[plan.names[i]] = vals[:, i] if kind == "f4" else vals[:, i].astype(np.int64)
+        with np.errstate(over="ignore"):
+            if plan.all_f4:
+                return vals.astype(">f4").tobytes()
+            rec = np.empty(vals.shape[0], dtype=self.dtype)
+            for i, kind in enumerate(self.columns):
+                col = vals[:, i]
+                if kind != "f4":
+                    col = (np.mod(col, 65536.0) if self._wraps(i) else col).astype(np.int64)
+                rec[plan.names[i]] = col
         return rec.tobytes()
 
     def decode(self, data: bytes) -> NDArray[np.float64]:

@@ -279,42 +279,6 @@ def _opaque_value(kind: MessageKind, origin: int, size: int) -> BuzzValue:
 _KIND_OF = {int(k): k for k in MessageKind}
 
 
-def _f4_bytes(vals: NDArray[np.float64]) -> bytes:
-    """``float32_layout(width).encode(vals)``, the same bytes: float64 cast straight to
-    big-endian float32 (the layout rounds through float32 first, which changes nothing)."""
-    with np.errstate(over="ignore"):
-        return np.asarray(vals, dtype=np.float64).astype(">f4").tobytes()
-
-
-def _rows_bytes(layout: RecordLayout, rows: NDArray[np.float64]) -> bytes:
-    """``layout.encode(rows)``: the same bytes, and its errors (bad rows go to it), with
-    the integer columns checked once and no quantized copy of the rows (a test binds
-    the two)."""
-    if rows.ndim != 2 or rows.shape[1] != layout.width or rows.dtype != np.float64:
-        return layout.encode(rows)
-    plan = layout._plan
-    if plan.all_f4:
-        return _f4_bytes(rows)
-    ints = rows[:, plan.ints]
-    if not (np.isfinite(ints).all() and (ints == np.rint(ints)).all()):
-        return layout.encode(rows)  # raises, naming the column
-    if plan.ranged.size and rows.shape[0]:
-        ranged = rows[:, plan.ranged]
-        if ((ranged.min(axis=0) < plan.low) | (ranged.max(axis=0) > plan.high)).any():
-            return layout.encode(rows)  # raises, naming the column
-    rec = np.empty(rows.shape[0], dtype=layout.dtype)
-    wrap = plan.wrap.tolist()
-    with np.errstate(over="ignore"):
-        for i, kind in enumerate(layout.columns):
-            if kind == "f4":
-                rec[plan.names[i]] = rows[:, i]
-            elif i in wrap:
-                rec[plan.names[i]] = np.mod(rows[:, i], 65536.0).astype(np.int64)
-            else:
-                rec[plan.names[i]] = rows[:, i].astype(np.int64)
-    return rec.tobytes()
-
-
 def _row_message(
     schema: WireSchema,
     kind: MessageKind,
@@ -355,7 +319,7 @@ def _row_message(
         return OPAQUE_TOPICS[kind], _opaque_value(kind, origin, size)
     if kind == MessageKind.ESTIMATE:
         if schema.compact:
-            return SUFFIX[kind], _f4_bytes(vals)
+            return SUFFIX[kind], float32_layout(vals.size).encode(vals)
         return SUFFIX[kind], _float_table(vals)
     if kind == MessageKind.FLOOD:
         if schema.compact:
@@ -364,7 +328,7 @@ def _row_message(
                 raise _fail(kind, origin, "the schema has no flood-record layout")
             if vals.size % layout.width:
                 raise _fail(kind, origin, f"{vals.size} values are not whole {layout.width}-rows")
-            return SUFFIX[kind], _rows_bytes(layout, vals.reshape(-1, layout.width))
+            return SUFFIX[kind], layout.encode(vals.reshape(-1, layout.width))
         stamp = _integers(kind, origin, np.array([float(epoch)]), "epoch", _FLOAT32_EXACT)[0]
         return f"{origin}{SUFFIX[kind]}", _float_table(np.r_[float(stamp), vals])
     if kind == MessageKind.NEIGHBORS:
@@ -374,7 +338,7 @@ def _row_message(
         if schema.compact:
             if schema.chunk_layout is None:
                 raise _fail(kind, origin, "the schema has no chunk layout")
-            return SUFFIX[kind], _rows_bytes(schema.chunk_layout, triples)
+            return SUFFIX[kind], schema.chunk_layout.encode(triples)
         _integers(kind, origin, triples[:, 0], "ids", _FLOAT32_EXACT)
         return SUFFIX[kind], _float_table(vals)
     if kind == MessageKind.USER:
@@ -434,10 +398,7 @@ def encode_messages(
             topic, value = _row_message(
                 schema, kind, origin, int(epochs[row]), vals, size, int(sender_id), user
             )
-            if type(value) is bytes and type(topic) is str:
-                msg = codec._encode_blob_message(topic, value)  # compact rows
-            else:
-                msg = codec.encode_message(topic, value)
+            msg = codec.encode_message(topic, value)
         except WireError:
             raise
         except (TypeError, ValueError, OverflowError) as err:
