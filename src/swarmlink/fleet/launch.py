@@ -271,7 +271,8 @@ def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -
     with open(log, "wb") as handle:  # the child keeps its own copy of the descriptor
         profile = []
         if env.get("SWARMLINK_PROFILE_DIR"):
-            # Developers' hook (benchmarks/fleet.py --profile): cProfile every process.
+            # A developers' hook (SWARMLINK_PROFILE_DIR=DIR, e.g. around benchmarks/fleet.py):
+            # every process runs under cProfile.
             out = Path(env["SWARMLINK_PROFILE_DIR"]) / f"{log.stem}.prof"
             profile = ["-m", "cProfile", "-o", str(out)]
         return subprocess.Popen(
