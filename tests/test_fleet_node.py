@@ -223,3 +223,45 @@ def test_a_script_value_no_buzz_message_carries_is_the_simulators_script_error()
     assert f"robot {sc.robot_ids[0]} at t = 0 s" in str(in_node.value)
     assert "Buzz floats must be finite, got nan" in str(in_node.value)
     assert not sent
+
+
+# -- loop scheduling ----------------------------------------------------------------
+
+
+def test_a_loop_on_time_starts_one_period_later_on_its_phase():
+    from swarmlink.fleet.node import next_loop_start
+
+    start, late = next_loop_start(10.03, 10.05, 0.1, phase_s=0.03)
+    assert (start, late) == (pytest.approx(10.13, abs=1e-12), False)
+    # Without a phase: one period after the scheduled start, wherever that lies.
+    assert next_loop_start(10.017, 10.05, 0.1) == (pytest.approx(10.117, abs=1e-12), False)
+
+
+def test_a_late_loop_starts_at_once_then_slews_back_to_its_phase():
+    from swarmlink.fleet.node import PHASE_SLEW, next_loop_start
+
+    period, phase = 0.1, 0.03
+    # The loop scheduled at 10.03 ran until 10.171: the slot at 10.13 passed.
+    start, late = next_loop_start(10.03, 10.171, period, phase)
+    assert late
+    assert start == pytest.approx(10.171 - PHASE_SLEW * period)  # at once, minus one slew
+    periods = []
+    for _ in range(200):
+        nxt, late = next_loop_start(start, start + 0.005, period, phase)
+        assert not late
+        periods.append(nxt - start)
+        start = nxt
+    # No period deviates more than the slew, and the loop is back on its slots.
+    assert max(abs(p - period) for p in periods) <= PHASE_SLEW * period + 1e-12
+    assert (start - phase) / period == pytest.approx(round((start - phase) / period), abs=1e-9)
+    # Without a phase a late loop moves the phase for good.
+    start, _ = next_loop_start(10.03, 10.171, period)
+    assert next_loop_start(start, start, period)[0] == pytest.approx(10.271)
+
+
+def test_a_fleet_spreads_its_nodes_loop_phases_over_the_period():
+    from swarmlink.fleet.launch import loop_phase_for
+
+    phases = sorted(loop_phase_for(i, 20, 0.1) for i in range(20))
+    assert phases == pytest.approx([0.005 * i for i in range(20)])
+    assert loop_phase_for(0, 1, 0.1) == 0.0

@@ -241,10 +241,18 @@ def _bind_host_for(host: str) -> str:
     return "127.0.0.1" if ipaddress.ip_address(address).is_loopback else "0.0.0.0"
 
 
-def node_main(scenario: Scenario, *, duration_s: float, **options: Any) -> dict[str, Any]:
+def node_main(
+    scenario: Scenario, *, duration_s: float, loop_phase_s: float | None = None, **options: Any
+) -> dict[str, Any]:
     """One robot process: :func:`build_node` with ``options``, run for ``duration_s``
-    (or until SIGTERM); its summary (``node.json``)."""
-    return build_node(scenario, **options).run(duration_s)
+    (or until SIGTERM) at ``loop_phase_s`` (:meth:`Node.run`); its summary (``node.json``)."""
+    return build_node(scenario, **options).run(duration_s, loop_phase_s=loop_phase_s)
+
+
+def loop_phase_for(index: int, count: int, period_s: float) -> float:
+    """Node ``index`` of ``count`` on one host: loop phases evenly spread over the
+    period (s), so the nodes' wake-ups interleave instead of queueing for the cores."""
+    return period_s * index / count if count > 1 else 0.0
 
 
 # ------------------------------------------------------------------------------ fleet
@@ -358,6 +366,12 @@ class FleetProcesses:
             "1e6",
             "--transport",
             self.transport,
+            "--loop-phase",
+            repr(
+                loop_phase_for(
+                    self.ids.index(robot_id), len(self.ids), 1.0 / self.scenario.loop_rate_hz
+                )
+            ),
         ]
         if not self.autostart:
             args.append("--no-autostart")
@@ -639,6 +653,7 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--ground")
     n.add_argument("--no-autostart", action="store_true")
     n.add_argument("--transport", choices=AIR_KINDS, default="udp")
+    n.add_argument("--loop-phase", type=float, help="loop phase on the host's clock (s)")
     args = parser.parse_args(argv)
     sc = load_scenario(args.scenario)
     if args.what == "world":
@@ -661,6 +676,7 @@ def main(argv: list[str] | None = None) -> int:
             ground=_address(args.ground) if args.ground else None,
             autostart=not args.no_autostart,
             transport=args.transport,
+            loop_phase_s=args.loop_phase,
         )
     return 0
 

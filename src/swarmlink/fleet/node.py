@@ -620,11 +620,25 @@ class Node:
         phase["engine"].append(t3 - t2)
         phase["other"].append(time.perf_counter() - t3 + (t1 - t0))
 
-    def run(self, duration_s: float) -> dict[str, Any]:
-        """Loop at the scenario's rate for ``duration_s`` (or until SIGTERM/stop)."""
+    def run(self, duration_s: float, *, loop_phase_s: float | None = None) -> dict[str, Any]:
+        """Loop at the scenario's rate for ``duration_s`` (or until SIGTERM/stop).
+
+        A late loop (its slot passed while the previous one ran) starts at once, as
+        Buzz does: it does not catch up lost ticks. ``loop_phase_s``: loops start at
+        ``phase + k·period`` of the clock (the host's monotonic clock, which its
+        processes share); after a late loop the node slews back to that phase by at most
+        ``PHASE_SLEW`` of a period per loop, so no period deviates more than that for it.
+        A fleet on one host spreads its nodes' phases over the period, so they do not
+        all wake at once and queue for its cores (robots in the field run
+        unsynchronised loops: any phase is theirs). None: the phase is when the loop
+        starts, and a late loop moves it.
+        """
         freeze_heap()
         cpu0, wall0 = time.process_time(), self.clock()
+        period = self.period_s
         next_tick = self.clock()
+        if loop_phase_s is not None:
+            next_tick = _next_slot(next_tick, float(loop_phase_s), period)
         last = None
         old = signal.signal(signal.SIGTERM, self._on_term) if _main_thread() else None
         try:
@@ -638,11 +652,8 @@ class Node:
                 self.stats.ticks_s.append(tick)
                 last = tick
                 self.step()
-                next_tick += self.period_s
-                if self.clock() > next_tick:
-                    # Buzz does not catch up lost ticks: it starts the next loop late.
-                    self.stats.late_steps += 1
-                    next_tick = self.clock()
+                next_tick, late = next_loop_start(next_tick, self.clock(), period, loop_phase_s)
+                self.stats.late_steps += late
         finally:
             if old is not None:
                 signal.signal(signal.SIGTERM, old)
@@ -680,6 +691,35 @@ class Node:
         if self.out_dir is not None:
             summary = self.stats.summary(self.period_s)
             (self.out_dir / "node.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+
+
+#: After a late loop, a node with a loop phase returns to it by at most this fraction
+#: of a period per loop (the field's Buzz loop deviated ≤ 1 %).
+PHASE_SLEW = 0.005
+
+
+def next_loop_start(
+    scheduled_s: float, now_s: float, period_s: float, phase_s: float | None = None
+) -> tuple[float, bool]:
+    """When the next loop starts, after the one scheduled at ``scheduled_s`` ended at
+    ``now_s``: ``(start s, late)``. One period later; a late loop (that time already
+    passed) starts at once. With ``phase_s`` the start also moves toward the nearest
+    ``phase_s + k·period_s``, by at most ``PHASE_SLEW · period_s``."""
+    start = scheduled_s + period_s
+    late = now_s > start
+    if late:
+        start = now_s
+    if phase_s is not None:
+        # How far the start is from its slot, in [−period/2, period/2).
+        off = (start - phase_s + period_s / 2) % period_s - period_s / 2
+        slew = PHASE_SLEW * period_s
+        start -= min(max(off, -slew), slew)
+    return start, late
+
+
+def _next_slot(now_s: float, phase_s: float, period_s: float) -> float:
+    """The first time ``≥ now_s`` of the form ``phase_s + k·period_s`` (k integer)."""
+    return phase_s + math.ceil((now_s - phase_s) / period_s) * period_s
 
 
 def freeze_heap() -> None:
