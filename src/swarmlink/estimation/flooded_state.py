@@ -372,8 +372,13 @@ class FloodedState:
             rows = np.flatnonzero(count == k)
             slots = np.nonzero(held[rows])[1].reshape(rows.size, k)  # id order per row
             pos = position[rows[:, None], slots]  # (b, k, m)
-            diff = pos[:, :, None, :] - pos[:, None, :, :]
-            d2 = np.einsum("bijm,bijm->bij", diff, diff)
+            # Squared distances coordinate by coordinate, summed in coordinate order (an
+            # einsum over a (b, k, k, m) difference did the same sums, 4× slower).
+            d2 = np.zeros((rows.size, k, k))
+            for m in range(pos.shape[2]):
+                x = pos[:, :, m]
+                diff = x[:, :, None] - x[:, None, :]
+                d2 += diff * diff
             adj = np.where(d2 <= r2, np.exp(-d2 / s2), 0.0)
             idx = np.arange(k)
             adj[:, idx, idx] = 0.0
@@ -395,12 +400,13 @@ class FloodedState:
                 near = w[:, 1 + m] - w[:, 1] <= p.cluster_rel_tol * np.maximum(w[:, 1], 0.0)
                 size += near & (size == m)
             cluster[rows] = size
-            for m in range(min(c, top)):
-                vec = v[:, :, 1 + m]
+            mc = min(c, top)
+            if mc:
+                vec = v[:, :, 1 : 1 + mc]  # (b, k, mc)
                 # Sign: first non-negligible entry (id order) positive, as graph.fiedler.
-                lead = np.argmax(np.abs(vec) > 1e-9, axis=1)
-                vec = vec * np.where(vec[np.arange(rows.size), lead] < 0, -1.0, 1.0)[:, None]
-                vectors[rows[:, None], slots, m] = vec
+                lead = np.argmax(np.abs(vec) > 1e-9, axis=1)  # (b, mc)
+                first = np.take_along_axis(vec, lead[:, None, :], axis=1)
+                vectors[rows[:, None], slots, :mc] = vec * np.where(first < 0, -1.0, 1.0)
         return lam, connected, vectors, cluster
 
     def lambda2(self, state: FloodedStateState) -> NDArray[np.float64]:
