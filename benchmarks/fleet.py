@@ -14,7 +14,8 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
   It includes the radio model's own delay (the world forwards a frame at its modelled
   delivery time: airtime of the frame, ~20–60 ms here) and the world's 50 Hz physics
   step, so it is an upper bound on the transport's share;
-* CPU per node: process CPU time / wall time, mean over nodes;
+* CPU per node: process CPU time / wall time, mean over nodes; CPU of the world
+  process (physics and air for every vehicle) over its whole run;
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
   in the rest (autopilot, ground link, logs): the median over nodes of each node's median.
@@ -88,6 +89,9 @@ def measure(n: int, flight_s: float) -> dict:
             for k in ("receive", "engine", "other")
         }
         received = sum(v["packets_received"] for v in nodes)
+        world_json = result.out_dir / "world" / "world.json"
+        world = json.loads(world_json.read_text()) if world_json.is_file() else {}
+        world_cpu = world["cpu_s"] / world["wall_s"] if world.get("wall_s") else None
         return {
             "nodes": n,
             "flight_s": flight_s,
@@ -98,6 +102,8 @@ def measure(n: int, flight_s: float) -> dict:
             "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else None,
             "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else None,
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
+            # The world process (physics + air for every vehicle), over its whole run.
+            "cpu_world": world_cpu,
             # Median over nodes of each node's median loop phase (wall ms).
             "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},
             "packets_received": received,
@@ -124,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{'nodes':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
-        f"{'lat p99':>8} {'CPU/node':>8} {'start s':>7}  loop ms: receive/engine/other"
+        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'start s':>7}  "
+        "loop ms: receive/engine/other"
     )
     for r in rows:
         if "error" in r:
@@ -133,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['nodes']:>5} {r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
             f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "
-            f"{r['cpu_per_node']:>8.1%} {r['startup_s']:>7.1f}  "
+            f"{r['cpu_per_node']:>8.1%} "
+            + (f"{r['cpu_world']:>7.1%}" if r["cpu_world"] is not None else f"{'-':>7}")
+            + f" {r['startup_s']:>7.1f}  "
             + "/".join(f"{v:.2f}" if v else "-" for v in r["loop_phase_ms"].values())
         )
     return 0

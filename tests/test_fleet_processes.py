@@ -148,6 +148,7 @@ def test_a_fleet_flies_over_zenoh(tmp_path):
     assert counters["hellos"] >= 3 and counters["air_unregistered"] == 0
     assert counters["air_frames"] > 0 and counters["deliveries_sent"] > 0
     assert counters["send_errors"] == 0
+    assert 0 < world["cpu_s"] < 2 * world["wall_s"]  # its process's CPU over its run
     truth = pq.read_table(out / "truth.parquet").to_pandas()
     assert truth["z_m"].max() > 1.0  # they flew
     last = truth[truth["step"] == truth["step"].max()]

@@ -101,6 +101,7 @@ def world_main(
     from swarmlink.fleet.node import freeze_heap
 
     freeze_heap()  # no collector pauses in the 50 Hz physics and air loop
+    cpu0, wall0 = time.process_time(), time.monotonic()
     try:
         world.run(duration_s if duration_s is not None else 1e9)
     finally:
@@ -115,6 +116,10 @@ def world_main(
                         "transport": world.transport,
                         "counters": dict(world.counters),
                         "time_s": world.time_s,
+                        # The world process's CPU time over its run (s): what it takes
+                        # of the host beside the nodes.
+                        "cpu_s": time.process_time() - cpu0,
+                        "wall_s": time.monotonic() - wall0,
                     },
                     indent=1,
                     default=str,
