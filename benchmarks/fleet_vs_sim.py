@@ -3,8 +3,9 @@
 Scenario: three robots in a 12 m triangle flying the law (flooded-state λ2, gains
 (2, 1, 1)) with the field study's traffic (alg, rob, lej, tel) over the field's bursty
 XBee channel (Gilbert–Elliott, 1 packet in 6 lost in bursts) and the 190-byte stack,
-``--duration`` seconds, with unaligned loops (random phases, 1 ms period jitter: the
-fleet's loops are real processes; the simulator models them). The simulator runs it
+``--duration`` seconds, with the fleet's loops: robot i's phase at i/3 of the period
+(a fleet spreads its nodes' phases) and a 1 ms period jitter (real processes on an
+OS's clock), which the simulator models. The simulator runs it
 at ``--seeds`` seeds (its run-to-run spread); the fleet flies it at ``--fleet-seeds``
 seeds (world + 3 node processes + ground, UDP on loopback, signed frames). Both kinds of
 run directory are analysed by ``swarmlink analyze``'s code. Per Table I cell:
@@ -52,10 +53,10 @@ def scenario(duration_s: float, seed: int):
             "robots.altitude_m=3.0",
             f"duration_s={duration_s}",
             f"seed={seed}",
-            # A fleet's loops start when their processes do and run on the OS's clock:
-            # the simulator models that (random phases, 1 ms period jitter) rather than
-            # the preset's aligned, jitter-free loops.
-            "robots.loop_phase='random'",
+            # A fleet spreads its nodes' loop phases over the period and they run on the
+            # OS's clock: the simulator models that (spread phases, 1 ms period jitter)
+            # rather than the preset's aligned, jitter-free loops.
+            "robots.loop_phase='spread'",
             "robots.period_jitter_s=0.001",
             "traffic.alg=true",
             "traffic.rob=true",

@@ -265,3 +265,7 @@ def test_a_fleet_spreads_its_nodes_loop_phases_over_the_period():
     phases = sorted(loop_phase_for(i, 20, 0.1) for i in range(20))
     assert phases == pytest.approx([0.005 * i for i in range(20)])
     assert loop_phase_for(0, 1, 0.1) == 0.0
+    # The simulator's "spread" phases are the same layout (to model a fleet).
+    sc = load_scenario("ghedini-2017", ["robots.count=20", "robots.loop_phase='spread'"])
+    engine = build_engine(sc)
+    assert engine.phase_s == pytest.approx([loop_phase_for(i, 20, 0.1) for i in range(20)])

@@ -281,7 +281,12 @@ def build_engine(
 
     engine_rng = stream_rng(scenario.seed, "engine")
     phase_rng = stream_rng(scenario.seed, "phase")
-    phase = phase_rng.uniform(0.0, period, n) if robots.loop_phase == "random" else np.zeros(n)
+    if robots.loop_phase == "random":
+        phase = phase_rng.uniform(0.0, period, n)
+    elif robots.loop_phase == "spread":
+        phase = period * np.arange(n) / n  # as a fleet on one host runs its nodes
+    else:
+        phase = np.zeros(n)
 
     trajectory = None
     if scenario.mode == "scripted":

@@ -290,10 +290,11 @@ class RobotsConfig(_Section):
         min_length=2,
         max_length=2,
     )
-    loop_phase: Literal["random", "aligned"] = _field(
+    loop_phase: Literal["random", "aligned", "spread"] = _field(
         "aligned",
-        "Control-loop phases: all robots tick together, or each starts at a random offset "
-        "within one period (the field robots were not synchronised)",
+        "Control-loop phases: all robots tick together, each starts at a random offset "
+        "within one period (the field robots were not synchronised), or robot i at i/N "
+        "of the period (how `swarmlink fleet` runs its nodes on one host)",
     )
     period_jitter_s: float = _field(
         0.0,
