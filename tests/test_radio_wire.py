@@ -583,3 +583,435 @@ def test_layout_encode_writes_quantize(layout):
             np.testing.assert_array_equal(layout.decode(encoded), quantized)
         else:
             assert encoded == quantized
+
+
+# --- the decoder against its previous definition -------------------------------------------
+#
+# decode_packet_bytes and codec.decode_packet were rewritten for speed (offsets instead of a
+# reader object, sizes from the length prefixes, cached topic classes, the canonical check
+# only for rows that hold a NaN). What follows is the previous implementation, verbatim
+# but for names: the tests below require the same output, bit for bit, or the same
+# exception and message, on real packets, their mutations and random bytes.
+
+import re  # noqa: E402
+
+
+class _RefReader:
+    """Bounds-checked cursor over bytes; every failure is a CorruptPacketError."""
+
+    def __init__(self, data: bytes, pos: int = 0, end: int | None = None) -> None:
+        self.data = data
+        self.pos = pos
+        self.end = len(data) if end is None else end
+
+    def take(self, n: int) -> bytes:
+        if self.pos + n > self.end:
+            raise CorruptPacketError(
+                f"truncated: need {n} bytes at offset {self.pos}, only {self.end - self.pos} left"
+            )
+        chunk = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return chunk
+
+    def u8(self) -> int:
+        return self.take(1)[0]
+
+    def u16(self) -> int:
+        return codec._U16.unpack(self.take(2))[0]
+
+    def value(self, depth: int = 0) -> codec.BuzzValue:
+        if depth > codec._MAX_DEPTH:
+            raise CorruptPacketError(f"tables nest deeper than {codec._MAX_DEPTH} levels")
+        kind = self.u8()
+        if kind == codec.TYPE_NIL:
+            return None
+        if kind == codec.TYPE_INT:
+            return codec._I32.unpack(self.take(4))[0]
+        if kind == codec.TYPE_FLOAT:
+            return codec._float_from_words(*codec._FLOAT_BODY.unpack(self.take(8)))
+        if kind == codec.TYPE_STRING:
+            raw = self.take(self.u16())
+            if b"\x00" in raw:
+                raise CorruptPacketError("NUL byte inside a string")
+            try:
+                return raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise CorruptPacketError("string is not valid UTF-8") from None
+        if kind == codec.TYPE_BYTES:
+            return self.take(self.u16())
+        if kind == codec.TYPE_TABLE:
+            count = self.u8()
+            table: dict[int | str, codec.BuzzValue] = {}
+            for _ in range(count):
+                key = self.value(depth + 1)
+                if not isinstance(key, (int, str)):
+                    raise CorruptPacketError(f"table key of type {type(key).__name__}")
+                if key in table:
+                    raise CorruptPacketError(f"duplicate table key {key!r}")
+                table[key] = self.value(depth + 1)
+            return table
+        raise CorruptPacketError(f"unknown Buzz type code {kind}")
+
+
+def _ref_read_message(reader: _RefReader) -> codec.Message:
+    kind = reader.u8()
+    if kind != codec.MSG_BROADCAST:
+        raise CorruptPacketError(f"unknown message type {kind} (only broadcast = 0)")
+    topic = reader.value()
+    if not isinstance(topic, str):
+        raise CorruptPacketError("message topic is not a string")
+    return codec.Message(topic, reader.value())
+
+
+def _ref_codec_decode_packet(data: bytes) -> codec.Packet:
+    """Parse and verify a packet; raises :class:`CorruptPacketError` on any inconsistency."""
+    data = bytes(data)
+    if len(data) < codec.PACKET_HEADER_BYTES + codec.BUFFER_HEADER_BYTES:
+        raise CorruptPacketError(
+            f"truncated: {len(data)} bytes, a packet has at least "
+            f"{codec.PACKET_HEADER_BYTES + codec.BUFFER_HEADER_BYTES}"
+        )
+    sender, number, crc, t_s, lat, lon, alt = struct.Struct(">HHIdddd").unpack_from(data)
+    if codec._crc(data[:4], data[codec._CRC_START :]) != crc:
+        raise CorruptPacketError("CRC-32 mismatch (bit errors or truncation)")
+    header = codec.PacketHeader(sender, t_s, lat, lon, alt, number)
+    try:
+        codec._check_header(header)
+    except ValueError as err:
+        raise CorruptPacketError(f"bad header: {err}") from None
+    buf_len, count = codec._BUF_HEADER.unpack_from(data, codec.PACKET_HEADER_BYTES)
+    if buf_len != len(data) - codec.PACKET_HEADER_BYTES:
+        raise CorruptPacketError(
+            f"buffer length field says {buf_len} bytes, packet holds "
+            f"{len(data) - codec.PACKET_HEADER_BYTES}"
+        )
+    reader = _RefReader(data, codec.PACKET_HEADER_BYTES + codec.BUFFER_HEADER_BYTES)
+    messages = []
+    for _ in range(count):
+        length = reader.u16()
+        if length == 0:
+            raise CorruptPacketError("zero-length message")
+        end = reader.pos + length
+        if end > reader.end:
+            raise CorruptPacketError("truncated: message runs past the end of the packet")
+        sub = _RefReader(data, reader.pos, end)
+        messages.append(_ref_read_message(sub))
+        if sub.pos != end:
+            raise CorruptPacketError("message length prefix disagrees with its content")
+        reader.pos = end
+    if reader.pos != reader.end:
+        raise CorruptPacketError(f"{reader.end - reader.pos} trailing bytes after {count} messages")
+    return codec.Packet(header, tuple(messages))
+
+
+def _ref_known(ids, id_to_index, what: str) -> None:
+    for rid in ids:
+        if rid not in id_to_index:
+            raise wire.UnknownRobotError(f"{what} names robot {rid}, not a robot of this swarm")
+
+
+def _ref_as_integer_ids(vals, id_to_index, what: str) -> None:
+    if not (np.all(np.isfinite(vals)) and np.all(vals == np.rint(vals))):
+        raise CorruptPacketError(f"{what}: robot ids that are not integers")
+    _ref_known([int(v) for v in vals], id_to_index, what)
+
+
+def _ref_table_floats(value: codec.BuzzValue, what: str):
+    """A Buzz table ``{0: f0, 1: f1, …}`` of floats (keys in order) as an array."""
+    if not isinstance(value, dict) or not value:
+        raise CorruptPacketError(f"{what}: expected a non-empty table of floats")
+    if list(value) != list(range(len(value))):
+        raise CorruptPacketError(f"{what}: table keys are not 0, 1, … in order")
+    if not all(type(v) is float for v in value.values()):
+        raise CorruptPacketError(f"{what}: table values are not all floats")
+    return np.array(list(value.values()), dtype=np.float64)
+
+
+def _ref_compact_rows(layout, value: codec.BuzzValue, what: str):
+    """(R ≥ 1, width) rows of a binary string; only bytes an encoder emits decode."""
+    if not isinstance(value, bytes) or not value:
+        raise CorruptPacketError(f"{what}: expected non-empty binary rows")
+    with np.errstate(invalid="ignore"):  # signalling NaNs (rejected just below)
+        rows = layout.decode(value)
+    if not layout.canonical(value):
+        raise CorruptPacketError(f"{what}: rows no encoder emits (non-canonical)")
+    return rows
+
+
+def _ref_check_width(n: int, what: str) -> None:
+    if n > VALUE_WIDTH:
+        raise CorruptPacketError(f"{what}: {n} values, a message carries at most {VALUE_WIDTH}")
+
+
+def _ref_secondhop_ids(value: codec.BuzzValue, id_to_index) -> list[int]:
+    if not isinstance(value, str) or not value.startswith(","):
+        raise CorruptPacketError("SECONDHOP: expected a string ',' + ',<id>' per neighbour")
+    if value == ",":
+        return []
+    parts = value[1:].split(",")
+    if parts[0] != "" or not all(re.fullmatch(r"0|[1-9][0-9]{0,9}", p) for p in parts[1:]):
+        raise CorruptPacketError("SECONDHOP: the neighbour list is not ',' + ',<id>'…")
+    ids = [int(p) for p in parts[1:]]
+    _ref_check_width(len(ids), "SECONDHOP")
+    _ref_known(ids, id_to_index, "SECONDHOP")
+    return ids
+
+
+def _ref_decode_row(schema: WireSchema, kind, value, id_to_index):
+    """``(epoch, values)`` of one message of ``kind`` (USER handled by the caller)."""
+    name = kind.name
+    if kind == MessageKind.FLOATCOUNTER:
+        if type(value) is not float:
+            raise CorruptPacketError("FLOATCOUNTER: the value is not a float")
+        return 0, [value]
+    if kind == MessageKind.SECONDHOP:
+        return 0, [float(i) for i in _ref_secondhop_ids(value, id_to_index)]
+    if kind in wire.OPAQUE_TOPICS:
+        if not (value is None or value == {} or (isinstance(value, bytes) and not any(value))):
+            raise CorruptPacketError(f"{name}: not the filler this traffic sends")
+        return 0, []
+    if kind == MessageKind.ESTIMATE:
+        if schema.compact:
+            if not isinstance(value, bytes) or not value or len(value) % 4:
+                raise CorruptPacketError("ESTIMATE: expected whole float32 values")
+            _ref_check_width(len(value) // 4, name)
+            return 0, _ref_compact_rows(float32_layout(len(value) // 4), value, name).ravel()
+        vals = _ref_table_floats(value, name)
+        _ref_check_width(vals.size, name)
+        return 0, vals
+    if kind == MessageKind.FLOOD:
+        if schema.compact:
+            if schema.record_layout is None:
+                raise CorruptPacketError("FLOOD: this swarm's estimator floods no records")
+            rows = _ref_compact_rows(schema.record_layout, value, name)
+            _ref_check_width(rows.size, name)
+            _ref_known([int(v) for v in rows[:, 0]], id_to_index, name)
+            return 0, rows.ravel()
+        vals = _ref_table_floats(value, name)
+        if vals.size < 2:
+            raise CorruptPacketError("FLOOD: a record table holds an epoch and ≥ 1 value")
+        _ref_check_width(vals.size - 1, name)
+        stamp = vals[0]
+        if stamp != np.rint(stamp) or abs(stamp) >= wire._FLOAT32_EXACT:
+            raise CorruptPacketError(f"FLOOD: epoch {stamp!r} is not an integer within ±2^24")
+        return int(stamp), vals[1:]
+    if kind == MessageKind.NEIGHBORS:
+        if schema.compact:
+            if schema.chunk_layout is None:
+                raise CorruptPacketError("NEIGHBORS: the schema has no chunk layout")
+            triples = _ref_compact_rows(schema.chunk_layout, value, name)
+        else:
+            vals = _ref_table_floats(value, name)
+            if vals.size % 3:
+                raise CorruptPacketError("NEIGHBORS: not (id, range, azimuth) triples")
+            triples = vals.reshape(-1, 3)
+            if np.any(np.abs(triples[:, 0]) >= wire._FLOAT32_EXACT):
+                raise CorruptPacketError("NEIGHBORS: ids beyond 2^24")
+        if schema.chunk_size and triples.shape[0] > schema.chunk_size:
+            raise CorruptPacketError(
+                f"NEIGHBORS: {triples.shape[0]} entries, chunks carry {schema.chunk_size}"
+            )
+        _ref_check_width(triples.size, name)
+        _ref_as_integer_ids(triples[:, 0], id_to_index, name)
+        return 0, triples.ravel()
+    raise CorruptPacketError(f"unknown message kind {kind}")  # pragma: no cover
+
+
+def _ref_decode_packet_bytes(data: bytes, id_to_index, schema: WireSchema) -> wire.DecodedPacket:
+    """Parse one packet back into the rows the simulator's receivers see.
+
+    Args:
+        data: the packet bytes (:func:`encode_packet_bytes`).
+        id_to_index: every robot id of the swarm → its index (the rows' ``sender``).
+        schema: what the programs send (the sender's).
+
+    Raises:
+        CorruptPacketError: anything that is not such a packet (truncated, bit errors,
+            unknown topics, malformed or non-canonical values);
+            :class:`UnknownRobotError` (a subclass) for an id outside ``id_to_index``.
+    """
+    packet = _ref_codec_decode_packet(data)
+    header = packet.header
+    _ref_known([header.sender_id], id_to_index, "the header")
+    sender = int(id_to_index[header.sender_id])
+    kinds, origins, epochs, rows, sizes = [], [], [], [], []
+    user: list[tuple[str, codec.BuzzValue]] = []
+    for msg in packet.messages:
+        kind, origin = schema.classify(msg.topic)
+        if origin is None:
+            origin = header.sender_id
+        else:
+            _ref_known([origin], id_to_index, f"topic {msg.topic!r}")
+        if kind == MessageKind.USER:
+            epoch, vals = -1, [float(len(user))]
+            user.append((msg.topic, msg.value))
+        else:
+            epoch, vals = _ref_decode_row(schema, kind, msg.value, id_to_index)
+        kinds.append(int(kind))
+        origins.append(origin)
+        epochs.append(epoch)
+        rows.append(np.asarray(vals, dtype=np.float64))
+        sizes.append(codec.message_size(msg.topic, msg.value))
+    n = len(rows)
+    pad = [
+        3 * schema.chunk_size if k == MessageKind.NEIGHBORS and schema.chunk_size else 0
+        for k in kinds
+    ]
+    width = max([r.size for r in rows] + pad, default=1)
+    values = np.full((n, width), np.nan)
+    for i, r in enumerate(rows):
+        values[i, : r.size] = r
+    batch = MessageBatch(
+        sender=np.full(n, sender, dtype=np.int64),
+        kind=np.array(kinds, dtype=np.int64),
+        origin=np.array(origins, dtype=np.int64),
+        epoch=np.array(epochs, dtype=np.int64),
+        values=values,
+        n_values=np.array([r.size for r in rows], dtype=np.int64),
+        size=np.array(sizes, dtype=np.int64),
+        ref=np.full(n, -1, dtype=np.int64),
+    )
+    return wire.DecodedPacket(header, batch, tuple(user))
+
+
+def _outcome(fn, *args):
+    """What a decoder makes of the bytes: its output as comparable bytes, or the error."""
+    try:
+        got = fn(*args)
+    except CorruptPacketError as err:
+        return type(err), str(err)
+    m = got.messages
+    arrays = [
+        (f, a.dtype.str, a.shape, a.tobytes())
+        for f in ("sender", "kind", "origin", "epoch", "values", "n_values", "size", "ref")
+        for a in [getattr(m, f)]
+    ]
+    return got.header, arrays, repr(got.user)
+
+
+def _same_as_reference(raw: bytes, schema: WireSchema, index) -> None:
+    want = _outcome(_ref_decode_packet_bytes, raw, index, schema)
+    assert _outcome(wire.decode_packet_bytes, raw, index, schema) == want
+    try:
+        packet = _ref_codec_decode_packet(raw)
+    except CorruptPacketError as err:
+        with pytest.raises(type(err)) as info:
+            codec.decode_packet(raw)
+        assert str(info.value) == str(err)
+        return
+    assert codec.decode_packet(raw) == packet
+    # A message's length prefix is its message_size (what the rows' size column says).
+    _, parts = codec._decode_packet_parts(raw)
+    assert [s for _, _, s in parts] == [
+        codec.message_size(m.topic, m.value) for m in packet.messages
+    ]
+
+
+def test_decoding_real_packets_and_every_mutation_is_the_reference():
+    rng = np.random.default_rng(7)
+    for raw, schema, index in corpus():
+        _same_as_reference(raw, schema, index)
+        for pos in range(int(rng.integers(3)), len(raw), 3):
+            flipped = bytearray(raw)
+            flipped[pos] ^= int(rng.integers(1, 256))
+            _same_as_reference(bytes(flipped), schema, index)
+            _same_as_reference(_recrc(bytes(flipped)), schema, index)
+            _same_as_reference(_recrc(raw[:pos]) if pos >= 8 else raw[:pos], schema, index)
+
+
+@SETTINGS
+@given(st.data())
+def test_decoding_random_edits_is_the_reference(data):
+    raw, schema, index = data.draw(st.sampled_from(corpus()))
+    edited = bytearray(raw)
+    for _ in range(data.draw(st.integers(1, 4))):
+        at = data.draw(st.integers(40, len(edited)))
+        cut = data.draw(st.integers(0, 6))
+        edited[at : at + cut] = data.draw(st.binary(max_size=6))
+    _same_as_reference(_recrc(bytes(edited)), schema, index)
+    # Another swarm (ids missing) and another schema read the same bytes the same way.
+    _same_as_reference(raw, schema, {k: v for k, v in list(index.items())[::2]})
+    _same_as_reference(raw, data.draw(st.sampled_from(corpus()))[1], index)
+
+
+_VALUES = st.recursive(
+    st.none()
+    | st.integers(-(2**31), 2**31 - 1)
+    | st.floats(-(2.0**100), 2.0**100, width=32)
+    | st.text(max_size=6).filter(lambda t: "\x00" not in t)
+    | st.binary(max_size=24),
+    lambda inner: st.dictionaries(st.integers(0, 5) | st.text(max_size=2), inner, max_size=4),
+    max_leaves=8,
+)
+_TOPICS = st.sampled_from(
+    [
+        "lambda",
+        "lflood",
+        "nbrs",
+        "7lflood",
+        "v",
+        "s",
+        "7floatcounter",
+        "12secondhop",
+        "99floatcounter",
+        "user",
+        "",
+        "7",
+    ]
+) | st.text(max_size=4)
+
+
+@SETTINGS
+@given(
+    st.lists(st.tuples(_TOPICS, _VALUES), max_size=4),
+    st.sampled_from(range(6)),
+    st.integers(0, 3),
+)
+def test_decoding_any_messages_is_the_reference(messages, which, sender):
+    """Random (topic, value) messages, valid or not for the schema, decode or raise alike."""
+    _, schema, index = corpus()[which * 8]
+    sender_id = sorted(index)[sender] if sender < 3 else 65000
+    raw = codec.encode_packet(PacketHeader(sender_id, 1.5, 29.0, -13.0, 10.0, 3), messages)
+    _same_as_reference(raw, schema, index)
+    for s in (WireSchema(traffic=True, user=True), _schema(compact=False, record_layout=None)):
+        _same_as_reference(raw, s, index)
+
+
+@SETTINGS
+@given(
+    st.sampled_from(_ENCODE_LAYOUTS),
+    st.lists(
+        st.binary(min_size=4, max_size=4)
+        | st.sampled_from(
+            [b"\x7f\x80\x00\x01", b"\xff\xc0\x00\x00", b"\x7f\x80\x00\x00", b"\xff\x80\x00\x00"]
+        ),
+        max_size=12,
+    ),
+)
+def test_compact_rows_checks_canonical_exactly_when_the_reference_does(layout, words):
+    """The NaN-sum shortcut before canonical rejects exactly what decode + canonical do."""
+    blob = b"".join(words)
+    assert _outcome_rows(wire._compact_rows, layout, blob) == _outcome_rows(
+        _ref_compact_rows, layout, blob
+    )
+
+
+def _outcome_rows(fn, layout, blob):
+    try:
+        rows = fn(layout, blob, "X")
+    except CorruptPacketError as err:
+        return str(err)
+    return rows.dtype.str, rows.shape, rows.tobytes()
+
+
+def test_classification_cache_is_classify_and_bounded():
+    schema = WireSchema(traffic=True, law=True, compact=False, user=True)
+    topics = ["lambda", "7lflood", "v", "3floatcounter", "x", "01floatcounter"]
+    for topic in topics * 2:
+        assert schema._classify_cached(topic) == schema.classify(topic)
+    for i in range(wire._CLASSIFIED_MAX + 10):
+        schema._classify_cached(f"u{i}")
+    assert len(schema._classified) <= wire._CLASSIFIED_MAX
+    with pytest.raises(CorruptPacketError, match="no message"):
+        WireSchema(law=True)._classify_cached("x")
+    assert "x" not in WireSchema(law=True)._classified

@@ -132,8 +132,9 @@ _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 # Buzz computes `nf * 2.0f * MAX_MANTISSA` in float32, where MAX_MANTISSA = 2147483646
 # rounds to 2^31; using the rounded value keeps the mantissas bit-identical to Buzz's.
 _MANTISSA_SCALE = 2.0 * float(np.float32(2147483646))  # = 2^32
-_HEADER = struct.Struct(">HHIdddd")
 _BUF_HEADER = struct.Struct(">HH")
+#: Packet header + Buzz buffer header, read in one call.
+_PACKET_HEAD = struct.Struct(">HHIddddHH")
 _U16 = struct.Struct(">H")
 _I32 = struct.Struct(">i")
 _F32 = struct.Struct(">f")
@@ -292,69 +293,69 @@ def encode_value(value: BuzzValue) -> bytes:
     return bytes(out)
 
 
-class _Reader:
-    """Bounds-checked cursor over bytes; every failure is a CorruptPacketError."""
+def _truncated(n: int, pos: int, end: int) -> CorruptPacketError:
+    return CorruptPacketError(f"truncated: need {n} bytes at offset {pos}, only {end - pos} left")
 
-    def __init__(self, data: bytes, pos: int = 0, end: int | None = None) -> None:
-        self.data = data
-        self.pos = pos
-        self.end = len(data) if end is None else end
 
-    def take(self, n: int) -> bytes:
-        if self.pos + n > self.end:
-            raise CorruptPacketError(
-                f"truncated: need {n} bytes at offset {self.pos}, only {self.end - self.pos} left"
-            )
-        chunk = self.data[self.pos : self.pos + n]
-        self.pos += n
-        return chunk
-
-    def u8(self) -> int:
-        return self.take(1)[0]
-
-    def u16(self) -> int:
-        return _U16.unpack(self.take(2))[0]
-
-    def value(self, depth: int = 0) -> BuzzValue:
-        if depth > _MAX_DEPTH:
-            raise CorruptPacketError(f"tables nest deeper than {_MAX_DEPTH} levels")
-        kind = self.u8()
-        if kind == TYPE_NIL:
-            return None
-        if kind == TYPE_INT:
-            return _I32.unpack(self.take(4))[0]
-        if kind == TYPE_FLOAT:
-            return _float_from_words(*_FLOAT_BODY.unpack(self.take(8)))
-        if kind == TYPE_STRING:
-            raw = self.take(self.u16())
-            if b"\x00" in raw:
-                raise CorruptPacketError("NUL byte inside a string")
-            try:
-                return raw.decode("utf-8")
-            except UnicodeDecodeError:
-                raise CorruptPacketError("string is not valid UTF-8") from None
+def _read_value(data: bytes, pos: int, end: int, depth: int = 0) -> tuple[BuzzValue, int]:
+    """The value at ``data[pos:end]`` and the offset after it; every failure is a
+    CorruptPacketError. Bounds are checked on plain offsets (no reader object: a
+    receiver reads every neighbour's packet every step, and per-byte method calls were
+    most of the cost)."""
+    if depth > _MAX_DEPTH:
+        raise CorruptPacketError(f"tables nest deeper than {_MAX_DEPTH} levels")
+    if pos >= end:
+        raise _truncated(1, pos, end)
+    kind = data[pos]
+    pos += 1
+    if kind == TYPE_BYTES or kind == TYPE_STRING:
+        if pos + 2 > end:
+            raise _truncated(2, pos, end)
+        stop = pos + 2 + ((data[pos] << 8) | data[pos + 1])
+        if stop > end:
+            raise _truncated(stop - pos - 2, pos + 2, end)
+        raw = data[pos + 2 : stop]
         if kind == TYPE_BYTES:
-            return self.take(self.u16())
-        if kind == TYPE_TABLE:
-            count = self.u8()
-            table: dict[int | str, BuzzValue] = {}
-            for _ in range(count):
-                key = self.value(depth + 1)
-                if not isinstance(key, (int, str)):
-                    raise CorruptPacketError(f"table key of type {type(key).__name__}")
-                if key in table:
-                    raise CorruptPacketError(f"duplicate table key {key!r}")
-                table[key] = self.value(depth + 1)
-            return table
-        raise CorruptPacketError(f"unknown Buzz type code {kind}")
+            return raw, stop
+        if b"\x00" in raw:
+            raise CorruptPacketError("NUL byte inside a string")
+        try:
+            return raw.decode("utf-8"), stop
+        except UnicodeDecodeError:
+            raise CorruptPacketError("string is not valid UTF-8") from None
+    if kind == TYPE_FLOAT:
+        if pos + 8 > end:
+            raise _truncated(8, pos, end)
+        return _float_from_words(*_FLOAT_BODY.unpack_from(data, pos)), pos + 8
+    if kind == TYPE_NIL:
+        return None, pos
+    if kind == TYPE_INT:
+        if pos + 4 > end:
+            raise _truncated(4, pos, end)
+        return _I32.unpack_from(data, pos)[0], pos + 4
+    if kind == TYPE_TABLE:
+        if pos >= end:
+            raise _truncated(1, pos, end)
+        count = data[pos]
+        pos += 1
+        table: dict[int | str, BuzzValue] = {}
+        for _ in range(count):
+            key, pos = _read_value(data, pos, end, depth + 1)
+            if not isinstance(key, (int, str)):
+                raise CorruptPacketError(f"table key of type {type(key).__name__}")
+            if key in table:
+                raise CorruptPacketError(f"duplicate table key {key!r}")
+            table[key], pos = _read_value(data, pos, end, depth + 1)
+        return table, pos
+    raise CorruptPacketError(f"unknown Buzz type code {kind}")
 
 
 def decode_value(data: bytes) -> BuzzValue:
     """Inverse of :func:`encode_value`; the bytes must hold exactly one value."""
-    reader = _Reader(bytes(data))
-    value = reader.value()
-    if reader.pos != reader.end:
-        raise CorruptPacketError(f"{reader.end - reader.pos} trailing bytes after the value")
+    data = bytes(data)
+    value, pos = _read_value(data, 0, len(data))
+    if pos != len(data):
+        raise CorruptPacketError(f"{len(data) - pos} trailing bytes after the value")
     return value
 
 
@@ -396,23 +397,26 @@ def _message_head(topic: str) -> bytes:
     return bytes(out)
 
 
-def _read_message(reader: _Reader) -> Message:
-    kind = reader.u8()
-    if kind != MSG_BROADCAST:
-        raise CorruptPacketError(f"unknown message type {kind} (only broadcast = 0)")
-    topic = reader.value()
+def _read_message(data: bytes, pos: int, end: int) -> tuple[str, BuzzValue, int]:
+    """``(topic, value, next offset)`` of the broadcast message at ``data[pos:end]``."""
+    if pos >= end:
+        raise _truncated(1, pos, end)
+    if data[pos] != MSG_BROADCAST:
+        raise CorruptPacketError(f"unknown message type {data[pos]} (only broadcast = 0)")
+    topic, pos = _read_value(data, pos + 1, end)
     if not isinstance(topic, str):
         raise CorruptPacketError("message topic is not a string")
-    return Message(topic, reader.value())
+    value, pos = _read_value(data, pos, end)
+    return topic, value, pos
 
 
 def decode_message(data: bytes) -> Message:
     """Inverse of :func:`encode_message`; the bytes must hold exactly one message."""
-    reader = _Reader(bytes(data))
-    msg = _read_message(reader)
-    if reader.pos != reader.end:
-        raise CorruptPacketError(f"{reader.end - reader.pos} trailing bytes after the message")
-    return msg
+    data = bytes(data)
+    topic, value, pos = _read_message(data, 0, len(data))
+    if pos != len(data):
+        raise CorruptPacketError(f"{len(data) - pos} trailing bytes after the message")
+    return Message(topic, value)
 
 
 # ---------------------------------------------------------------------------------------
@@ -529,13 +533,23 @@ def _encode_packet_of(header: PacketHeader, encoded: list[bytes]) -> bytes:
 
 def decode_packet(data: bytes) -> Packet:
     """Parse and verify a packet; raises :class:`CorruptPacketError` on any inconsistency."""
+    header, messages = _decode_packet_parts(data)
+    return Packet(header, tuple(Message(topic, value) for topic, value, _ in messages))
+
+
+def _decode_packet_parts(data: bytes) -> tuple[PacketHeader, list[tuple[str, BuzzValue, int]]]:
+    """:func:`decode_packet` as its header and ``(topic, value, size)`` per message, where
+    ``size`` (bytes) is the message's length prefix — :func:`message_size` of the topic
+    and value, since only what re-encodes to the same bytes decodes (a test binds the
+    two): :mod:`.wire` needs the sizes and no Message objects."""
     data = bytes(data)
-    if len(data) < PACKET_HEADER_BYTES + BUFFER_HEADER_BYTES:
+    total = len(data)
+    if total < PACKET_HEADER_BYTES + BUFFER_HEADER_BYTES:
         raise CorruptPacketError(
-            f"truncated: {len(data)} bytes, a packet has at least "
+            f"truncated: {total} bytes, a packet has at least "
             f"{PACKET_HEADER_BYTES + BUFFER_HEADER_BYTES}"
         )
-    sender, number, crc, t_s, lat, lon, alt = _HEADER.unpack_from(data)
+    sender, number, crc, t_s, lat, lon, alt, buf_len, count = _PACKET_HEAD.unpack_from(data)
     if _crc(data[:4], data[_CRC_START:]) != crc:
         raise CorruptPacketError("CRC-32 mismatch (bit errors or truncation)")
     header = PacketHeader(sender, t_s, lat, lon, alt, number)
@@ -543,29 +557,30 @@ def decode_packet(data: bytes) -> Packet:
         _check_header(header)
     except ValueError as err:
         raise CorruptPacketError(f"bad header: {err}") from None
-    buf_len, count = _BUF_HEADER.unpack_from(data, PACKET_HEADER_BYTES)
-    if buf_len != len(data) - PACKET_HEADER_BYTES:
+    if buf_len != total - PACKET_HEADER_BYTES:
         raise CorruptPacketError(
-            f"buffer length field says {buf_len} bytes, packet holds "
-            f"{len(data) - PACKET_HEADER_BYTES}"
+            f"buffer length field says {buf_len} bytes, packet holds {total - PACKET_HEADER_BYTES}"
         )
-    reader = _Reader(data, PACKET_HEADER_BYTES + BUFFER_HEADER_BYTES)
+    pos = PACKET_HEADER_BYTES + BUFFER_HEADER_BYTES
     messages = []
     for _ in range(count):
-        length = reader.u16()
+        if pos + 2 > total:
+            raise _truncated(2, pos, total)
+        length = (data[pos] << 8) | data[pos + 1]
+        pos += 2
         if length == 0:
             raise CorruptPacketError("zero-length message")
-        end = reader.pos + length
-        if end > reader.end:
+        end = pos + length
+        if end > total:
             raise CorruptPacketError("truncated: message runs past the end of the packet")
-        sub = _Reader(data, reader.pos, end)
-        messages.append(_read_message(sub))
-        if sub.pos != end:
+        topic, value, stop = _read_message(data, pos, end)
+        if stop != end:
             raise CorruptPacketError("message length prefix disagrees with its content")
-        reader.pos = end
-    if reader.pos != reader.end:
-        raise CorruptPacketError(f"{reader.end - reader.pos} trailing bytes after {count} messages")
-    return Packet(header, tuple(messages))
+        messages.append((topic, value, length))
+        pos = end
+    if pos != total:
+        raise CorruptPacketError(f"{total - pos} trailing bytes after {count} messages")
+    return header, messages
 
 
 # ---------------------------------------------------------------------------------------

@@ -86,9 +86,11 @@ re-encodes to the same bytes.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -130,6 +132,9 @@ _TRAFFIC_KINDS = (
     MessageKind.MEMBERSHIP,
 )
 _LAW_KINDS = (MessageKind.ESTIMATE, MessageKind.FLOOD, MessageKind.NEIGHBORS)
+#: Most topics a schema remembers the classification of (a swarm's built-in kinds need
+#: ~2 per robot; beyond that the cache starts over).
+_CLASSIFIED_MAX = 4096
 
 #: ``(epoch, index) -> (topic, value)`` of a USER row (e.g. ``ScriptProgram.sent_message``).
 UserLookup = Callable[[int, int], tuple[str, BuzzValue]]
@@ -216,6 +221,24 @@ class WireSchema:
         if self.user:
             return MessageKind.USER, None
         raise CorruptPacketError(f"topic {topic[:40]!r} is no message of this swarm's programs")
+
+    @cached_property
+    def _classified(self) -> dict[str, tuple[MessageKind, int | None]]:
+        # topic -> classify(topic): a receiver sees the same few topics every step. The
+        # schema is immutable, so the topic is the whole key; what classify rejects is
+        # not stored, and _classify_cached bounds the size (user topics are arbitrary).
+        return {}
+
+    def _classify_cached(self, topic: str) -> tuple[MessageKind, int | None]:
+        """:meth:`classify`, remembered for up to :data:`_CLASSIFIED_MAX` topics."""
+        cache = self._classified
+        hit = cache.get(topic)
+        if hit is None:
+            hit = self.classify(topic)
+            if len(cache) >= _CLASSIFIED_MAX:
+                cache.clear()
+            cache[topic] = hit
+        return hit
 
 
 @dataclass(frozen=True)
@@ -467,7 +490,7 @@ def _known(ids, id_to_index: Mapping[int, int], what: str) -> None:
 def _as_integer_ids(vals: NDArray[np.float64], id_to_index, what: str) -> None:
     if not (np.all(np.isfinite(vals)) and np.all(vals == np.rint(vals))):
         raise CorruptPacketError(f"{what}: robot ids that are not integers")
-    _known([int(v) for v in vals], id_to_index, what)
+    _known(map(int, vals.tolist()), id_to_index, what)
 
 
 def _table_floats(value: BuzzValue, what: str) -> NDArray[np.float64]:
@@ -487,7 +510,11 @@ def _compact_rows(layout: RecordLayout, value: BuzzValue, what: str) -> NDArray[
         raise CorruptPacketError(f"{what}: expected non-empty binary rows")
     with np.errstate(invalid="ignore"):  # signalling NaNs (rejected just below)
         rows = layout.decode(value)
-    if not layout.canonical(value):
+        # A signalling NaN decodes to a NaN, so rows whose sum is a number (no NaN)
+        # are canonical: the bit test (~10 µs when the bytes hold 0x7f/0xff, as most
+        # float rows do) runs only for rows that hold a NaN (or both infinities).
+        suspect = math.isnan(np.add.reduce(rows, axis=None))
+    if suspect and not layout.canonical(value):
         raise CorruptPacketError(f"{what}: rows no encoder emits (non-canonical)")
     return rows
 
@@ -497,13 +524,16 @@ def _check_width(n: int, what: str) -> None:
         raise CorruptPacketError(f"{what}: {n} values, a message carries at most {VALUE_WIDTH}")
 
 
+_DECIMAL_ID = re.compile(r"0|[1-9][0-9]{0,9}")
+
+
 def _secondhop_ids(value: BuzzValue, id_to_index) -> list[int]:
     if not isinstance(value, str) or not value.startswith(","):
         raise CorruptPacketError("SECONDHOP: expected a string ',' + ',<id>' per neighbour")
     if value == ",":
         return []
     parts = value[1:].split(",")
-    if parts[0] != "" or not all(re.fullmatch(r"0|[1-9][0-9]{0,9}", p) for p in parts[1:]):
+    if parts[0] != "" or not all(_DECIMAL_ID.fullmatch(p) for p in parts[1:]):
         raise CorruptPacketError("SECONDHOP: the neighbour list is not ',' + ',<id>'…")
     ids = [int(p) for p in parts[1:]]
     _check_width(len(ids), "SECONDHOP")
@@ -512,34 +542,16 @@ def _secondhop_ids(value: BuzzValue, id_to_index) -> list[int]:
 
 
 def _decode_row(schema: WireSchema, kind, value, id_to_index):
-    """``(epoch, values)`` of one message of ``kind`` (USER handled by the caller)."""
+    """``(epoch, values)`` of one message of ``kind`` (USER handled by the caller):
+    ``values`` a 1-D float64 array or a list of floats."""
     name = kind.name
-    if kind == MessageKind.FLOATCOUNTER:
-        if type(value) is not float:
-            raise CorruptPacketError("FLOATCOUNTER: the value is not a float")
-        return 0, [value]
-    if kind == MessageKind.SECONDHOP:
-        return 0, [float(i) for i in _secondhop_ids(value, id_to_index)]
-    if kind in OPAQUE_TOPICS:
-        if not (value is None or value == {} or (isinstance(value, bytes) and not any(value))):
-            raise CorruptPacketError(f"{name}: not the filler this traffic sends")
-        return 0, []
-    if kind == MessageKind.ESTIMATE:
-        if schema.compact:
-            if not isinstance(value, bytes) or not value or len(value) % 4:
-                raise CorruptPacketError("ESTIMATE: expected whole float32 values")
-            _check_width(len(value) // 4, name)
-            return 0, _compact_rows(float32_layout(len(value) // 4), value, name).ravel()
-        vals = _table_floats(value, name)
-        _check_width(vals.size, name)
-        return 0, vals
     if kind == MessageKind.FLOOD:
         if schema.compact:
             if schema.record_layout is None:
                 raise CorruptPacketError("FLOOD: this swarm's estimator floods no records")
             rows = _compact_rows(schema.record_layout, value, name)
             _check_width(rows.size, name)
-            _known([int(v) for v in rows[:, 0]], id_to_index, name)
+            _known(map(int, rows[:, 0].tolist()), id_to_index, name)
             return 0, rows.ravel()
         vals = _table_floats(value, name)
         if vals.size < 2:
@@ -551,9 +563,10 @@ def _decode_row(schema: WireSchema, kind, value, id_to_index):
         return int(stamp), vals[1:]
     if kind == MessageKind.NEIGHBORS:
         if schema.compact:
-            if schema.chunk_layout is None:
+            layout = schema.chunk_layout
+            if layout is None:
                 raise CorruptPacketError("NEIGHBORS: the schema has no chunk layout")
-            triples = _compact_rows(schema.chunk_layout, value, name)
+            triples = _compact_rows(layout, value, name)
         else:
             vals = _table_floats(value, name)
             if vals.size % 3:
@@ -566,8 +579,31 @@ def _decode_row(schema: WireSchema, kind, value, id_to_index):
                 f"NEIGHBORS: {triples.shape[0]} entries, chunks carry {schema.chunk_size}"
             )
         _check_width(triples.size, name)
-        _as_integer_ids(triples[:, 0], id_to_index, name)
+        if schema.compact and layout.columns[0] != "f4":
+            # An integer column decodes to finite integers: only membership to check.
+            _known(map(int, triples[:, 0].tolist()), id_to_index, name)
+        else:
+            _as_integer_ids(triples[:, 0], id_to_index, name)
         return 0, triples.ravel()
+    if kind == MessageKind.ESTIMATE:
+        if schema.compact:
+            if not isinstance(value, bytes) or not value or len(value) % 4:
+                raise CorruptPacketError("ESTIMATE: expected whole float32 values")
+            _check_width(len(value) // 4, name)
+            return 0, _compact_rows(float32_layout(len(value) // 4), value, name).ravel()
+        vals = _table_floats(value, name)
+        _check_width(vals.size, name)
+        return 0, vals
+    if kind == MessageKind.FLOATCOUNTER:
+        if type(value) is not float:
+            raise CorruptPacketError("FLOATCOUNTER: the value is not a float")
+        return 0, [value]
+    if kind == MessageKind.SECONDHOP:
+        return 0, [float(i) for i in _secondhop_ids(value, id_to_index)]
+    if kind in OPAQUE_TOPICS:
+        if not (value is None or value == {} or (isinstance(value, bytes) and not any(value))):
+            raise CorruptPacketError(f"{name}: not the filler this traffic sends")
+        return 0, []
     raise CorruptPacketError(f"unknown message kind {kind}")  # pragma: no cover
 
 
@@ -586,45 +622,52 @@ def decode_packet_bytes(
             unknown topics, malformed or non-canonical values);
             :class:`UnknownRobotError` (a subclass) for an id outside ``id_to_index``.
     """
-    packet = codec.decode_packet(data)
-    header = packet.header
-    _known([header.sender_id], id_to_index, "the header")
-    sender = int(id_to_index[header.sender_id])
-    kinds, origins, epochs, rows, sizes = [], [], [], [], []
+    header, messages = codec._decode_packet_parts(data)
+    sender_id = header.sender_id
+    _known((sender_id,), id_to_index, "the header")
+    sender = int(id_to_index[sender_id])
+    n = len(messages)
+    # The integer columns, filled per message: sender, kind, origin, epoch, n_values,
+    # size, ref (one array call for all of them instead of seven).
+    ints = [[sender] * n, [0] * n, [0] * n, [0] * n, [0] * n, [0] * n, [-1] * n]
+    rows = []
     user: list[tuple[str, BuzzValue]] = []
-    for msg in packet.messages:
-        kind, origin = schema.classify(msg.topic)
+    width = 0
+    pad = 3 * schema.chunk_size
+    for i, (topic, value, size) in enumerate(messages):
+        kind, origin = schema._classify_cached(topic)
         if origin is None:
-            origin = header.sender_id
+            origin = sender_id
         else:
-            _known([origin], id_to_index, f"topic {msg.topic!r}")
+            _known((origin,), id_to_index, f"topic {topic!r}")
         if kind == MessageKind.USER:
             epoch, vals = -1, [float(len(user))]
-            user.append((msg.topic, msg.value))
+            user.append((topic, value))
         else:
-            epoch, vals = _decode_row(schema, kind, msg.value, id_to_index)
-        kinds.append(int(kind))
-        origins.append(origin)
-        epochs.append(epoch)
-        rows.append(np.asarray(vals, dtype=np.float64))
-        sizes.append(codec.message_size(msg.topic, msg.value))
-    n = len(rows)
-    pad = [
-        3 * schema.chunk_size if k == MessageKind.NEIGHBORS and schema.chunk_size else 0
-        for k in kinds
-    ]
-    width = max([r.size for r in rows] + pad, default=1)
-    values = np.full((n, width), np.nan)
-    for i, r in enumerate(rows):
-        values[i, : r.size] = r
+            epoch, vals = _decode_row(schema, kind, value, id_to_index)
+        nv = len(vals)
+        # NEIGHBORS rows are NaN-padded to whole chunks, as the simulator sends them.
+        width = max(width, nv, pad if kind == MessageKind.NEIGHBORS else 0)
+        ints[1][i], ints[2][i], ints[3][i], ints[4][i], ints[5][i] = (
+            int(kind),
+            origin,
+            epoch,
+            nv,
+            size,
+        )
+        rows.append(vals)
+    values = np.full((n, width if n else 1), np.nan)
+    for i, vals in enumerate(rows):
+        values[i, : len(vals)] = vals
+    cols = np.array(ints, dtype=np.int64).reshape(7, n)
     batch = MessageBatch(
-        sender=np.full(n, sender, dtype=np.int64),
-        kind=np.array(kinds, dtype=np.int64),
-        origin=np.array(origins, dtype=np.int64),
-        epoch=np.array(epochs, dtype=np.int64),
+        sender=cols[0],
+        kind=cols[1],
+        origin=cols[2],
+        epoch=cols[3],
         values=values,
-        n_values=np.array([r.size for r in rows], dtype=np.int64),
-        size=np.array(sizes, dtype=np.int64),
-        ref=np.full(n, -1, dtype=np.int64),
+        n_values=cols[4],
+        size=cols[5],
+        ref=cols[6],
     )
     return DecodedPacket(header, batch, tuple(user))
