@@ -63,6 +63,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
+from typing import NamedTuple
 
 from pymavlink.dialects.v20 import common as _mavlink
 
@@ -494,8 +495,10 @@ class VerifierCounters:
         return out
 
 
-@dataclass(frozen=True)
-class _Part:
+class _Part(NamedTuple):
+    """One parsed MAVLink frame of a transport frame (a tuple: built per frame, and a
+    frozen dataclass's ``__init__`` cost ~2 µs of the ~11 µs a frame takes)."""
+
     sysid: int
     compid: int
     link_id: int
