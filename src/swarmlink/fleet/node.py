@@ -425,37 +425,50 @@ class Node:
         return self.clock() - self.t0
 
     def _receive(self, now_s: float) -> None:
-        for got in self.link.receive_packets(0.0):
-            index = self.index_of_id.get(int(got.sender_id))
+        got = []
+        received = self.link.receive_packets(0.0)
+        # Receipt: when the node read them (its decoding comes after).
+        unix_now, mono_now = time.time(), time.monotonic()
+        for packet in received:
+            index = self.index_of_id.get(int(packet.sender_id))
             if index is None or index == self.index:
                 continue
             try:
                 decoded = wire.decode_packet_bytes(
-                    got.packet, self.index_of_id, self.engine.wire_schema
+                    packet.packet, self.index_of_id, self.engine.wire_schema
                 )
             except CorruptPacketError:  # signed by a key holder, yet unreadable: skip it
                 self.stats.rejected["undecodable"] = self.stats.rejected.get("undecodable", 0) + 1
                 continue
+            got.append((index, packet, decoded))
+        if not got:
+            return
+        # Every header's GPS fix in one conversion (element-wise: the same bits as one
+        # packet at a time).
+        fixes = np.array(
+            [
+                [d.header.latitude_deg, d.header.longitude_deg, d.header.altitude_m]
+                for _, _, d in got
+            ]
+        )
+        positions = geo.geodetic_to_enu(fixes, *self.origin)
+        for (index, packet, decoded), pos in zip(got, positions, strict=True):
             header = decoded.header
-            pos = geo.geodetic_to_enu(
-                np.array([header.latitude_deg, header.longitude_deg, header.altitude_m]),
-                *self.origin,
-            )
             self.engine.pending.append(
                 ReceivedPacket(
                     index,
                     now_s,
                     header.send_time_s,
-                    len(got.packet),
+                    len(packet.packet),
                     header.packet_number,
                     pos,
                     decoded.messages,
                     decoded.user,
                 )
             )
-            self.stats.packets_received += 1
-            self.stats.latency_s.append(time.time() - got.timestamp_unix_s)
-            self.stats.latency_at_s.append(time.monotonic())
+            self.stats.latency_s.append(unix_now - packet.timestamp_unix_s)
+            self.stats.latency_at_s.append(mono_now)
+        self.stats.packets_received += len(got)
 
     def _reregister(self, now_s: float) -> None:
         # A world that restarted forgot this node: while the autopilot is silent, say
