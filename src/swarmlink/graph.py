@@ -13,8 +13,8 @@ metrics, never by a robot's controller.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import networkx as nx
 import numba
 import numpy as np
 import scipy.sparse as sp
@@ -22,6 +22,9 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:
+    import networkx as nx
 
 __all__ = [
     "DENSE_EIG_MAX_NODES",
@@ -114,6 +117,8 @@ class EdgeList:
 
     def to_networkx(self, weights: NDArray[np.float64] | None = None) -> nx.Graph:
         """Undirected networkx graph of the symmetric part (both directions present)."""
+        import networkx as nx  # the oracle's (robot processes never import it)
+
         graph = nx.Graph()
         graph.add_nodes_from(range(self.n_nodes))
         for e in np.flatnonzero(self.receiver < self.sender):
@@ -352,4 +357,6 @@ def connected_components(edges: EdgeList) -> tuple[int, NDArray[np.int64]]:
 
 def articulation_points(edges: EdgeList) -> NDArray[np.int64]:
     """Sorted ids of robots whose removal disconnects their component (cut vertices)."""
+    import networkx as nx
+
     return np.array(sorted(nx.articulation_points(edges.to_networkx())), dtype=np.int64)

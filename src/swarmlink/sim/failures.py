@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 
-import networkx as nx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -128,6 +127,8 @@ def most_central_robots(
         raise ValueError(f"count must lie in [0, {n}], got {count}")
     if count == 0:
         return np.zeros(0, dtype=np.int64)
+    import networkx as nx  # targeted failures only (a robot process never imports it)
+
     graph = edges.to_networkx()
     if sample_size is not None and sample_size < n:
         if rng is None:

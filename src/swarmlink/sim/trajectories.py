@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import PchipInterpolator
-from scipy.optimize import linear_sum_assignment
+
+if TYPE_CHECKING:
+    from scipy.interpolate import PchipInterpolator
 
 from swarmlink.geo import enu_to_geodetic, geodetic_to_enu
 from swarmlink.sim.scenario import FIELD_STUDY_MAX_ROBOTS, Scenario, initial_positions, stream_rng
@@ -128,6 +129,8 @@ class KeyframeTrajectory:
         object.__setattr__(self, "times_s", times)
         object.__setattr__(self, "keyframes_m", frames)
         if self.interpolation == "pchip" and times.size >= 2:
+            from scipy.interpolate import PchipInterpolator  # scripted runs only
+
             object.__setattr__(self, "_pchip", PchipInterpolator(times, frames, axis=0))
 
     @property
@@ -417,6 +420,8 @@ def field_study_trajectory(
 
     def move(current: NDArray[np.float64], goals: NDArray[np.float64]) -> NDArray[np.float64]:
         nonlocal t
+        from scipy.optimize import linear_sum_assignment  # the field flight's generator only
+
         cost = np.sum((current[:, None, :] - goals[None, :, :]) ** 2, axis=2)
         rows, cols = linear_sum_assignment(cost)
         assigned = np.empty_like(goals)
