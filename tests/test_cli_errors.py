@@ -292,6 +292,8 @@ RADIO = [*NODE, "--radio", "xbee:/dev/ttyUSB0"]
         ([*RADIO, "--autopilot", "127.0.0.1:5760", "--sysid", "0"], "error: --sysid 0"),
         ([*NODE, "--autopilot", "127.0.0.1:5760"], "error: --autopilot and --sysid are for"),
         ([*NODE, "--air", "127.0.0.1"], "error: --air '127.0.0.1': expected host:port"),
+        ([*NODE, "--loop-phase-ms", "100"], "error: --loop-phase-ms 100: must lie in [0, 100)"),
+        ([*NODE, "--loop-phase-ms", "-1"], "error: --loop-phase-ms -1: must lie in [0, 100)"),
     ],
 )
 def test_bad_transports_and_radios_are_one_line_exit_2(args, expected):

@@ -537,6 +537,14 @@ def node(
     no_autostart: Annotated[
         bool, typer.Option("--no-autostart", help="Wait for the ground station's commands")
     ] = False,
+    loop_phase_ms: Annotated[
+        float | None,
+        typer.Option(
+            "--loop-phase-ms",
+            help="Start loops at this offset (ms) within the period on the host's clock: "
+            "nodes sharing a host spread theirs (swarmlink fleet gives robot i i/N of it)",
+        ),
+    ] = None,
 ) -> None:
     """Run one robot as its own process (key: $SWARMLINK_SWARM_KEY or _FILE).
 
@@ -550,6 +558,11 @@ def node(
     if transport is not None:
         check_air_kind(transport)
     sc = _load(scenario, None, None)
+    period_ms = 1e3 / sc.loop_rate_hz
+    if loop_phase_ms is not None and not 0 <= loop_phase_ms < period_ms:
+        raise SwarmlinkError(
+            f"--loop-phase-ms {loop_phase_ms:g}: must lie in [0, {period_ms:g}) (the loop period)"
+        )
     summary = node_main(
         sc,
         robot_id=robot_id,
@@ -563,6 +576,7 @@ def node(
         control_port=control_port,
         ground=_address(ground, "--ground") if ground else None,
         autostart=not no_autostart,
+        loop_phase_s=None if loop_phase_ms is None else loop_phase_ms / 1e3,
     )
     typer.echo(json.dumps(summary))
 
