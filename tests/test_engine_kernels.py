@@ -92,3 +92,21 @@ def test_merge_keeps_last_delivery_and_old_cache_intact():
         np.testing.assert_array_equal(new.values.reshape(-1, 2), [want[k][0] for k in keys])
         np.testing.assert_array_equal(new.arrived, [want[k][1] for k in keys])
         cache = new
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize(("n_robots", "n_pairs"), [(2, 0), (5, 7), (300, 2000), (40, 780)])
+def test_directed_links_kernel_matches_reference(seed, n_robots, n_pairs):
+    from swarmlink.sim.engine import _directed_links, _directed_links_reference
+
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, n_robots, n_pairs).astype(np.int64)
+    b = rng.integers(0, n_robots, n_pairs).astype(np.int64)
+    can_send = rng.random(n_robots) < 0.7
+    alive = rng.random(n_robots) < 0.9
+    positions = rng.normal(scale=50.0, size=(n_robots, 3))
+    got = _directed_links(a, b, can_send, alive, positions)
+    want = _directed_links_reference(a, b, can_send, alive, positions)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype
+        np.testing.assert_array_equal(g, w)

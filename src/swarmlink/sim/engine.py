@@ -138,6 +138,75 @@ def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
     return order
 
 
+def _directed_links_reference(
+    a: NDArray[np.int64],
+    b: NDArray[np.int64],
+    can_send: NDArray[np.bool_],
+    alive: NDArray[np.bool_],
+    positions_m: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """(L,) sender, receiver and distance (m) of the directed links of pairs ``(a, b)``.
+
+    Links a→b (where ``a`` can send and ``b`` is alive), then b→a (likewise), each in
+    pair order. ``a``, ``b``: (P,) robot indices; ``can_send``, ``alive``: (N,) flags;
+    ``positions_m``: (N, 3). The distance is computed once per pair (the negated offset
+    squares to the same bits). Numpy reference of :func:`_directed_links`.
+    """
+    fwd = can_send[a] & alive[b]
+    bwd = can_send[b] & alive[a]
+    off = [positions_m[a, c] - positions_m[b, c] for c in range(3)]
+    pair_d = np.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+    tx = np.concatenate([a[fwd], b[bwd]])
+    rx = np.concatenate([b[fwd], a[bwd]])
+    dist = np.concatenate([pair_d[fwd], pair_d[bwd]])
+    return tx, rx, dist
+
+
+@numba.njit(cache=True)
+def _directed_links(a, b, can_send, alive, positions_m):  # pragma: no cover - compiled
+    """:func:`_directed_links_reference` in two passes (count, fill), compiled.
+
+    The numpy version gathers each coordinate and each mask over all pairs and then
+    concatenates (a dozen passes over 8 000 pairs at 1 000 robots).
+    """
+    n_fwd = 0
+    n_bwd = 0
+    for p in range(a.size):
+        i, j = a[p], b[p]
+        if can_send[i] and alive[j]:
+            n_fwd += 1
+        if can_send[j] and alive[i]:
+            n_bwd += 1
+    n = n_fwd + n_bwd
+    tx = np.empty(n, dtype=np.int64)
+    rx = np.empty(n, dtype=np.int64)
+    dist = np.empty(n, dtype=np.float64)
+    f = 0
+    g = n_fwd
+    for p in range(a.size):
+        i, j = a[p], b[p]
+        fwd = can_send[i] and alive[j]
+        bwd = can_send[j] and alive[i]
+        if not (fwd or bwd):
+            continue
+        dx = positions_m[i, 0] - positions_m[j, 0]
+        dy = positions_m[i, 1] - positions_m[j, 1]
+        dz = positions_m[i, 2] - positions_m[j, 2]
+        # Same operation order as the reference: ((dx² + dy²) + dz²), then sqrt.
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if fwd:
+            tx[f] = i
+            rx[f] = j
+            dist[f] = d
+            f += 1
+        if bwd:
+            tx[g] = j
+            rx[g] = i
+            dist[g] = d
+            g += 1
+    return tx, rx, dist
+
+
 @dataclass
 class _Transmission:
     """Packets sent at one step, waiting for their links' delivery steps."""
@@ -596,17 +665,9 @@ class Engine:
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
         a = pairs[:, 0].astype(np.int64, copy=False)
         b = pairs[:, 1].astype(np.int64, copy=False)
-        # Links a→b then b→a (each filtered), as the concatenated pair list; the distance
-        # is computed once per pair (the negated offset squares to the same bits).
         can_send = packed.transmitted & alive
-        fwd = can_send[a] & alive[b]
-        bwd = can_send[b] & alive[a]
-        pos = self.positions
-        off = [pos[a, c] - pos[b, c] for c in range(3)]
-        pair_d = np.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
-        tx = np.concatenate([a[fwd], b[bwd]])
-        rx = np.concatenate([b[fwd], a[bwd]])
-        dist = np.concatenate([pair_d[fwd], pair_d[bwd]])
+        links = _directed_links if a.size >= COMPILE_MIN_ITEMS else _directed_links_reference
+        tx, rx, dist = links(a, b, can_send, alive, self.positions)
         self.channel_state, delivered = self.channel.deliver(
             self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]
         )
