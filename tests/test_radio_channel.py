@@ -38,6 +38,23 @@ def test_rng_is_bit_reproducible():
     assert rng.seed_key(np.random.SeedSequence(2024)) == key
 
 
+@pytest.mark.parametrize("n_links", [1, 1023, 1024, 5000])
+def test_link_hash_kernel_matches_reference(n_links):
+    # Large calls run the compiled kernel, small ones the numpy reference: same bits.
+    g = np.random.default_rng(n_links)
+    snd = g.integers(0, 2**32, n_links)
+    rcv = g.integers(0, 2**32, n_links)
+    h1 = g.integers(0, 2**64 - 1, dtype=np.uint64, endpoint=True)
+    want = rng._link_hash_reference(np.asarray(h1), snd, rcv)
+    np.testing.assert_array_equal(rng._link_hash_kernel(h1, snd, rcv), want)
+    key = rng.seed_key(5)
+    # Through the public function: array steps take the reference, scalar steps the kernel.
+    steps = np.full(n_links, 9, dtype=np.int64)
+    np.testing.assert_array_equal(
+        rng.link_hash(key, 2, 9, snd, rcv), rng.link_hash(key, 2, steps, snd, rcv)
+    )
+
+
 def test_rng_uniformity_ks_and_bits():
     key = rng.seed_key(7)
     snd, rcv = grid_links(400, 500)

@@ -24,8 +24,11 @@ Ids must lie in ``[0, 2^32)``; steps in ``[0, 2^63)``.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 
 __all__ = ["link_hash", "link_uniform", "mix64", "seed_key"]
 
@@ -109,9 +112,48 @@ def link_hash(
         h1: NDArray[np.uint64] | int = _mix64_int(h0 ^ ((step_int * _C_STEP) & _MASK64))
     else:
         h1 = mix64(np.uint64(h0) ^ (steps.astype(np.uint64) * np.uint64(_C_STEP)))
-    word = (snd.astype(np.uint64) << np.uint64(32)) | rcv.astype(np.uint64)
+    h1 = np.asarray(h1, dtype=np.uint64)
+    if snd.shape == rcv.shape and h1.ndim == 0 and snd.size >= COMPILE_MIN_ITEMS:
+        # The engine's case (one step, one id pair per link): one compiled pass instead of
+        # a dozen numpy passes over the links.
+        return _link_hash_kernel(np.uint64(h1), snd.ravel(), rcv.ravel()).reshape(snd.shape)
+    return _link_hash_reference(h1, snd, rcv)
+
+
+def _link_hash_reference(
+    h1: NDArray[np.uint64], sender: NDArray[np.int64], receiver: NDArray[np.int64]
+) -> NDArray[np.uint64]:
+    """``mix(mix(h1 ^ ((sender << 32 | receiver) · c3)))`` with numpy (broadcasts).
+
+    ``h1``: the per-step hash (scalar or array); ``sender``, ``receiver``: checked ids.
+    Numpy reference of :func:`_link_hash_kernel` (a test binds them bit for bit).
+    """
+    word = (sender.astype(np.uint64) << np.uint64(32)) | receiver.astype(np.uint64)
     word *= np.uint64(_C_LINK)
-    return mix64(mix64(np.asarray(h1, dtype=np.uint64) ^ word))
+    return mix64(mix64(h1 ^ word))
+
+
+@numba.njit(cache=True)
+def _mix64_scalar(z):  # pragma: no cover - compiled
+    # uint64 throughout: a signed operand would make numba promote to float64.
+    z ^= z >> np.uint64(30)
+    z *= np.uint64(_MUL1)
+    z ^= z >> np.uint64(27)
+    z *= np.uint64(_MUL2)
+    z ^= z >> np.uint64(31)
+    return z
+
+
+@numba.njit(cache=True)
+def _link_hash_kernel(h1, sender, receiver):  # pragma: no cover - compiled
+    """:func:`_link_hash_reference` for a scalar ``h1`` and (L,) id arrays, one pass."""
+    out = np.empty(sender.size, dtype=np.uint64)
+    c_link = np.uint64(_C_LINK)
+    shift = np.uint64(32)
+    for i in range(sender.size):
+        word = (np.uint64(sender[i]) << shift) | np.uint64(receiver[i])
+        out[i] = _mix64_scalar(_mix64_scalar(h1 ^ (word * c_link)))
+    return out
 
 
 def link_uniform(
