@@ -110,3 +110,38 @@ def test_directed_links_kernel_matches_reference(seed, n_robots, n_pairs):
     for g, w in zip(got, want, strict=True):
         assert g.dtype == w.dtype
         np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("n_packets", [0, 1, 7, 1500])
+def test_inbox_rows_kernel_matches_reference(seed, n_packets):
+    from swarmlink.sim.engine import _inbox_rows, _inbox_rows_reference
+
+    rng = np.random.default_rng(seed)
+    receiver = rng.integers(0, 50, n_packets).astype(np.int64)
+    counts = rng.integers(0, 4, n_packets).astype(np.int64)
+    first = rng.integers(0, 1000, n_packets).astype(np.int64)
+    got = _inbox_rows(receiver, counts, first)
+    want = _inbox_rows_reference(receiver, counts, first)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == np.int64
+        np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize(
+    ("n", "max_receiver", "max_sender"),
+    [(0, 1, 1), (1, 3, 3), (50, 4, 3), (5000, 1000, 1000), (3000, 2**31 - 1, 2**31 - 1)],
+)
+def test_stable_order_is_the_stable_argsort(seed, n, max_receiver, max_sender):
+    # Few distinct keys: many duplicates whose input order must be kept; the last case
+    # has too many bits to pack and takes the argsort.
+    from swarmlink.runtime.cache import _encode, _stable_order
+
+    rng = np.random.default_rng(seed)
+    receiver = rng.integers(0, max_receiver, n, endpoint=True).astype(np.int64)
+    sender = rng.integers(0, max_sender, n, endpoint=True).astype(np.int64)
+    key = _encode(receiver, sender)
+    np.testing.assert_array_equal(
+        _stable_order(receiver, sender, key), np.argsort(key, kind="stable")
+    )

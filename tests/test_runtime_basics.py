@@ -183,3 +183,20 @@ def test_payload_store_get_of_the_whole_last_batch_is_that_batch():
     # Any other selection of it still goes through take().
     _assert_same_batch(store.get(last.ref[::-1]), last.take(np.array([2, 1, 0])))
     _assert_same_batch(store.get(last.ref[:2]), last.take(np.array([0, 1])))
+
+
+def test_concat_of_lazily_taken_batches_gathers_their_rows():
+    # Taken batches (values not gathered yet, negative indices too) concatenate to the
+    # rows their values would read, with and without padding.
+    a = _batch(5, 3).take(np.array([4, -1, 0, 2]))
+    b = _batch(3, 3, MessageKind.FLOOD).take(np.array([1, -3]))
+    c = _batch(4, 1).take(np.array([3, 0]))
+    for parts in ([a, b], [a, c, b], [c, a]):
+        merged = MessageBatch.concat(parts)
+        want = np.full((merged.count, merged.width), np.nan)
+        row = 0
+        for p in parts:
+            want[row : row + p.count, : p.width] = _batch(1, 1).concat([p]).values
+            row += p.count
+        np.testing.assert_array_equal(merged.values, want)
+        np.testing.assert_array_equal(merged.ref, np.concatenate([p.ref for p in parts]))

@@ -236,14 +236,22 @@ class MessageBatch:
             return batches[0]
         widths = [b._src.shape[1] for b in batches]
         width = max(widths)
-        if min(widths) == width:
-            values = np.concatenate([b.values for b in batches], dtype=np.float64)
-        else:
-            values = np.full((sum(b.count for b in batches), width), np.nan)
-            row = 0
-            for b in batches:
-                values[row : row + b.count, : b.width] = b.values
-                row += b.count
+        total = sum(b.count for b in batches)
+        values = (
+            np.empty((total, width)) if min(widths) == width else np.full((total, width), np.nan)
+        )
+        row = 0
+        for b in batches:
+            rows = values[row : row + b.count]
+            if b._rows is None:
+                rows[:, : b.width] = b._src
+            elif b.width == width:
+                # Gather the lazy rows straight into place (no gathered copy to concatenate);
+                # ``wrap`` is ``raise`` without out's buffering: take() checked the rows.
+                np.take(b._src, b._rows, axis=0, out=rows, mode="wrap")
+            else:
+                rows[:, : b.width] = b._src.take(b._rows, axis=0)
+            row += b.count
         cat = np.concatenate
         return MessageBatch._gathered(
             values,

@@ -207,6 +207,35 @@ def _directed_links(a, b, can_send, alive, positions_m):  # pragma: no cover - c
     return tx, rx, dist
 
 
+def _inbox_rows_reference(
+    receiver: NDArray[np.int64], counts: NDArray[np.int64], first: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(Σ counts,) receiver and payload row of each delivered message, packet by packet.
+
+    Packet j (to ``receiver[j]``) carries ``counts[j]`` messages from payload row
+    ``first[j]`` on (FIFO order). Numpy reference of :func:`_inbox_rows`.
+    """
+    return np.repeat(receiver, counts), radio_stack.message_rows(counts, first)
+
+
+@numba.njit(cache=True)
+def _inbox_rows(receiver, counts, first):  # pragma: no cover - compiled
+    """:func:`_inbox_rows_reference` in one pass (compiled): the numpy version makes two
+    repeats, a cumsum and an arange over the ~30 000 messages of a 1 000-robot step."""
+    total = 0
+    for j in range(counts.size):
+        total += counts[j]
+    msg_rx = np.empty(total, dtype=np.int64)
+    rows = np.empty(total, dtype=np.int64)
+    o = 0
+    for j in range(counts.size):
+        for m in range(counts[j]):
+            msg_rx[o] = receiver[j]
+            rows[o] = first[j] + m
+            o += 1
+    return msg_rx, rows
+
+
 @dataclass
 class _Transmission:
     """Packets sent at one step, waiting for their links' delivery steps."""
@@ -395,7 +424,7 @@ class Engine:
             k,
             pk_rx,
             self.ids[pk_tx],
-            self.positions[pk_rx],
+            self.positions.take(pk_rx, axis=0),
             pk_header,
         )
         entries = self.table_policy.entries(self.table, k)
@@ -626,7 +655,6 @@ class Engine:
             size = np.concatenate([tr.result.frame_bytes for tr, _ in parts])
             n_msg = np.concatenate([tr.result.n_messages for tr, _ in parts])
         counts = n_msg[flat]
-        msg_rx = np.repeat(rx, counts)
         if len(parts) == 1:
             first = tr.result.message_offsets[tx]
             payload = tr.payload
@@ -640,7 +668,8 @@ class Engine:
             offsets = np.concatenate([tr.result.message_offsets[:-1] for tr, _ in parts])
             first = offsets[flat] + base[part]
             payload = MessageBatch.concat(used) if used else MessageBatch.empty()
-        rows = radio_stack.message_rows(counts, first)
+        inbox = _inbox_rows if counts.size >= COMPILE_MIN_ITEMS else _inbox_rows_reference
+        msg_rx, rows = inbox(rx, counts, first)
         return (
             rx,
             tx,
@@ -648,7 +677,8 @@ class Engine:
             arrival,
             size[flat],
             number[flat],
-            header[flat],
+            # take(): a third of the time of ``header[flat]`` on (N, 3) rows, same values.
+            header.take(flat, axis=0),
             msg_rx,
             payload.take(rows),
         )
