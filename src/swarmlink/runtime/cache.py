@@ -142,6 +142,32 @@ def _sorted_positions(key, want):  # pragma: no cover - compiled
     return out
 
 
+def _stable_order(
+    receiver: NDArray[np.int64], sender: NDArray[np.int64], key: NDArray[np.int64]
+) -> NDArray[np.int64]:
+    """(D,) ``argsort(key, kind="stable")`` of ``key = _encode(receiver, sender)``.
+
+    When the bits of the largest receiver, the largest sender and the input position fit
+    one int64 (the engine's tables and 2-hop reports), the permutation comes from sorting
+    the packed ``receiver | sender | position`` words: they are unique, so an unstable
+    sort of them (numpy's SIMD sort, half the time of the stable argsort on the 15 000
+    receptions of a 1 000-robot step) orders by (key, input position), which is exactly
+    the stable order. Otherwise the stable argsort runs. Ids are >= 0 (checked).
+    """
+    n = key.size
+    if n < 2:
+        return np.arange(n, dtype=np.int64)
+    pos_bits = (n - 1).bit_length()
+    snd_bits = int(sender.max()).bit_length()
+    rec_bits = int(receiver.max()).bit_length()
+    if rec_bits + snd_bits + pos_bits > 63:
+        return np.argsort(key, kind="stable")
+    word = (receiver << np.int64(snd_bits + pos_bits)) | (sender << np.int64(pos_bits))
+    word |= np.arange(n, dtype=np.int64)
+    word.sort()
+    return word & np.int64((1 << pos_bits) - 1)
+
+
 @dataclass(frozen=True)
 class NeighborCache:
     """Latest delivered value per ``(receiver, sender)``.
@@ -236,8 +262,8 @@ class NeighborCache:
         new_key = _encode(rec, snd)
         # Sort only the deliveries (stable: the last of each key in input order wins),
         # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
-        order = np.argsort(new_key, kind="stable")
-        new_key = new_key[order]
+        order = _stable_order(rec, snd, new_key)
+        new_key = new_key.take(order)
         last = np.ones(new_key.size, dtype=bool)
         last[:-1] = new_key[1:] != new_key[:-1]
         new_key, new_vals = new_key[last], vals.take(order[last], axis=0)

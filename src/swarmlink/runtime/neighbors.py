@@ -34,15 +34,20 @@ def relative_geometry(offsets_m: NDArray[np.float64], planar: bool) -> NDArray[n
     ``planar``: range from the east/north offsets only and elevation 0 (ROSBuzz).
     """
     off = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+    # Filled column by column (column_stack of six arrays costs as much as the trig).
+    out = np.empty((off.shape[0], TABLE_WIDTH))
     horizontal = np.hypot(off[:, 0], off[:, 1])
-    azimuth = np.arctan2(off[:, 0], off[:, 1])
+    out[:, 1] = np.arctan2(off[:, 0], off[:, 1])
+    out[:, 3:5] = off[:, :2]
     if planar:
-        rng_m, elevation = horizontal, np.zeros(off.shape[0])
-        off = off.copy()
-        off[:, 2] = 0.0
+        out[:, 0] = horizontal
+        out[:, 2] = 0.0
+        out[:, 5] = 0.0
     else:
-        rng_m, elevation = np.linalg.norm(off, axis=1), np.arctan2(off[:, 2], horizontal)
-    return np.column_stack([rng_m, azimuth, elevation, off])
+        out[:, 0] = np.linalg.norm(off, axis=1)
+        out[:, 2] = np.arctan2(off[:, 2], horizontal)
+        out[:, 5] = off[:, 2]
+    return out
 
 
 @dataclass(frozen=True)
