@@ -58,9 +58,12 @@ def test_merge_kernel_matches_reference(seed, old_size, new_size, width):
     rng = np.random.default_rng(seed)
     space = 2 * max(old_size, new_size, 1)  # many replaced and many inserted keys
     key, values, arrived = _sorted_table(rng, old_size, width, space)
-    new_key, new_vals, _ = _sorted_table(rng, new_size, width, space)
-    got = _merge_sorted(key, values, arrived, new_key, new_vals, 7)
-    want = _merge_sorted_reference(key, values, arrived, new_key, new_vals, 7)
+    # Deliveries in any order, with repeated links (the last in stable order wins).
+    new_key = rng.integers(0, space, new_size).astype(np.int64)
+    new_vals = rng.normal(size=(new_size, width))
+    order = np.argsort(new_key, kind="stable")
+    got = _merge_sorted(key, values, arrived, new_key, new_vals, order, 7)
+    want = _merge_sorted_reference(key, values, arrived, new_key, new_vals, order, 7)
     for g, w in zip(got, want, strict=True):
         assert g.dtype == w.dtype and g.shape == w.shape
         np.testing.assert_array_equal(g, w)

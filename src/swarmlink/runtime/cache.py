@@ -47,13 +47,19 @@ def _merge_sorted_reference(
     arrived: NDArray[np.int64],
     new_key: NDArray[np.int64],
     new_vals: NDArray[np.float64],
+    order: NDArray[np.int64],
     step: int,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
-    """Merge sorted unique ``new_key`` (D,) with ``new_vals`` (D, k) into a sorted table.
+    """Merge deliveries ``new_key`` (D,) with ``new_vals`` (D, k) into the sorted table.
 
-    Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit): a new key
-    replaces the value of an equal stored key, else it is inserted; both get ``step``.
+    ``order`` (D,) sorts ``new_key`` stably; of equal new keys the last in that order
+    wins. A new key replaces the value of an equal stored key, else it is inserted; both
+    get ``step``. Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit).
     """
+    new_key = new_key.take(order)
+    last = np.ones(new_key.size, dtype=bool)
+    last[:-1] = new_key[1:] != new_key[:-1]
+    new_key, new_vals = new_key[last], new_vals.take(order[last], axis=0)
     pos = np.searchsorted(key, new_key)
     hit = np.zeros(new_key.size, dtype=bool)
     inside = pos < key.size
@@ -80,19 +86,23 @@ def _merge_sorted_reference(
 
 
 @numba.njit(cache=True)
-def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no cover
+def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # pragma: no cover
     """:func:`_merge_sorted_reference` as one two-pointer pass (compiled).
 
     The numpy version spends most of its time in boolean-mask scatters of the whole
-    table (30-40 ms for the 280 000 two-hop reports of a 1 000-robot swarm).
+    table (30-40 ms for the 280 000 two-hop reports of a 1 000-robot swarm); the
+    deliveries are read through ``order`` (no sorted, de-duplicated copy of them).
     """
-    m, d, w = key.size, new_key.size, values.shape[1]
+    m, d, w = key.size, order.size, values.shape[1]
     n_new = 0
     i = 0
     for j in range(d):
-        while i < m and key[i] < new_key[j]:
+        kj = new_key[order[j]]
+        if j + 1 < d and new_key[order[j + 1]] == kj:
+            continue  # a later delivery on this link wins
+        while i < m and key[i] < kj:
             i += 1
-        if i >= m or key[i] != new_key[j]:
+        if i >= m or key[i] != kj:
             n_new += 1
     size = m + n_new
     out_key = np.empty(size, dtype=np.int64)
@@ -101,18 +111,22 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no 
     i = 0
     j = 0
     for o in range(size):
-        if j >= d or (i < m and key[i] < new_key[j]):
+        # j: the last delivery of its key (the one that wins).
+        while j + 1 < d and new_key[order[j + 1]] == new_key[order[j]]:
+            j += 1
+        if j >= d or (i < m and key[i] < new_key[order[j]]):
             out_key[o] = key[i]
             for c in range(w):
                 out_vals[o, c] = values[i, c]
             out_arr[o] = arrived[i]
             i += 1
         else:
-            if i < m and key[i] == new_key[j]:
+            src = order[j]
+            if i < m and key[i] == new_key[src]:
                 i += 1  # replaced by the delivery
-            out_key[o] = new_key[j]
+            out_key[o] = new_key[src]
             for c in range(w):
-                out_vals[o, c] = new_vals[j, c]
+                out_vals[o, c] = new_vals[src, c]
             out_arr[o] = step
             j += 1
     return out_key, out_vals, out_arr
@@ -263,14 +277,6 @@ class NeighborCache:
         # Sort only the deliveries (stable: the last of each key in input order wins),
         # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
         order = _stable_order(rec, snd, new_key)
-        new_key = new_key.take(order)
-        last = np.ones(new_key.size, dtype=bool)
-        last[:-1] = new_key[1:] != new_key[:-1]
-        new_key, new_vals = new_key[last], vals.take(order[last], axis=0)
-        if self.size == 0:
-            # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
-            arrived = np.full(new_key.size, step, dtype=np.int64)
-            return NeighborCache._sorted(new_key, new_vals, arrived)
         merge = (
             _merge_sorted
             if self.size + new_key.size >= COMPILE_MIN_ITEMS
@@ -281,7 +287,8 @@ class NeighborCache:
             np.ascontiguousarray(self.values, dtype=np.float64),
             self.arrived,
             new_key,
-            new_vals,
+            vals,
+            order,
             int(step),
         )
         return NeighborCache._sorted(key, values, arrived)
