@@ -104,9 +104,34 @@ def arrival_order(
     return _bucket_order(np.ascontiguousarray(receiver, dtype=np.int64), key, int(n_robots))
 
 
+#: Arrival bins of :func:`_bucket_order`'s first pass (buckets hold ~16 links at the
+#: large-swarm density: two links of one receiver rarely share a bin).
+_ARRIVAL_BINS = 256
+
+
 @numba.njit(cache=True)
 def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
+    # Two stable counting passes, by coarse arrival bin then by receiver, leave each
+    # receiver's bucket ordered by bin: the insertion sort that finishes a bucket only
+    # moves links that share a bin (random arrival order costs ~4 shifts per link).
+    # Equal keys fall in one bin, so they keep their input order: the result is the
+    # stable sort whatever the bins.
     n = receiver.size
+    n_bins = _ARRIVAL_BINS
+    by_bin = np.zeros(n_bins + 1, dtype=np.int64)
+    bins = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        b = int((key[i] - receiver[i]) * n_bins)
+        b = min(max(b, 0), n_bins - 1)
+        bins[i] = b
+        by_bin[b + 1] += 1
+    for b in range(n_bins):
+        by_bin[b + 1] += by_bin[b]
+    binned = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        b = bins[i]
+        binned[by_bin[b]] = i
+        by_bin[b] += 1
     bound = np.zeros(n_robots + 1, dtype=np.int64)
     for i in range(n):
         bound[receiver[i] + 1] += 1
@@ -114,7 +139,8 @@ def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
         bound[r + 1] += bound[r]
     fill = bound[:-1].copy()
     order = np.empty(n, dtype=np.int64)
-    for i in range(n):
+    for t in range(n):
+        i = binned[t]
         r = receiver[i]
         order[fill[r]] = i
         fill[r] += 1
