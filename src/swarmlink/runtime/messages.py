@@ -245,7 +245,7 @@ class MessageBatch:
             rows = values[row : row + b.count]
             if b._rows is None:
                 rows[:, : b.width] = b._src
-            elif b.width == width:
+            elif b.width == width and b._src.dtype == np.float64:
                 # Gather the lazy rows straight into place (no gathered copy to concatenate);
                 # ``wrap`` is ``raise`` without out's buffering: take() checked the rows.
                 np.take(b._src, b._rows, axis=0, out=rows, mode="wrap")
