@@ -138,8 +138,9 @@ def test_matches_a_dictionary_model(batches, max_age) -> None:
     assert got == expect
 
 
-def test_sorted_positions_kernel_matches_searchsorted():
-    from swarmlink.runtime.cache import _sorted_positions, _sorted_positions_reference
+@pytest.mark.parametrize("max_age", [0, 2, np.iinfo(np.int64).max])
+def test_view_rows_kernel_matches_reference(max_age):
+    from swarmlink.runtime.cache import _view_rows, _view_rows_reference
 
     rng = np.random.default_rng(11)
     empty = np.zeros(0, dtype=np.int64)
@@ -156,10 +157,15 @@ def test_sorted_positions_kernel_matches_searchsorted():
             )
         ).astype(np.int64)
         cases.append((key.astype(np.int64), want))
-    for key, want in cases:
-        got = _sorted_positions(key, want)
-        assert got.dtype == np.int64
-        np.testing.assert_array_equal(got, _sorted_positions_reference(key, want))
+    for n_case, (key, want) in enumerate(cases):
+        arrived = rng.integers(0, 6, key.size).astype(np.int64)
+        step = 5 if n_case % 4 else 3  # some stored arrivals after the step: early
+        got = _view_rows(key, arrived, want, step, max_age)
+        expect = _view_rows_reference(key, arrived, want, step, max_age)
+        assert got[3] == expect[3]
+        for g, e in zip(got[:3], expect[:3], strict=True):
+            assert g.dtype == np.int64
+            np.testing.assert_array_equal(g, e)
 
 
 def test_view_link_locates_each_entry_among_the_links_asked_for():

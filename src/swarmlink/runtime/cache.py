@@ -132,28 +132,62 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
     return out_key, out_vals, out_arr
 
 
-def _sorted_positions_reference(
-    key: NDArray[np.int64], want: NDArray[np.int64]
-) -> NDArray[np.int64]:
-    """(W,) ``searchsorted(key, want)`` (left side) for sorted ``key`` (numpy reference)."""
-    return np.searchsorted(key, want).astype(np.int64)
+def _view_rows_reference(
+    key: NDArray[np.int64],
+    arrived: NDArray[np.int64],
+    want: NDArray[np.int64],
+    step: int,
+    max_age: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], bool]:
+    """The believed links a view keeps, for sorted ``want`` (W,) and the table (M,).
+
+    A link is kept when its key is stored, its age ``step − arrived`` is at most
+    ``max_age`` and it is the first of equal ``want`` keys (a duplicated believed link
+    would double-count a neighbour). Returns ``(link, row, age, early)``: the kept
+    positions in ``want``, their table rows and ages (int64, each (K,)), and whether
+    any stored key asked for arrived after ``step``. Numpy reference of
+    :func:`_view_rows` (a test binds them bit for bit).
+    """
+    size = key.size
+    pos = np.searchsorted(key, want).astype(np.int64)
+    pos_c = np.minimum(pos, max(size - 1, 0))
+    found = (pos < size) & (key[pos_c] == want) if size else pos < 0
+    age = step - arrived[pos_c] if size else np.zeros(want.size, np.int64)
+    early = bool(np.any(found & (age < 0)))
+    keep = found & (age <= max_age)
+    keep[1:] &= want[1:] != want[:-1]
+    link = np.flatnonzero(keep)
+    return link, pos_c[link], age[link].astype(np.int64), early
 
 
 @numba.njit(cache=True)
-def _sorted_positions(key, want):  # pragma: no cover - compiled
-    """:func:`_sorted_positions_reference` for sorted ``want`` too: one two-pointer pass.
+def _view_rows(key, arrived, want, step, max_age):  # pragma: no cover - compiled
+    """:func:`_view_rows_reference` as one walk of both sorted arrays (compiled).
 
     Binary searches of 150 000 sorted keys into a table as large cost ~5 ms (cache
-    misses); walking both sorted arrays together is linear.
+    misses), and the numpy masks after them another dozen passes over the links.
     """
-    out = np.empty(want.size, dtype=np.int64)
+    m, n = key.size, want.size
+    link = np.empty(n, dtype=np.int64)
+    row = np.empty(n, dtype=np.int64)
+    age = np.empty(n, dtype=np.int64)
+    early = False
     i = 0
-    m = key.size
-    for j in range(want.size):
-        while i < m and key[i] < want[j]:
+    c = 0
+    for j in range(n):
+        wj = want[j]
+        while i < m and key[i] < wj:
             i += 1
-        out[j] = i
-    return out
+        if i < m and key[i] == wj:
+            a = step - arrived[i]
+            if a < 0:
+                early = True
+            if a <= max_age and not (j > 0 and want[j - 1] == wj):
+                link[c] = j
+                row[c] = i
+                age[c] = a
+                c += 1
+    return link[:c].copy(), row[:c].copy(), age[:c].copy(), early
 
 
 def _stable_order(
@@ -341,35 +375,22 @@ class NeighborCache:
             order = np.argsort(want, kind="stable")
             want, w = want[order], w[order]
         # ``want`` is sorted now: a linear walk finds the same slots as searchsorted.
-        if self.size + want.size >= COMPILE_MIN_ITEMS:
-            pos = _sorted_positions(self.key, want)
-        else:
-            pos = _sorted_positions_reference(self.key, want)
-        pos_c = np.minimum(pos, max(self.size - 1, 0))
-        found = (pos < self.size) & (self.key[pos_c] == want) if self.size else pos < 0
-        age = step - self.arrived[pos_c] if self.size else np.zeros(want.size, np.int64)
-        if np.any(found & (age < 0)):
-            raise ValueError(f"view at step {step} precedes stored arrivals")
         if policy is MissingPolicy.DROP:
-            keep = found & (age == 0)
-        elif max_age_steps is None:
-            keep = found
+            max_age = 0  # ages are >= 0 (checked), so age <= 0 is age == 0
         else:
-            keep = found & (age <= max_age_steps)
-        # Duplicated believed links would double-count a neighbour.
-        dup = np.zeros(want.size, dtype=bool)
-        dup[1:] = want[1:] == want[:-1]
-        keep &= ~dup
-        key = want[keep]
-        idx = pos_c[keep]
-        link = np.flatnonzero(keep)
+            max_age = np.iinfo(np.int64).max if max_age_steps is None else int(max_age_steps)
+        rows = _view_rows if self.size + want.size >= COMPILE_MIN_ITEMS else _view_rows_reference
+        link, idx, age, early = rows(self.key, self.arrived, want, int(step), int(max_age))
+        if early:
+            raise ValueError(f"view at step {step} precedes stored arrivals")
+        key = want.take(link)
         return NeighborValues(
             link=link if order is None else order[link],
             receiver=key >> _SHIFT,
             sender=key & np.int64(0xFFFFFFFF),
-            weight=w[keep],
+            weight=w.take(link),
             values=self.values.take(idx, axis=0) if self.size else np.zeros((0, self.width)),
-            age=age[keep].astype(np.int64),
+            age=age,
             n_receivers=int(n_receivers),
         )
 
