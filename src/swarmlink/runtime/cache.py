@@ -41,6 +41,17 @@ def _check_ids(name: str, ids: NDArray[np.int64]) -> None:
         raise ValueError(f"{name} ids must lie in [0, {MAX_ROBOT_ID}]")
 
 
+def _sorted_deliveries(
+    new_key: NDArray[np.int64], new_vals: NDArray[np.float64], order: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """(U,) sorted unique delivery keys and their (U, k) values: of equal keys the last
+    in the stable ``order`` (D,) wins."""
+    new_key = new_key.take(order)
+    last = np.ones(new_key.size, dtype=bool)
+    last[:-1] = new_key[1:] != new_key[:-1]
+    return new_key[last], new_vals.take(order[last], axis=0)
+
+
 def _merge_sorted_reference(
     key: NDArray[np.int64],
     values: NDArray[np.float64],
@@ -56,10 +67,7 @@ def _merge_sorted_reference(
     wins. A new key replaces the value of an equal stored key, else it is inserted; both
     get ``step``. Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit).
     """
-    new_key = new_key.take(order)
-    last = np.ones(new_key.size, dtype=bool)
-    last[:-1] = new_key[1:] != new_key[:-1]
-    new_key, new_vals = new_key[last], new_vals.take(order[last], axis=0)
+    new_key, new_vals = _sorted_deliveries(new_key, new_vals, order)
     pos = np.searchsorted(key, new_key)
     hit = np.zeros(new_key.size, dtype=bool)
     inside = pos < key.size
@@ -195,16 +203,18 @@ def _stable_order(
 ) -> NDArray[np.int64]:
     """(D,) ``argsort(key, kind="stable")`` of ``key = _encode(receiver, sender)``.
 
-    When the bits of the largest receiver, the largest sender and the input position fit
-    one int64 (the engine's tables and 2-hop reports), the permutation comes from sorting
-    the packed ``receiver | sender | position`` words: they are unique, so an unstable
-    sort of them (numpy's SIMD sort, half the time of the stable argsort on the 15 000
-    receptions of a 1 000-robot step) orders by (key, input position), which is exactly
-    the stable order. Otherwise the stable argsort runs. Ids are >= 0 (checked).
+    From :data:`COMPILE_MIN_ITEMS` deliveries on, when the bits of the largest receiver,
+    the largest sender and the input position fit one int64 (the engine's tables and
+    2-hop reports), the permutation comes from sorting the packed
+    ``receiver | sender | position`` words: they are unique, so an unstable sort of them
+    (numpy's SIMD sort, half the time of the stable argsort on the 15 000 receptions of
+    a 1 000-robot step) orders by (key, input position), which is exactly the stable
+    order. Otherwise the stable argsort runs. Ids are >= 0 (checked).
     """
     n = key.size
-    if n < 2:
-        return np.arange(n, dtype=np.int64)
+    if n < COMPILE_MIN_ITEMS:
+        # A handful of deliveries: one argsort costs less than the packing.
+        return np.argsort(key, kind="stable")
     pos_bits = (n - 1).bit_length()
     snd_bits = int(sender.max()).bit_length()
     rec_bits = int(receiver.max()).bit_length()
@@ -311,6 +321,11 @@ class NeighborCache:
         # Sort only the deliveries (stable: the last of each key in input order wins),
         # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
         order = _stable_order(rec, snd, new_key)
+        if self.size + new_key.size < COMPILE_MIN_ITEMS and self.size == 0:
+            # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
+            key, values = _sorted_deliveries(new_key, vals, order)
+            arrived = np.full(key.size, step, dtype=np.int64)
+            return NeighborCache._sorted(key, values, arrived)
         merge = (
             _merge_sorted
             if self.size + new_key.size >= COMPILE_MIN_ITEMS
