@@ -58,9 +58,12 @@ def test_merge_kernel_matches_reference(seed, old_size, new_size, width):
     rng = np.random.default_rng(seed)
     space = 2 * max(old_size, new_size, 1)  # many replaced and many inserted keys
     key, values, arrived = _sorted_table(rng, old_size, width, space)
-    new_key, new_vals, _ = _sorted_table(rng, new_size, width, space)
-    got = _merge_sorted(key, values, arrived, new_key, new_vals, 7)
-    want = _merge_sorted_reference(key, values, arrived, new_key, new_vals, 7)
+    # Deliveries in any order, with repeated links (the last in stable order wins).
+    new_key = rng.integers(0, space, new_size).astype(np.int64)
+    new_vals = rng.normal(size=(new_size, width))
+    order = np.argsort(new_key, kind="stable")
+    got = _merge_sorted(key, values, arrived, new_key, new_vals, order, 7)
+    want = _merge_sorted_reference(key, values, arrived, new_key, new_vals, order, 7)
     for g, w in zip(got, want, strict=True):
         assert g.dtype == w.dtype and g.shape == w.shape
         np.testing.assert_array_equal(g, w)
@@ -92,3 +95,56 @@ def test_merge_keeps_last_delivery_and_old_cache_intact():
         np.testing.assert_array_equal(new.values.reshape(-1, 2), [want[k][0] for k in keys])
         np.testing.assert_array_equal(new.arrived, [want[k][1] for k in keys])
         cache = new
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize(("n_robots", "n_pairs"), [(2, 0), (5, 7), (300, 2000), (40, 780)])
+def test_directed_links_kernel_matches_reference(seed, n_robots, n_pairs):
+    from swarmlink.sim.engine import _directed_links, _directed_links_reference
+
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, n_robots, n_pairs).astype(np.int64)
+    b = rng.integers(0, n_robots, n_pairs).astype(np.int64)
+    can_send = rng.random(n_robots) < 0.7
+    alive = rng.random(n_robots) < 0.9
+    positions = rng.normal(scale=50.0, size=(n_robots, 3))
+    got = _directed_links(a, b, can_send, alive, positions)
+    want = _directed_links_reference(a, b, can_send, alive, positions)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype
+        np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("n_packets", [0, 1, 7, 1500])
+def test_inbox_rows_kernel_matches_reference(seed, n_packets):
+    from swarmlink.sim.engine import _inbox_rows, _inbox_rows_reference
+
+    rng = np.random.default_rng(seed)
+    receiver = rng.integers(0, 50, n_packets).astype(np.int64)
+    counts = rng.integers(0, 4, n_packets).astype(np.int64)
+    first = rng.integers(0, 1000, n_packets).astype(np.int64)
+    got = _inbox_rows(receiver, counts, first)
+    want = _inbox_rows_reference(receiver, counts, first)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == np.int64
+        np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize(
+    ("n", "max_receiver", "max_sender"),
+    [(0, 1, 1), (1, 3, 3), (50, 4, 3), (5000, 1000, 1000), (3000, 2**31 - 1, 2**31 - 1)],
+)
+def test_stable_order_is_the_stable_argsort(seed, n, max_receiver, max_sender):
+    # Few distinct keys: many duplicates whose input order must be kept; the last case
+    # has too many bits to pack and takes the argsort.
+    from swarmlink.runtime.cache import _encode, _stable_order
+
+    rng = np.random.default_rng(seed)
+    receiver = rng.integers(0, max_receiver, n, endpoint=True).astype(np.int64)
+    sender = rng.integers(0, max_sender, n, endpoint=True).astype(np.int64)
+    key = _encode(receiver, sender)
+    np.testing.assert_array_equal(
+        _stable_order(receiver, sender, key), np.argsort(key, kind="stable")
+    )

@@ -41,19 +41,33 @@ def _check_ids(name: str, ids: NDArray[np.int64]) -> None:
         raise ValueError(f"{name} ids must lie in [0, {MAX_ROBOT_ID}]")
 
 
+def _sorted_deliveries(
+    new_key: NDArray[np.int64], new_vals: NDArray[np.float64], order: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """(U,) sorted unique delivery keys and their (U, k) values: of equal keys the last
+    in the stable ``order`` (D,) wins."""
+    new_key = new_key.take(order)
+    last = np.ones(new_key.size, dtype=bool)
+    last[:-1] = new_key[1:] != new_key[:-1]
+    return new_key[last], new_vals.take(order[last], axis=0)
+
+
 def _merge_sorted_reference(
     key: NDArray[np.int64],
     values: NDArray[np.float64],
     arrived: NDArray[np.int64],
     new_key: NDArray[np.int64],
     new_vals: NDArray[np.float64],
+    order: NDArray[np.int64],
     step: int,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
-    """Merge sorted unique ``new_key`` (D,) with ``new_vals`` (D, k) into a sorted table.
+    """Merge deliveries ``new_key`` (D,) with ``new_vals`` (D, k) into the sorted table.
 
-    Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit): a new key
-    replaces the value of an equal stored key, else it is inserted; both get ``step``.
+    ``order`` (D,) sorts ``new_key`` stably; of equal new keys the last in that order
+    wins. A new key replaces the value of an equal stored key, else it is inserted; both
+    get ``step``. Numpy reference of :func:`_merge_sorted` (tests bind them bit for bit).
     """
+    new_key, new_vals = _sorted_deliveries(new_key, new_vals, order)
     pos = np.searchsorted(key, new_key)
     hit = np.zeros(new_key.size, dtype=bool)
     inside = pos < key.size
@@ -80,19 +94,23 @@ def _merge_sorted_reference(
 
 
 @numba.njit(cache=True)
-def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no cover
+def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # pragma: no cover
     """:func:`_merge_sorted_reference` as one two-pointer pass (compiled).
 
     The numpy version spends most of its time in boolean-mask scatters of the whole
-    table (30-40 ms for the 280 000 two-hop reports of a 1 000-robot swarm).
+    table (30-40 ms for the 280 000 two-hop reports of a 1 000-robot swarm); the
+    deliveries are read through ``order`` (no sorted, de-duplicated copy of them).
     """
-    m, d, w = key.size, new_key.size, values.shape[1]
+    m, d, w = key.size, order.size, values.shape[1]
     n_new = 0
     i = 0
     for j in range(d):
-        while i < m and key[i] < new_key[j]:
+        kj = new_key[order[j]]
+        if j + 1 < d and new_key[order[j + 1]] == kj:
+            continue  # a later delivery on this link wins
+        while i < m and key[i] < kj:
             i += 1
-        if i >= m or key[i] != new_key[j]:
+        if i >= m or key[i] != kj:
             n_new += 1
     size = m + n_new
     out_key = np.empty(size, dtype=np.int64)
@@ -101,45 +119,111 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, step):  # pragma: no 
     i = 0
     j = 0
     for o in range(size):
-        if j >= d or (i < m and key[i] < new_key[j]):
+        # j: the last delivery of its key (the one that wins).
+        while j + 1 < d and new_key[order[j + 1]] == new_key[order[j]]:
+            j += 1
+        if j >= d or (i < m and key[i] < new_key[order[j]]):
             out_key[o] = key[i]
             for c in range(w):
                 out_vals[o, c] = values[i, c]
             out_arr[o] = arrived[i]
             i += 1
         else:
-            if i < m and key[i] == new_key[j]:
+            src = order[j]
+            if i < m and key[i] == new_key[src]:
                 i += 1  # replaced by the delivery
-            out_key[o] = new_key[j]
+            out_key[o] = new_key[src]
             for c in range(w):
-                out_vals[o, c] = new_vals[j, c]
+                out_vals[o, c] = new_vals[src, c]
             out_arr[o] = step
             j += 1
     return out_key, out_vals, out_arr
 
 
-def _sorted_positions_reference(
-    key: NDArray[np.int64], want: NDArray[np.int64]
-) -> NDArray[np.int64]:
-    """(W,) ``searchsorted(key, want)`` (left side) for sorted ``key`` (numpy reference)."""
-    return np.searchsorted(key, want).astype(np.int64)
+def _view_rows_reference(
+    key: NDArray[np.int64],
+    arrived: NDArray[np.int64],
+    want: NDArray[np.int64],
+    step: int,
+    max_age: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], bool]:
+    """The believed links a view keeps, for sorted ``want`` (W,) and the table (M,).
+
+    A link is kept when its key is stored, its age ``step − arrived`` is at most
+    ``max_age`` and it is the first of equal ``want`` keys (a duplicated believed link
+    would double-count a neighbour). Returns ``(link, row, age, early)``: the kept
+    positions in ``want``, their table rows and ages (int64, each (K,)), and whether
+    any stored key asked for arrived after ``step``. Numpy reference of
+    :func:`_view_rows` (a test binds them bit for bit).
+    """
+    size = key.size
+    pos = np.searchsorted(key, want).astype(np.int64)
+    pos_c = np.minimum(pos, max(size - 1, 0))
+    found = (pos < size) & (key[pos_c] == want) if size else pos < 0
+    age = step - arrived[pos_c] if size else np.zeros(want.size, np.int64)
+    early = bool(np.any(found & (age < 0)))
+    keep = found & (age <= max_age)
+    keep[1:] &= want[1:] != want[:-1]
+    link = np.flatnonzero(keep)
+    return link, pos_c[link], age[link].astype(np.int64), early
 
 
 @numba.njit(cache=True)
-def _sorted_positions(key, want):  # pragma: no cover - compiled
-    """:func:`_sorted_positions_reference` for sorted ``want`` too: one two-pointer pass.
+def _view_rows(key, arrived, want, step, max_age):  # pragma: no cover - compiled
+    """:func:`_view_rows_reference` as one walk of both sorted arrays (compiled).
 
     Binary searches of 150 000 sorted keys into a table as large cost ~5 ms (cache
-    misses); walking both sorted arrays together is linear.
+    misses), and the numpy masks after them another dozen passes over the links.
     """
-    out = np.empty(want.size, dtype=np.int64)
+    m, n = key.size, want.size
+    link = np.empty(n, dtype=np.int64)
+    row = np.empty(n, dtype=np.int64)
+    age = np.empty(n, dtype=np.int64)
+    early = False
     i = 0
-    m = key.size
-    for j in range(want.size):
-        while i < m and key[i] < want[j]:
+    c = 0
+    for j in range(n):
+        wj = want[j]
+        while i < m and key[i] < wj:
             i += 1
-        out[j] = i
-    return out
+        if i < m and key[i] == wj:
+            a = step - arrived[i]
+            if a < 0:
+                early = True
+            if a <= max_age and not (j > 0 and want[j - 1] == wj):
+                link[c] = j
+                row[c] = i
+                age[c] = a
+                c += 1
+    return link[:c].copy(), row[:c].copy(), age[:c].copy(), early
+
+
+def _stable_order(
+    receiver: NDArray[np.int64], sender: NDArray[np.int64], key: NDArray[np.int64]
+) -> NDArray[np.int64]:
+    """(D,) ``argsort(key, kind="stable")`` of ``key = _encode(receiver, sender)``.
+
+    From :data:`COMPILE_MIN_ITEMS` deliveries on, when the bits of the largest receiver,
+    the largest sender and the input position fit one int64 (the engine's tables and
+    2-hop reports), the permutation comes from sorting the packed
+    ``receiver | sender | position`` words: they are unique, so an unstable sort of them
+    (numpy's SIMD sort, half the time of the stable argsort on the 15 000 receptions of
+    a 1 000-robot step) orders by (key, input position), which is exactly the stable
+    order. Otherwise the stable argsort runs. Ids are >= 0 (checked).
+    """
+    n = key.size
+    if n < COMPILE_MIN_ITEMS:
+        # A handful of deliveries: one argsort costs less than the packing.
+        return np.argsort(key, kind="stable")
+    pos_bits = (n - 1).bit_length()
+    snd_bits = int(sender.max()).bit_length()
+    rec_bits = int(receiver.max()).bit_length()
+    if rec_bits + snd_bits + pos_bits > 63:
+        return np.argsort(key, kind="stable")
+    word = (receiver << np.int64(snd_bits + pos_bits)) | (sender << np.int64(pos_bits))
+    word |= np.arange(n, dtype=np.int64)
+    word.sort()
+    return word & np.int64((1 << pos_bits) - 1)
 
 
 @dataclass(frozen=True)
@@ -236,15 +320,12 @@ class NeighborCache:
         new_key = _encode(rec, snd)
         # Sort only the deliveries (stable: the last of each key in input order wins),
         # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
-        order = np.argsort(new_key, kind="stable")
-        new_key = new_key[order]
-        last = np.ones(new_key.size, dtype=bool)
-        last[:-1] = new_key[1:] != new_key[:-1]
-        new_key, new_vals = new_key[last], vals.take(order[last], axis=0)
-        if self.size == 0:
+        order = _stable_order(rec, snd, new_key)
+        if self.size + new_key.size < COMPILE_MIN_ITEMS and self.size == 0:
             # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
-            arrived = np.full(new_key.size, step, dtype=np.int64)
-            return NeighborCache._sorted(new_key, new_vals, arrived)
+            key, values = _sorted_deliveries(new_key, vals, order)
+            arrived = np.full(key.size, step, dtype=np.int64)
+            return NeighborCache._sorted(key, values, arrived)
         merge = (
             _merge_sorted
             if self.size + new_key.size >= COMPILE_MIN_ITEMS
@@ -255,7 +336,8 @@ class NeighborCache:
             np.ascontiguousarray(self.values, dtype=np.float64),
             self.arrived,
             new_key,
-            new_vals,
+            vals,
+            order,
             int(step),
         )
         return NeighborCache._sorted(key, values, arrived)
@@ -308,35 +390,22 @@ class NeighborCache:
             order = np.argsort(want, kind="stable")
             want, w = want[order], w[order]
         # ``want`` is sorted now: a linear walk finds the same slots as searchsorted.
-        if self.size + want.size >= COMPILE_MIN_ITEMS:
-            pos = _sorted_positions(self.key, want)
-        else:
-            pos = _sorted_positions_reference(self.key, want)
-        pos_c = np.minimum(pos, max(self.size - 1, 0))
-        found = (pos < self.size) & (self.key[pos_c] == want) if self.size else pos < 0
-        age = step - self.arrived[pos_c] if self.size else np.zeros(want.size, np.int64)
-        if np.any(found & (age < 0)):
-            raise ValueError(f"view at step {step} precedes stored arrivals")
         if policy is MissingPolicy.DROP:
-            keep = found & (age == 0)
-        elif max_age_steps is None:
-            keep = found
+            max_age = 0  # ages are >= 0 (checked), so age <= 0 is age == 0
         else:
-            keep = found & (age <= max_age_steps)
-        # Duplicated believed links would double-count a neighbour.
-        dup = np.zeros(want.size, dtype=bool)
-        dup[1:] = want[1:] == want[:-1]
-        keep &= ~dup
-        key = want[keep]
-        idx = pos_c[keep]
-        link = np.flatnonzero(keep)
+            max_age = np.iinfo(np.int64).max if max_age_steps is None else int(max_age_steps)
+        rows = _view_rows if self.size + want.size >= COMPILE_MIN_ITEMS else _view_rows_reference
+        link, idx, age, early = rows(self.key, self.arrived, want, int(step), int(max_age))
+        if early:
+            raise ValueError(f"view at step {step} precedes stored arrivals")
+        key = want.take(link)
         return NeighborValues(
             link=link if order is None else order[link],
             receiver=key >> _SHIFT,
             sender=key & np.int64(0xFFFFFFFF),
-            weight=w[keep],
+            weight=w.take(link),
             values=self.values.take(idx, axis=0) if self.size else np.zeros((0, self.width)),
-            age=age[keep].astype(np.int64),
+            age=age,
             n_receivers=int(n_receivers),
         )
 

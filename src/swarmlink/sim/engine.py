@@ -104,9 +104,34 @@ def arrival_order(
     return _bucket_order(np.ascontiguousarray(receiver, dtype=np.int64), key, int(n_robots))
 
 
+#: Arrival bins of :func:`_bucket_order`'s first pass (buckets hold ~16 links at the
+#: large-swarm density: two links of one receiver rarely share a bin).
+_ARRIVAL_BINS = 256
+
+
 @numba.njit(cache=True)
 def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
+    # Two stable counting passes, by coarse arrival bin then by receiver, leave each
+    # receiver's bucket ordered by bin: the insertion sort that finishes a bucket only
+    # moves links that share a bin (random arrival order costs ~4 shifts per link).
+    # Equal keys fall in one bin, so they keep their input order: the result is the
+    # stable sort whatever the bins.
     n = receiver.size
+    n_bins = _ARRIVAL_BINS
+    by_bin = np.zeros(n_bins + 1, dtype=np.int64)
+    bins = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        b = int((key[i] - receiver[i]) * n_bins)
+        b = min(max(b, 0), n_bins - 1)
+        bins[i] = b
+        by_bin[b + 1] += 1
+    for b in range(n_bins):
+        by_bin[b + 1] += by_bin[b]
+    binned = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        b = bins[i]
+        binned[by_bin[b]] = i
+        by_bin[b] += 1
     bound = np.zeros(n_robots + 1, dtype=np.int64)
     for i in range(n):
         bound[receiver[i] + 1] += 1
@@ -114,7 +139,8 @@ def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
         bound[r + 1] += bound[r]
     fill = bound[:-1].copy()
     order = np.empty(n, dtype=np.int64)
-    for i in range(n):
+    for t in range(n):
+        i = binned[t]
         r = receiver[i]
         order[fill[r]] = i
         fill[r] += 1
@@ -136,6 +162,104 @@ def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
                 m -= 1
             order[m + 1] = v
     return order
+
+
+def _directed_links_reference(
+    a: NDArray[np.int64],
+    b: NDArray[np.int64],
+    can_send: NDArray[np.bool_],
+    alive: NDArray[np.bool_],
+    positions_m: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """(L,) sender, receiver and distance (m) of the directed links of pairs ``(a, b)``.
+
+    Links a→b (where ``a`` can send and ``b`` is alive), then b→a (likewise), each in
+    pair order. ``a``, ``b``: (P,) robot indices; ``can_send``, ``alive``: (N,) flags;
+    ``positions_m``: (N, 3). The distance is computed once per pair (the negated offset
+    squares to the same bits). Numpy reference of :func:`_directed_links`.
+    """
+    fwd = can_send[a] & alive[b]
+    bwd = can_send[b] & alive[a]
+    off = [positions_m[a, c] - positions_m[b, c] for c in range(3)]
+    pair_d = np.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+    tx = np.concatenate([a[fwd], b[bwd]])
+    rx = np.concatenate([b[fwd], a[bwd]])
+    dist = np.concatenate([pair_d[fwd], pair_d[bwd]])
+    return tx, rx, dist
+
+
+@numba.njit(cache=True)
+def _directed_links(a, b, can_send, alive, positions_m):  # pragma: no cover - compiled
+    """:func:`_directed_links_reference` in two passes (count, fill), compiled.
+
+    The numpy version gathers each coordinate and each mask over all pairs and then
+    concatenates (a dozen passes over 8 000 pairs at 1 000 robots).
+    """
+    n_fwd = 0
+    n_bwd = 0
+    for p in range(a.size):
+        i, j = a[p], b[p]
+        if can_send[i] and alive[j]:
+            n_fwd += 1
+        if can_send[j] and alive[i]:
+            n_bwd += 1
+    n = n_fwd + n_bwd
+    tx = np.empty(n, dtype=np.int64)
+    rx = np.empty(n, dtype=np.int64)
+    dist = np.empty(n, dtype=np.float64)
+    f = 0
+    g = n_fwd
+    for p in range(a.size):
+        i, j = a[p], b[p]
+        fwd = can_send[i] and alive[j]
+        bwd = can_send[j] and alive[i]
+        if not (fwd or bwd):
+            continue
+        dx = positions_m[i, 0] - positions_m[j, 0]
+        dy = positions_m[i, 1] - positions_m[j, 1]
+        dz = positions_m[i, 2] - positions_m[j, 2]
+        # Same operation order as the reference: ((dx² + dy²) + dz²), then sqrt.
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if fwd:
+            tx[f] = i
+            rx[f] = j
+            dist[f] = d
+            f += 1
+        if bwd:
+            tx[g] = j
+            rx[g] = i
+            dist[g] = d
+            g += 1
+    return tx, rx, dist
+
+
+def _inbox_rows_reference(
+    receiver: NDArray[np.int64], counts: NDArray[np.int64], first: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(Σ counts,) receiver and payload row of each delivered message, packet by packet.
+
+    Packet j (to ``receiver[j]``) carries ``counts[j]`` messages from payload row
+    ``first[j]`` on (FIFO order). Numpy reference of :func:`_inbox_rows`.
+    """
+    return np.repeat(receiver, counts), radio_stack.message_rows(counts, first)
+
+
+@numba.njit(cache=True)
+def _inbox_rows(receiver, counts, first):  # pragma: no cover - compiled
+    """:func:`_inbox_rows_reference` in one pass (compiled): the numpy version makes two
+    repeats, a cumsum and an arange over the ~30 000 messages of a 1 000-robot step."""
+    total = 0
+    for j in range(counts.size):
+        total += counts[j]
+    msg_rx = np.empty(total, dtype=np.int64)
+    rows = np.empty(total, dtype=np.int64)
+    o = 0
+    for j in range(counts.size):
+        for m in range(counts[j]):
+            msg_rx[o] = receiver[j]
+            rows[o] = first[j] + m
+            o += 1
+    return msg_rx, rows
 
 
 @dataclass
@@ -326,7 +450,7 @@ class Engine:
             k,
             pk_rx,
             self.ids[pk_tx],
-            self.positions[pk_rx],
+            self.positions.take(pk_rx, axis=0),
             pk_header,
         )
         entries = self.table_policy.entries(self.table, k)
@@ -557,7 +681,6 @@ class Engine:
             size = np.concatenate([tr.result.frame_bytes for tr, _ in parts])
             n_msg = np.concatenate([tr.result.n_messages for tr, _ in parts])
         counts = n_msg[flat]
-        msg_rx = np.repeat(rx, counts)
         if len(parts) == 1:
             first = tr.result.message_offsets[tx]
             payload = tr.payload
@@ -571,7 +694,8 @@ class Engine:
             offsets = np.concatenate([tr.result.message_offsets[:-1] for tr, _ in parts])
             first = offsets[flat] + base[part]
             payload = MessageBatch.concat(used) if used else MessageBatch.empty()
-        rows = radio_stack.message_rows(counts, first)
+        inbox = _inbox_rows if counts.size >= COMPILE_MIN_ITEMS else _inbox_rows_reference
+        msg_rx, rows = inbox(rx, counts, first)
         return (
             rx,
             tx,
@@ -579,7 +703,8 @@ class Engine:
             arrival,
             size[flat],
             number[flat],
-            header[flat],
+            # take(): a third of the time of ``header[flat]`` on (N, 3) rows, same values.
+            header.take(flat, axis=0),
             msg_rx,
             payload.take(rows),
         )
@@ -596,17 +721,9 @@ class Engine:
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
         a = pairs[:, 0].astype(np.int64, copy=False)
         b = pairs[:, 1].astype(np.int64, copy=False)
-        # Links a→b then b→a (each filtered), as the concatenated pair list; the distance
-        # is computed once per pair (the negated offset squares to the same bits).
         can_send = packed.transmitted & alive
-        fwd = can_send[a] & alive[b]
-        bwd = can_send[b] & alive[a]
-        pos = self.positions
-        off = [pos[a, c] - pos[b, c] for c in range(3)]
-        pair_d = np.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
-        tx = np.concatenate([a[fwd], b[bwd]])
-        rx = np.concatenate([b[fwd], a[bwd]])
-        dist = np.concatenate([pair_d[fwd], pair_d[bwd]])
+        links = _directed_links if a.size >= COMPILE_MIN_ITEMS else _directed_links_reference
+        tx, rx, dist = links(a, b, can_send, alive, self.positions)
         self.channel_state, delivered = self.channel.deliver(
             self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]
         )
