@@ -39,12 +39,27 @@ FLEET = [
 ]
 
 
+def _priority(pid: int) -> tuple[int, str | None]:
+    """(nice value, the autogroup line or None) of a process."""
+    import os
+
+    try:
+        group = Path(f"/proc/{pid}/autogroup").read_text().strip()
+    except OSError:
+        group = None
+    return os.getpriority(os.PRIO_PROCESS, pid), group
+
+
 def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     sc = load_scenario("ghedini-2017", FLEET)
     events: dict = {}
 
     def mid_flight(procs, ground):
         events["key"] = Path(procs.env["SWARMLINK_SWARM_KEY_FILE"]).read_text().strip()
+        events["priority"] = {
+            name: _priority(proc.pid)
+            for name, proc in [("world", procs.world), ("node", procs.nodes[procs.ids[0]])]
+        }
         victim = procs.ids[1]
         time.sleep(1.5)
         procs.kill_node(victim)
@@ -78,6 +93,12 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     result = run_fleet(sc, tmp_path / "fleet", duration_s=3.0, on_airborne=mid_flight)
     out = result.out_dir
     assert events["rejoined"]
+    # Nodes run nicer than the world, their sessions' autogroups too (where the kernel
+    # has them: there a process's nice value alone ranks it only within its session).
+    (world_nice, world_group), (node_nice, node_group) = events["priority"].values()
+    assert node_nice == world_nice + 10
+    if node_group is not None:
+        assert node_group.endswith("nice 10") and world_group != node_group
     # While the victim was dead the others kept flying and reporting.
     alive = {k: v for k, v in events["status_while_dead"].items() if k != sc.robot_ids[1]}
     assert len(alive) == 2 and all(v["in_air"] for v in alive.values())

@@ -294,8 +294,26 @@ def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -
             stdout=handle,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=(lambda: os.nice(niceness)) if niceness else None,
+            preexec_fn=(lambda: lower_priority(niceness)) if niceness else None,
         )
+
+
+def lower_priority(niceness: int) -> None:
+    """Make this process ``niceness`` nicer, in a way the scheduler honours.
+
+    Each fleet process starts its own session, and Linux with autogroups
+    (``/proc/sys/kernel/sched_autogroup_enabled``) shares the CPU between sessions
+    first: a process's nice value then only ranks it within its own session, so 50
+    nice nodes still took 50/51 of the cores from the world (measured: its physics and
+    air loop ran seconds late, 104 times in a 50-node flight). The session's autogroup
+    gets the same nice value.
+    """
+    os.nice(niceness)
+    try:
+        with open("/proc/self/autogroup", "w", encoding="ascii") as handle:
+            handle.write(str(niceness))
+    except OSError:  # no autogroups (another OS, or a kernel without them)
+        pass
 
 
 class FleetProcesses:
