@@ -609,15 +609,34 @@ def neighbor_counts(logs: FieldLogs) -> pd.DataFrame:
     if rob.empty:
         out = grid.assign(one_hop=0, two_hop=1, two_hop_entries=0)
         return out[["robot", "iteration", "step", "one_hop", "two_hop", "two_hop_entries"]]
-    rows = []
-    for (rid, c), g in rob.groupby(["robot", "counter"], sort=False):
-        ids = {int(rid)} | {int(s) for s in g["sender"]}
-        for listed in g["neighbors"]:
-            ids.update(listed)
-        rows.append((int(rid), int(c), g["sender"].nunique(), len(ids), int(g["n_listed"].sum())))
+    # Every id a receiver knows at an iteration, one row each: itself, each sender and
+    # each listed id; distinct rows counted per (robot, iteration). (A Python loop over
+    # the groups took ~5 s of the demo's analysis.)
+    keys = ["robot", "counter"]
+    listed = rob[[*keys, "neighbors"]].explode("neighbors").dropna(subset=["neighbors"])
+    known_ids = pd.concat(
+        [
+            pd.DataFrame({"robot": rob["robot"], "counter": rob["counter"], "id": rob["robot"]}),
+            pd.DataFrame({"robot": rob["robot"], "counter": rob["counter"], "id": rob["sender"]}),
+            pd.DataFrame(
+                {
+                    "robot": listed["robot"],
+                    "counter": listed["counter"],
+                    "id": listed["neighbors"].astype("int64"),
+                }
+            ),
+        ],
+        ignore_index=True,
+    ).drop_duplicates()
+    by = rob.groupby(keys, sort=False)
     known = pd.DataFrame(
-        rows, columns=["robot", "iteration", "one_hop", "two_hop", "two_hop_entries"]
-    ).astype("int64")
+        {
+            "one_hop": by["sender"].nunique(),
+            "two_hop": known_ids.groupby(keys, sort=False).size(),
+            "two_hop_entries": by["n_listed"].sum(),
+        }
+    )
+    known = known.reset_index().rename(columns={"counter": "iteration"}).astype("int64")
     out = grid.merge(known, on=["robot", "iteration"], how="left")
     out = out.fillna({"one_hop": 0, "two_hop": 1, "two_hop_entries": 0})
     for col in ("one_hop", "two_hop", "two_hop_entries"):
