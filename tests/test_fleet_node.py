@@ -243,10 +243,11 @@ def test_a_late_loop_starts_at_once_then_slews_back_to_its_phase():
     period, phase = 0.1, 0.03
     # The loop scheduled at 10.03 ran until 10.171: the slot at 10.13 passed.
     start, late = next_loop_start(10.03, 10.171, period, phase)
-    assert late
-    assert start == pytest.approx(10.171 - PHASE_SLEW * period)  # at once, minus one slew
+    assert late and start == 10.171  # at once (never earlier: that would be the past)
     periods = []
     for _ in range(200):
+        # Each loop really starts at its start (a loop never starts before it is asked
+        # to) and takes 5 ms: the periods are what a node's ticks would show.
         nxt, late = next_loop_start(start, start + 0.005, period, phase)
         assert not late
         periods.append(nxt - start)

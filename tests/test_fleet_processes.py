@@ -11,6 +11,7 @@ flies over a Zenoh air.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import time
 from pathlib import Path
@@ -41,8 +42,6 @@ FLEET = [
 
 def _priority(pid: int) -> tuple[int, str | None]:
     """(nice value, the autogroup line or None) of a process."""
-    import os
-
     try:
         group = Path(f"/proc/{pid}/autogroup").read_text().strip()
     except OSError:
@@ -93,12 +92,11 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     result = run_fleet(sc, tmp_path / "fleet", duration_s=3.0, on_airborne=mid_flight)
     out = result.out_dir
     assert events["rejoined"]
-    # Nodes run nicer than the world, their sessions' autogroups too (where the kernel
-    # has them: there a process's nice value alone ranks it only within its session).
+    # Nodes run nicer than the world, in one scheduler autogroup with it (where the
+    # kernel has them, the CPU is shared between autogroups before nice values count).
     (world_nice, world_group), (node_nice, node_group) = events["priority"].values()
     assert node_nice == world_nice + 10
-    if node_group is not None:
-        assert node_group.endswith("nice 10") and world_group != node_group
+    assert node_group == world_group == _priority(os.getpid())[1]
     # While the victim was dead the others kept flying and reporting.
     alive = {k: v for k, v in events["status_while_dead"].items() if k != sc.robot_ids[1]}
     assert len(alive) == 2 and all(v["in_air"] for v in alive.values())

@@ -372,8 +372,9 @@ class FloodedState:
             rows = np.flatnonzero(count == k)
             slots = np.nonzero(held[rows])[1].reshape(rows.size, k)  # id order per row
             pos = position[rows[:, None], slots]  # (b, k, m)
-            # Squared distances coordinate by coordinate, summed in coordinate order (an
-            # einsum over a (b, k, k, m) difference did the same sums, 4× slower).
+            # Squared distances coordinate by coordinate, summed in coordinate order: the
+            # same numbers as the einsum over a (b, k, k, m) difference it replaced in
+            # 2-D, 4× faster; in 3-D that einsum summed (x² + z²) + y² (1-ulp changes).
             d2 = np.zeros((rows.size, k, k))
             for m in range(pos.shape[2]):
                 x = pos[:, :, m]

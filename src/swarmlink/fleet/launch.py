@@ -280,6 +280,16 @@ NODE_NICENESS = 10
 
 
 def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -> subprocess.Popen:
+    """Start ``python -m swarmlink.fleet.launch ARGS`` with its output in ``log``.
+
+    Each process gets its own process group (signals to the terminal's foreground group,
+    e.g. Ctrl-C, do not reach it; the fleet stops it) but stays in the launcher's
+    session. A session of its own would put it in its own scheduler autogroup on Linux
+    (``/proc/sys/kernel/sched_autogroup_enabled``), which shares the CPU between
+    autogroups before nice values count: 50 "nice" nodes then took 50/51 of the cores
+    from the world (its physics and air loop fell seconds behind in a 50-node flight).
+    ``niceness``: the child lowers its own priority that much as it starts (``--nice``).
+    """
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "wb") as handle:  # the child keeps its own copy of the descriptor
         profile = []
@@ -288,32 +298,14 @@ def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -
             # every process runs under cProfile.
             out = Path(env["SWARMLINK_PROFILE_DIR"]) / f"{log.stem}.prof"
             profile = ["-m", "cProfile", "-o", str(out)]
+        nice = ["--nice", str(niceness)] if niceness else []
         return subprocess.Popen(
-            [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args],
+            [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args, *nice],
             env=env,
             stdout=handle,
             stderr=subprocess.STDOUT,
-            start_new_session=True,
-            preexec_fn=(lambda: lower_priority(niceness)) if niceness else None,
+            process_group=0,
         )
-
-
-def lower_priority(niceness: int) -> None:
-    """Make this process ``niceness`` nicer, in a way the scheduler honours.
-
-    Each fleet process starts its own session, and Linux with autogroups
-    (``/proc/sys/kernel/sched_autogroup_enabled``) shares the CPU between sessions
-    first: a process's nice value then only ranks it within its own session, so 50
-    nice nodes still took 50/51 of the cores from the world (measured: its physics and
-    air loop ran seconds late, 104 times in a 50-node flight). The session's autogroup
-    gets the same nice value.
-    """
-    os.nice(niceness)
-    try:
-        with open("/proc/self/autogroup", "w", encoding="ascii") as handle:
-            handle.write(str(niceness))
-    except OSError:  # no autogroups (another OS, or a kernel without them)
-        pass
 
 
 class FleetProcesses:
@@ -677,7 +669,11 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--no-autostart", action="store_true")
     n.add_argument("--transport", choices=AIR_KINDS, default="udp")
     n.add_argument("--loop-phase", type=float, help="loop phase on the host's clock (s)")
+    for sub_parser in (w, n):
+        sub_parser.add_argument("--nice", type=int, default=0, help="lower the priority this much")
     args = parser.parse_args(argv)
+    if args.nice:
+        os.nice(args.nice)
     sc = load_scenario(args.scenario)
     if args.what == "world":
         world_main(

@@ -716,12 +716,12 @@ def next_loop_start(
 ) -> tuple[float, bool]:
     """When the next loop starts, after the one scheduled at ``scheduled_s`` ended at
     ``now_s``: ``(start s, late)``. One period later; a late loop (that time already
-    passed) starts at once. With ``phase_s`` the start also moves toward the nearest
-    ``phase_s + k·period_s``, by at most ``PHASE_SLEW · period_s``."""
+    passed) starts at once. With ``phase_s`` an on-time start also moves toward the
+    nearest ``phase_s + k·period_s``, by at most ``PHASE_SLEW · period_s``."""
     start = scheduled_s + period_s
     late = now_s > start
     if late:
-        start = now_s
+        return now_s, True  # slewing it earlier would only put it in the past
     if phase_s is not None:
         # How far the start is from its slot, in [−period/2, period/2).
         off = (start - phase_s + period_s / 2) % period_s - period_s / 2
