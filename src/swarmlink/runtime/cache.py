@@ -321,16 +321,15 @@ class NeighborCache:
         # Sort only the deliveries (stable: the last of each key in input order wins),
         # then merge them into the sorted table: O(M + D log D), not O((M + D) log(M + D)).
         order = _stable_order(rec, snd, new_key)
-        if self.size + new_key.size < COMPILE_MIN_ITEMS and self.size == 0:
-            # A purged table (e.g. the every-tick neighbour table): nothing to merge into.
+        small = self.size + new_key.size < COMPILE_MIN_ITEMS
+        if small and self.size == 0:
+            # A small purged table (e.g. a node's every-tick neighbour table): nothing to
+            # merge into. A large one goes through the compiled merge, which reads the
+            # deliveries through ``order`` without making their sorted copy.
             key, values = _sorted_deliveries(new_key, vals, order)
             arrived = np.full(key.size, step, dtype=np.int64)
             return NeighborCache._sorted(key, values, arrived)
-        merge = (
-            _merge_sorted
-            if self.size + new_key.size >= COMPILE_MIN_ITEMS
-            else _merge_sorted_reference
-        )
+        merge = _merge_sorted_reference if small else _merge_sorted
         key, values, arrived = merge(
             self.key,
             np.ascontiguousarray(self.values, dtype=np.float64),
