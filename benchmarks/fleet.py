@@ -18,7 +18,10 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
   process (physics and air for every vehicle) over its whole run;
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
-  in the rest (autopilot, ground link, logs): the median over nodes of each node's median.
+  in the rest (autopilot, ground link, logs): the median over nodes of each node's median;
+* host steal: the share of this VM's CPU time that the hypervisor gave to others over
+  the run (``steal`` in ``/proc/stat``; None off Linux). On a shared host it swings
+  from ~0 to 30 % between hours, and loop timings mean nothing without it.
 
 ``SWARMLINK_PROFILE_DIR=DIR`` runs every process under cProfile (``DIR/node-<id>.prof``,
 ``DIR/world.prof``).
@@ -60,12 +63,32 @@ def scenario_for(n: int, flight_s: float):
     )
 
 
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time split (``/proc/stat``'s first line, in ticks), or None."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def steal_fraction(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of the CPU time between two :func:`cpu_times` that was stolen (0..1)."""
+    if before is None or after is None:
+        return None
+    delta = [b - a for a, b in zip(before, after, strict=True)]
+    total = sum(delta)
+    return delta[7] / total if total > 0 else None
+
+
 def measure(n: int, flight_s: float) -> dict:
     sc = scenario_for(n, flight_s)
     with tempfile.TemporaryDirectory() as tmp:
+        cpu_before = cpu_times()
         start = time.monotonic()
         result = run_fleet(sc, Path(tmp) / "fleet", duration_s=flight_s, takeoff_timeout_s=300.0)
         wall = time.monotonic() - start
+        steal = steal_fraction(cpu_before, cpu_times())
         lo, hi = result.summary["flight_window_monotonic_s"]
         periods, late = [], 0
         for ticks in result.ticks_s.values():
@@ -110,6 +133,7 @@ def measure(n: int, flight_s: float) -> dict:
             "startup_s": wall - flight_s,
             "wall_s": wall,
             "cores": os.cpu_count(),
+            "host_steal": steal,
         }
 
 
@@ -130,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{'nodes':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
-        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'start s':>7}  "
+        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'start s':>7}  "
         "loop ms: receive/engine/other"
     )
     for r in rows:
@@ -142,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "
             f"{r['cpu_per_node']:>8.1%} "
             + (f"{r['cpu_world']:>7.1%}" if r["cpu_world"] is not None else f"{'-':>7}")
+            + (f" {r['host_steal']:>6.1%}" if r["host_steal"] is not None else f" {'-':>6}")
             + f" {r['startup_s']:>7.1f}  "
             + "/".join(f"{v:.2f}" if v else "-" for v in r["loop_phase_ms"].values())
         )
