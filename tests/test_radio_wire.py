@@ -727,12 +727,28 @@ def _ref_table_floats(value: codec.BuzzValue, what: str):
     return np.array(list(value.values()), dtype=np.float64)
 
 
+def _ref_layout_decode(layout, data: bytes):
+    """RecordLayout.decode as it was before it read rows with struct (numpy columns)."""
+    if len(data) % layout.itemsize:
+        raise CorruptPacketError(
+            f"compact payload of {len(data)} bytes is not a whole number of "
+            f"{layout.itemsize}-byte rows"
+        )
+    if all(c == "f4" for c in layout.columns):
+        return np.frombuffer(data, dtype=">f4").astype(np.float64).reshape(-1, layout.width)
+    rec = np.frombuffer(data, dtype=layout.dtype)
+    out = np.empty((rec.shape[0], layout.width))
+    for i in range(layout.width):
+        out[:, i] = rec[f"c{i}"]
+    return out
+
+
 def _ref_compact_rows(layout, value: codec.BuzzValue, what: str):
     """(R ≥ 1, width) rows of a binary string; only bytes an encoder emits decode."""
     if not isinstance(value, bytes) or not value:
         raise CorruptPacketError(f"{what}: expected non-empty binary rows")
     with np.errstate(invalid="ignore"):  # signalling NaNs (rejected just below)
-        rows = layout.decode(value)
+        rows = _ref_layout_decode(layout, value)
     if not layout.canonical(value):
         raise CorruptPacketError(f"{what}: rows no encoder emits (non-canonical)")
     return rows
@@ -996,11 +1012,39 @@ def test_compact_rows_checks_canonical_exactly_when_the_reference_does(layout, w
     )
 
 
+@SETTINGS
+@given(
+    st.sampled_from([*_ENCODE_LAYOUTS, float32_layout(1), RecordLayout(("i2", "u2"))]),
+    st.lists(
+        st.binary(min_size=4, max_size=4)
+        | st.sampled_from([b"\x7f\xc0\x12\x34", b"\xff\xff\xff\xff", b"\x7f\x80\x00\x01"]),
+        max_size=12,
+    ),
+    st.integers(0, 3),
+)
+def test_layout_decode_is_the_numpy_decoder_bit_for_bit(layout, words, cut):
+    """RecordLayout.decode (struct) gives the array the numpy column copies gave: same
+    dtype, shape and bits (NaN payloads included), or the same error."""
+    blob = b"".join(words)
+    blob = blob[: len(blob) - cut] if cut <= len(blob) else blob
+
+    def outcome(fn):
+        try:
+            with np.errstate(invalid="ignore"):
+                rows = fn(layout, blob)
+        except CorruptPacketError as err:
+            return str(err)
+        return rows.dtype.str, rows.shape, rows.tobytes()
+
+    assert outcome(RecordLayout.decode) == outcome(_ref_layout_decode)
+
+
 def _outcome_rows(fn, layout, blob):
     try:
         rows = fn(layout, blob, "X")
     except CorruptPacketError as err:
         return str(err)
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, layout.width)
     return rows.dtype.str, rows.shape, rows.tobytes()
 
 

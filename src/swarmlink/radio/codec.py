@@ -483,13 +483,23 @@ def _crc(ids: bytes, tail: bytes) -> int:
 def _check_header(header: PacketHeader) -> None:
     if not 0 <= int(header.sender_id) <= 0xFFFF:
         raise ValueError(f"sender_id must lie in [0, 65535], got {header.sender_id}")
-    for name in ("send_time_s", "latitude_deg", "longitude_deg", "altitude_m"):
-        if not math.isfinite(getattr(header, name)):
-            raise ValueError(f"header {name} must be finite, got {getattr(header, name)}")
-    if not -90.0 <= header.latitude_deg <= 90.0:
-        raise ValueError(f"latitude_deg must lie in [-90, 90], got {header.latitude_deg}")
-    if not -180.0 <= header.longitude_deg <= 180.0:
-        raise ValueError(f"longitude_deg must lie in [-180, 180], got {header.longitude_deg}")
+    # Runs for every packet sent and received: the four fields are read once, and
+    # which one is not finite is looked up only when one is not.
+    lat, lon = header.latitude_deg, header.longitude_deg
+    isfinite = math.isfinite
+    if not (
+        isfinite(header.send_time_s)
+        and isfinite(lat)
+        and isfinite(lon)
+        and isfinite(header.altitude_m)
+    ):
+        for name in ("send_time_s", "latitude_deg", "longitude_deg", "altitude_m"):
+            if not isfinite(getattr(header, name)):
+                raise ValueError(f"header {name} must be finite, got {getattr(header, name)}")
+    if not -90.0 <= lat <= 90.0:
+        raise ValueError(f"latitude_deg must lie in [-90, 90], got {lat}")
+    if not -180.0 <= lon <= 180.0:
+        raise ValueError(f"longitude_deg must lie in [-180, 180], got {lon}")
 
 
 def encode_packet(

@@ -27,6 +27,7 @@ would deliver, and the stack charges :meth:`RecordLayout.message_size` bytes.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -38,6 +39,11 @@ from swarmlink.radio.codec import CorruptPacketError, string_message_size
 __all__ = ["RecordLayout", "float32_layout", "unwrap_u16"]
 
 _KINDS = {"u2": 2, "u4": 4, "i2": 2, "f4": 4}
+#: The struct codes of the column kinds (big-endian, as the numpy codes).
+_STRUCT_CODES = {"u2": "H", "u4": "I", "i2": "h", "f4": "f"}
+#: Row counts whose compiled struct a layout keeps (a packet holds a few dozen rows;
+#: longer payloads get a struct each time rather than growing the cache).
+_STRUCTS_MAX = 256
 
 
 @dataclass(frozen=True)
@@ -204,21 +210,42 @@ class RecordLayout:
                 rec[plan.names[i]] = col
         return rec.tobytes()
 
-    def decode(self, data: bytes) -> NDArray[np.float64]:
-        """(R, width) float64 rows; CorruptPacketError when the length is not whole rows."""
-        if len(data) % self.itemsize:
+    @cached_property
+    def _row_structs(self) -> dict[int, struct.Struct]:
+        # rows -> the compiled struct of that many rows: a receiver sees the same few
+        # row counts every step (see unpack).
+        return {}
+
+    def unpack(self, data: bytes) -> tuple[float, ...]:
+        """The rows' values, row after row, as Python numbers (ints for the integer
+        columns, floats for ``f4``); CorruptPacketError when the length is not whole rows.
+
+        What :meth:`decode` holds, without an array: one ``struct`` call reads a
+        packet's few rows, where numpy's per-column copies cost several µs per message.
+        A float32 widens to the same float64 as numpy's cast (a C ``float`` →
+        ``double`` conversion either way: NaN payloads kept, signalling NaNs quieted).
+        """
+        rows, extra = divmod(len(data), self.itemsize)
+        if extra:
             raise CorruptPacketError(
                 f"compact payload of {len(data)} bytes is not a whole number of "
                 f"{self.itemsize}-byte rows"
             )
-        plan = self._plan
-        if plan.all_f4:
-            return np.frombuffer(data, dtype=">f4").astype(np.float64).reshape(-1, self.width)
-        rec = np.frombuffer(data, dtype=self.dtype)
-        out = np.empty((rec.shape[0], self.width))
-        for i, name in enumerate(plan.names):
-            out[:, i] = rec[name]
-        return out
+        cache = self._row_structs
+        unpacker = cache.get(rows)
+        if unpacker is None:
+            unpacker = struct.Struct(">" + self._struct_row * rows)
+            if len(cache) < _STRUCTS_MAX:
+                cache[rows] = unpacker
+        return unpacker.unpack(data)
+
+    @cached_property
+    def _struct_row(self) -> str:
+        return "".join(_STRUCT_CODES[c] for c in self.columns)
+
+    def decode(self, data: bytes) -> NDArray[np.float64]:
+        """(R, width) float64 rows; CorruptPacketError when the length is not whole rows."""
+        return np.array(self.unpack(data), dtype=np.float64).reshape(-1, self.width)
 
     def canonical(self, data: bytes) -> bool:
         """Whether ``encode(decode(data)) == data``: whole rows and no signalling NaN.

@@ -88,7 +88,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -487,36 +487,38 @@ def _known(ids, id_to_index: Mapping[int, int], what: str) -> None:
             raise UnknownRobotError(f"{what} names robot {rid}, not a robot of this swarm")
 
 
-def _as_integer_ids(vals: NDArray[np.float64], id_to_index, what: str) -> None:
-    if not (np.all(np.isfinite(vals)) and np.all(vals == np.rint(vals))):
+def _as_integer_ids(vals: list[float], id_to_index, what: str) -> None:
+    """``vals`` (floats) must be whole numbers (finite) naming robots of the swarm."""
+    if not all(v.is_integer() for v in vals):
         raise CorruptPacketError(f"{what}: robot ids that are not integers")
-    _known(map(int, vals.tolist()), id_to_index, what)
+    _known(map(int, vals), id_to_index, what)
 
 
-def _table_floats(value: BuzzValue, what: str) -> NDArray[np.float64]:
-    """A Buzz table ``{0: f0, 1: f1, …}`` of floats (keys in order) as an array."""
+def _table_floats(value: BuzzValue, what: str) -> list[float]:
+    """A Buzz table ``{0: f0, 1: f1, …}`` of floats (keys in order) as a list."""
     if not isinstance(value, dict) or not value:
         raise CorruptPacketError(f"{what}: expected a non-empty table of floats")
     if list(value) != list(range(len(value))):
         raise CorruptPacketError(f"{what}: table keys are not 0, 1, … in order")
-    if not all(type(v) is float for v in value.values()):
+    floats = list(value.values())
+    if not all(type(v) is float for v in floats):
         raise CorruptPacketError(f"{what}: table values are not all floats")
-    return np.array(list(value.values()), dtype=np.float64)
+    return floats
 
 
-def _compact_rows(layout: RecordLayout, value: BuzzValue, what: str) -> NDArray[np.float64]:
-    """(R ≥ 1, width) rows of a binary string; only bytes an encoder emits decode."""
+def _compact_rows(layout: RecordLayout, value: BuzzValue, what: str) -> tuple[float, ...]:
+    """The values of R ≥ 1 rows of a binary string, row after row
+    (:meth:`RecordLayout.unpack`); only bytes an encoder emits decode."""
     if not isinstance(value, bytes) or not value:
         raise CorruptPacketError(f"{what}: expected non-empty binary rows")
-    with np.errstate(invalid="ignore"):  # signalling NaNs (rejected just below)
-        rows = layout.decode(value)
-        # A signalling NaN decodes to a NaN, so rows whose sum is a number (no NaN)
-        # are canonical: the bit test (~10 µs when the bytes hold 0x7f/0xff, as most
-        # float rows do) runs only for rows that hold a NaN (or both infinities).
-        suspect = math.isnan(np.add.reduce(rows, axis=None))
-    if suspect and not layout.canonical(value):
+    flat = layout.unpack(value)
+    # A signalling NaN unpacks to a NaN, so rows whose sum is a number (no NaN) are
+    # canonical: the bit test (~10 µs when the bytes hold 0x7f/0xff, as most float
+    # rows do) runs only for rows that hold a NaN (or both infinities). Integer columns
+    # are finite and float32 values cannot overflow a float64 sum.
+    if math.isnan(sum(flat)) and not layout.canonical(value):
         raise CorruptPacketError(f"{what}: rows no encoder emits (non-canonical)")
-    return rows
+    return flat
 
 
 def _check_width(n: int, what: str) -> None:
@@ -541,25 +543,36 @@ def _secondhop_ids(value: BuzzValue, id_to_index) -> list[int]:
     return ids
 
 
-def _decode_row(schema: WireSchema, kind, value, id_to_index):
+#: MessageKind → its name (errors and width checks name the kind; an enum's ``name``
+#: is a property, ~0.5 µs a call).
+_NAME_OF = {k: k.name for k in MessageKind}
+
+
+def _decode_row(schema: WireSchema, kind, value, id_to_index) -> tuple[int, Sequence[float]]:
     """``(epoch, values)`` of one message of ``kind`` (USER handled by the caller):
-    ``values`` a 1-D float64 array or a list of floats."""
-    name = kind.name
+    ``values`` a tuple or list of Python numbers (one array is built per packet)."""
+    name = _NAME_OF[kind]
     if kind == MessageKind.FLOOD:
         if schema.compact:
-            if schema.record_layout is None:
+            layout = schema.record_layout
+            if layout is None:
                 raise CorruptPacketError("FLOOD: this swarm's estimator floods no records")
-            rows = _compact_rows(schema.record_layout, value, name)
-            _check_width(rows.size, name)
-            _known(map(int, rows[:, 0].tolist()), id_to_index, name)
-            return 0, rows.ravel()
+            rows = _compact_rows(layout, value, name)
+            _check_width(len(rows), name)
+            ids = rows[:: layout.width]
+            # (Integer id columns unpack to ints; an f4 one goes through int() as before.)
+            _known(ids if layout.columns[0] != "f4" else map(int, ids), id_to_index, name)
+            return 0, rows
         vals = _table_floats(value, name)
-        if vals.size < 2:
+        if len(vals) < 2:
             raise CorruptPacketError("FLOOD: a record table holds an epoch and ≥ 1 value")
-        _check_width(vals.size - 1, name)
+        _check_width(len(vals) - 1, name)
         stamp = vals[0]
-        if stamp != np.rint(stamp) or abs(stamp) >= _FLOAT32_EXACT:
-            raise CorruptPacketError(f"FLOOD: epoch {stamp!r} is not an integer within ±2^24")
+        if not (abs(stamp) < _FLOAT32_EXACT and stamp.is_integer()):
+            # (np.float64: the message the array-based decoder gave, word for word.)
+            raise CorruptPacketError(
+                f"FLOOD: epoch {np.float64(stamp)!r} is not an integer within ±2^24"
+            )
         return int(stamp), vals[1:]
     if kind == MessageKind.NEIGHBORS:
         if schema.compact:
@@ -567,32 +580,36 @@ def _decode_row(schema: WireSchema, kind, value, id_to_index):
             if layout is None:
                 raise CorruptPacketError("NEIGHBORS: the schema has no chunk layout")
             triples = _compact_rows(layout, value, name)
+            width = layout.width
+            ids = triples[::width]
         else:
-            vals = _table_floats(value, name)
-            if vals.size % 3:
+            triples = _table_floats(value, name)
+            if len(triples) % 3:
                 raise CorruptPacketError("NEIGHBORS: not (id, range, azimuth) triples")
-            triples = vals.reshape(-1, 3)
-            if np.any(np.abs(triples[:, 0]) >= _FLOAT32_EXACT):
+            width = 3
+            ids = triples[::3]
+            if any(abs(i) >= _FLOAT32_EXACT for i in ids):
                 raise CorruptPacketError("NEIGHBORS: ids beyond 2^24")
-        if schema.chunk_size and triples.shape[0] > schema.chunk_size:
+        entries = len(triples) // width
+        if schema.chunk_size and entries > schema.chunk_size:
             raise CorruptPacketError(
-                f"NEIGHBORS: {triples.shape[0]} entries, chunks carry {schema.chunk_size}"
+                f"NEIGHBORS: {entries} entries, chunks carry {schema.chunk_size}"
             )
-        _check_width(triples.size, name)
+        _check_width(len(triples), name)
         if schema.compact and layout.columns[0] != "f4":
             # An integer column decodes to finite integers: only membership to check.
-            _known(map(int, triples[:, 0].tolist()), id_to_index, name)
+            _known(ids, id_to_index, name)
         else:
-            _as_integer_ids(triples[:, 0], id_to_index, name)
-        return 0, triples.ravel()
+            _as_integer_ids(ids, id_to_index, name)
+        return 0, triples
     if kind == MessageKind.ESTIMATE:
         if schema.compact:
             if not isinstance(value, bytes) or not value or len(value) % 4:
                 raise CorruptPacketError("ESTIMATE: expected whole float32 values")
             _check_width(len(value) // 4, name)
-            return 0, _compact_rows(float32_layout(len(value) // 4), value, name).ravel()
+            return 0, _compact_rows(float32_layout(len(value) // 4), value, name)
         vals = _table_floats(value, name)
-        _check_width(vals.size, name)
+        _check_width(len(vals), name)
         return 0, vals
     if kind == MessageKind.FLOATCOUNTER:
         if type(value) is not float:
@@ -627,14 +644,13 @@ def decode_packet_bytes(
     _known((sender_id,), id_to_index, "the header")
     sender = int(id_to_index[sender_id])
     n = len(messages)
-    # The integer columns, filled per message: sender, kind, origin, epoch, n_values,
-    # size, ref (one array call for all of them instead of seven).
-    ints = [[sender] * n, [0] * n, [0] * n, [0] * n, [0] * n, [0] * n, [-1] * n]
+    # The integer columns, one list each (one array call for all of them at the end).
+    kinds, origins, epochs, counts, sizes = [], [], [], [], []
     rows = []
     user: list[tuple[str, BuzzValue]] = []
     width = 0
     pad = 3 * schema.chunk_size
-    for i, (topic, value, size) in enumerate(messages):
+    for topic, value, size in messages:
         kind, origin = schema._classify_cached(topic)
         if origin is None:
             origin = sender_id
@@ -648,18 +664,25 @@ def decode_packet_bytes(
         nv = len(vals)
         # NEIGHBORS rows are NaN-padded to whole chunks, as the simulator sends them.
         width = max(width, nv, pad if kind == MessageKind.NEIGHBORS else 0)
-        ints[1][i], ints[2][i], ints[3][i], ints[4][i], ints[5][i] = (
-            int(kind),
-            origin,
-            epoch,
-            nv,
-            size,
-        )
+        kinds.append(int(kind))
+        origins.append(origin)
+        epochs.append(epoch)
+        counts.append(nv)
+        sizes.append(size)
         rows.append(vals)
-    values = np.full((n, width if n else 1), np.nan)
-    for i, vals in enumerate(rows):
-        values[i, : len(vals)] = vals
-    cols = np.array(ints, dtype=np.int64).reshape(7, n)
+    # Every row's values NaN-padded to the width, in one list: one array call per packet.
+    nan = math.nan
+    flat: list[float] = []
+    for vals in rows:
+        flat += vals
+        if len(vals) < width:
+            flat += [nan] * (width - len(vals))
+    values = np.array(flat, dtype=np.float64).reshape(n, width if n else 1)
+    # Rows sender, kind, origin, epoch, n_values, size, ref (a flat list converts
+    # faster than nested ones).
+    cols = np.array(
+        [sender] * n + kinds + origins + epochs + counts + sizes + [-1] * n, dtype=np.int64
+    ).reshape(7, n)
     batch = MessageBatch(
         sender=cols[0],
         kind=cols[1],
