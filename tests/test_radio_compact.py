@@ -289,3 +289,147 @@ def test_quantize_is_quantize_column_by_column(layout, draw):
             layout.quantize(vals)
         return
     np.testing.assert_array_equal(layout.quantize(vals), expected)
+
+
+# --- quantize, encode and the integer check against their previous definitions -------
+#
+# RecordLayout._check_integers gained a fast acceptance test, quantize slices its column
+# groups, and encode packs with struct instead of filling a structured array. What
+# follows is the previous implementation, verbatim but for names: the test below
+# requires the same bytes, the same arrays bit for bit, or the same error message.
+
+
+def _ref_check_integers(layout: RecordLayout, vals, names) -> None:
+    plan = layout._plan
+    if plan.all_f4:
+        return
+    ints = vals[:, plan.ints]
+    if not (np.isfinite(ints).all() and (ints == np.rint(ints)).all()):
+        bad = (~np.isfinite(ints) | (ints != np.rint(ints))).any(axis=0)
+        what = "must hold finite integers"
+    elif ints.shape[0]:
+        bad = (ints.min(axis=0) < plan.low) | (ints.max(axis=0) > plan.high)
+        what = None
+    else:
+        return
+    if not bad.any():
+        return
+    j = int(np.flatnonzero(bad)[0])
+    col = int(plan.ints[j])
+    if what is None:
+        what = f"must lie in [{int(plan.low[j])}, {int(plan.high[j])}]"
+    name = col if names is None else names[col]
+    raise ValueError(f"column {name} ({layout.columns[col]}) {what}")
+
+
+def _ref_quantize(layout: RecordLayout, values):
+    vals = layout._rows(values)
+    _ref_check_integers(layout, vals, None)
+    plan = layout._plan
+    with np.errstate(over="ignore"):
+        if plan.all_f4:
+            return vals.astype(np.float32).astype(np.float64)
+        out = vals.copy()
+        if plan.f4.size:
+            out[:, plan.f4] = vals[:, plan.f4].astype(np.float32).astype(np.float64)
+    if plan.wrap.size:
+        out[:, plan.wrap] = np.mod(vals[:, plan.wrap], 65536.0)
+    return out
+
+
+def _ref_encode(layout: RecordLayout, values) -> bytes:
+    vals = layout._rows(values)
+    _ref_check_integers(layout, vals, None)
+    plan = layout._plan
+    with np.errstate(over="ignore"):
+        if plan.all_f4:
+            return vals.astype(">f4").tobytes()
+        rec = np.empty(vals.shape[0], dtype=layout.dtype)
+        for i, kind in enumerate(layout.columns):
+            col = vals[:, i]
+            if kind != "f4":
+                col = (np.mod(col, 65536.0) if layout._wraps(i) else col).astype(np.int64)
+            rec[plan.names[i]] = col
+    return rec.tobytes()
+
+
+def _layout_outcome(fn, *args):
+    try:
+        out = fn(*args)
+    except ValueError as err:
+        return type(err), str(err)
+    if isinstance(out, bytes):
+        return out
+    return out.dtype.str, out.shape, out.tobytes()
+
+
+_F32_EDGE = 2.0**128 - 2.0**103  # from here on a float64 casts to float32 ±inf
+_ODD = st.sampled_from(
+    [
+        np.nan,
+        -np.nan,
+        np.inf,
+        -np.inf,
+        -0.0,
+        0.5,
+        -1.0,
+        65535.0,
+        65536.0,
+        -32769.0,
+        2.0**32,
+        2.0**53 + 2,
+        1e300,
+        _F32_EDGE,
+        -_F32_EDGE,
+        np.nextafter(_F32_EDGE, 0.0),
+        -np.nextafter(_F32_EDGE, 0.0),
+        float(np.finfo(np.float32).max),
+        1e-45,
+        float(np.frombuffer(b"\x7f\xf4\x00\x00\x00\x00\x12\x34", ">f8")[0]),  # sNaN
+        float(np.frombuffer(b"\xff\xf8\x00\x00\xde\xad\xbe\xef", ">f8")[0]),  # qNaN payload
+    ]
+)
+ORACLE_LAYOUTS = [
+    *LAYOUTS,
+    RecordLayout(("u2", "f4", "f4")),
+    RecordLayout(("u4", "f4", "f4")),
+    RecordLayout(("f4", "u2"), wrap=(False, True)),
+    RecordLayout(
+        ("u2", "u2", "f4", "f4", "f4", "f4"), wrap=(False, True, False, False, False, False)
+    ),
+]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(ORACLE_LAYOUTS), st.data())
+def test_quantize_encode_and_checks_are_the_previous_ones(layout, draw):
+    n_rows = draw.draw(st.integers(0, 8))
+    column = {
+        "u2": st.integers(0, 65535).map(float) | st.integers(-(2**40), 2**40).map(float),
+        "i2": st.integers(-32768, 32767).map(float),
+        "u4": st.integers(0, 2**32 - 1).map(float),
+        "f4": st.floats(width=32).map(float) | st.floats(),
+    }
+    vals = np.array(
+        [
+            [
+                draw.draw(_ODD if draw.draw(st.integers(0, 9)) == 0 else column[c])
+                for c in layout.columns
+            ]
+            for _ in range(n_rows)
+        ],
+        dtype=np.float64,
+    ).reshape(n_rows, layout.width)
+    assert _layout_outcome(layout.quantize, vals) == _layout_outcome(_ref_quantize, layout, vals)
+    assert _layout_outcome(layout.encode, vals) == _layout_outcome(_ref_encode, layout, vals)
+    for col in range(layout.width):
+        got = _layout_outcome(layout.quantize_column, col, vals[:, col])
+        one = layout._column_layouts[col]
+        want = _layout_outcome(
+            lambda v, one=one, col=col: (
+                _ref_check_integers(one, v.reshape(-1, 1), (col,)),
+                _ref_quantize(one, v.reshape(-1, 1)).reshape(v.shape),
+            )[1],
+            vals[:, col],
+        )
+        assert got == want

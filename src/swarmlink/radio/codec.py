@@ -136,6 +136,10 @@ _BUF_HEADER = struct.Struct(">HH")
 #: Packet header + Buzz buffer header, read in one call.
 _PACKET_HEAD = struct.Struct(">HHIddddHH")
 _U16 = struct.Struct(">H")
+_U32 = struct.Struct(">I")
+#: The packet's sender id and number; what follows the CRC up to the first message.
+_IDS = struct.Struct(">HH")
+_PACKET_FIELDS = struct.Struct(">ddddHH")
 _I32 = struct.Struct(">i")
 _F32 = struct.Struct(">f")
 _FLOAT_BODY = struct.Struct(">ii")
@@ -518,27 +522,28 @@ def encode_packet(
 def _encode_packet_of(header: PacketHeader, encoded: list[bytes]) -> bytes:
     """:func:`encode_packet` of a checked header and messages already encoded by
     :func:`encode_message` (:mod:`.wire` encodes its rows itself: no decode check)."""
-    if any(len(m) > 0xFFFF for m in encoded):
+    lengths = [len(m) for m in encoded]
+    if lengths and max(lengths) > 0xFFFF:
         raise ValueError("a message longer than 65535 bytes cannot be length-prefixed")
-    buf_len = BUFFER_HEADER_BYTES + sum(len(m) + MESSAGE_LENGTH_BYTES for m in encoded)
+    buf_len = BUFFER_HEADER_BYTES + sum(lengths) + MESSAGE_LENGTH_BYTES * len(lengths)
     if buf_len > 0xFFFF or len(encoded) > 0xFFFF:
         raise ValueError(f"Buzz buffer of {buf_len} bytes exceeds its uint16 length field")
-    body = bytearray(_BUF_HEADER.pack(buf_len, len(encoded)))
-    for m in encoded:
-        body += _U16.pack(len(m))
-        body += m
-    tail = (
-        struct.pack(
-            ">dddd",
+    parts = [
+        _PACKET_FIELDS.pack(
             header.send_time_s,
             header.latitude_deg,
             header.longitude_deg,
             header.altitude_m,
+            buf_len,
+            len(encoded),
         )
-        + body
-    )
-    ids = struct.pack(">HH", int(header.sender_id), int(header.packet_number) % 0x10000)
-    return ids + struct.pack(">I", _crc(ids, tail)) + tail
+    ]
+    for m, length in zip(encoded, lengths, strict=True):
+        parts.append(_U16.pack(length))
+        parts.append(m)
+    tail = b"".join(parts)
+    ids = _IDS.pack(int(header.sender_id), int(header.packet_number) % 0x10000)
+    return ids + _U32.pack(_crc(ids, tail)) + tail
 
 
 def decode_packet(data: bytes) -> Packet:

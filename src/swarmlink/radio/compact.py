@@ -27,6 +27,7 @@ would deliver, and the stack charges :meth:`RecordLayout.message_size` bytes.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
@@ -53,9 +54,36 @@ class _LayoutPlan:
     wrap: NDArray[np.intp]  #: u2 counters that wrap
     low: NDArray[np.float64]  #: per integer column: its range (±inf for counters)
     high: NDArray[np.float64]
+    #: ``low``/``high`` with ±DBL_MAX for counters: x is a finite integer in range iff
+    #: ``rint(fmin(fmax(x, fast_low), fast_high))`` is x (NaN and ±inf never are).
+    fast_low: NDArray[np.float64]
+    fast_high: NDArray[np.float64]
+    #: The column groups as indices of a row (a slice where they are contiguous: a view
+    #: instead of a fancy-indexed copy).
+    f4_cols: slice | NDArray[np.intp]
+    int_cols: slice | NDArray[np.intp]
+    wrap_cols: slice | NDArray[np.intp]
+    #: Integer columns that do not wrap, and counters (Python ints: encode's loops).
+    plain_list: tuple[int, ...]
+    wrap_list: tuple[int, ...]
+    f4_list: tuple[int, ...]
     names: tuple[str, ...]
     all_f4: bool
     f4_bits: np.dtype  #: the rows' dtype with float32 columns read as raw u4 bits
+
+
+def _columns(cols: list[int]) -> slice | NDArray[np.intp]:
+    """``cols`` as a slice when they are consecutive, else as an index array."""
+    if cols and cols == list(range(cols[0], cols[-1] + 1)):
+        return slice(cols[0], cols[-1] + 1)
+    return np.array(cols, dtype=np.intp)
+
+
+#: Largest float64 (the fast range test's bound for counters, which take any integer).
+_DBL_MAX = float(np.finfo(np.float64).max)
+#: float64 magnitudes from which the cast to float32 gives ±inf (FLT_MAX + half an ulp,
+#: a tie that rounds to even, up): ``struct`` refuses to pack them, numpy casts.
+_F32_ROUNDS_TO_INF = 2.0**128 - 2.0**103
 
 
 #: Ranges of the id columns; ``u2`` counters that wrap take any integer.
@@ -108,12 +136,22 @@ class RecordLayout:
             (-np.inf, np.inf) if kinds[i] == "u2" and self._wraps(i) else _BOUNDS[kinds[i]]
             for i in ints
         ]
+        f4 = [i for i, c in enumerate(kinds) if c == "f4"]
+        wrap = [i for i in ints if kinds[i] == "u2" and self._wraps(i)]
         return _LayoutPlan(
-            f4=np.array([i for i, c in enumerate(kinds) if c == "f4"], dtype=np.intp),
+            f4=np.array(f4, dtype=np.intp),
             ints=np.array(ints, dtype=np.intp),
-            wrap=np.array([i for i in ints if kinds[i] == "u2" and self._wraps(i)], np.intp),
+            wrap=np.array(wrap, np.intp),
             low=np.array([b[0] for b in bounds], dtype=np.float64),
             high=np.array([b[1] for b in bounds], dtype=np.float64),
+            fast_low=np.array([max(b[0], -_DBL_MAX) for b in bounds], dtype=np.float64),
+            fast_high=np.array([min(b[1], _DBL_MAX) for b in bounds], dtype=np.float64),
+            f4_cols=_columns(f4),
+            int_cols=_columns(ints),
+            wrap_cols=_columns(wrap),
+            plain_list=tuple(i for i in ints if i not in wrap),
+            wrap_list=tuple(wrap),
+            f4_list=tuple(f4),
             names=tuple(f"c{i}" for i in range(len(kinds))),
             all_f4=len(ints) == 0,
             f4_bits=np.dtype(
@@ -141,7 +179,16 @@ class RecordLayout:
         plan = self._plan
         if plan.all_f4:
             return
-        ints = vals[:, plan.ints]
+        ints = vals[:, plan.int_cols]
+        # Every value a finite integer in its range: three ufuncs over the rows (runs for
+        # every message sent and every record quantized). fmax/fmin turn a NaN into a
+        # bound, so its bits differ; what fails here (or -0.0, which can come back as
+        # 0.0) is looked at below, column by column.
+        fast = np.fmax(ints, plan.fast_low)
+        np.fmin(fast, plan.fast_high, out=fast)
+        np.rint(fast, out=fast)
+        if fast.tobytes() == ints.tobytes():
+            return
         if not (np.isfinite(ints).all() and (ints == np.rint(ints)).all()):
             bad = (~np.isfinite(ints) | (ints != np.rint(ints))).any(axis=0)
             what = "must hold finite integers"
@@ -167,9 +214,11 @@ class RecordLayout:
                 return vals.astype(np.float32).astype(np.float64)
             out = vals.copy()
             if plan.f4.size:
-                out[:, plan.f4] = vals[:, plan.f4].astype(np.float32).astype(np.float64)
+                cols = plan.f4_cols
+                out[:, cols] = vals[:, cols].astype(np.float32).astype(np.float64)
         if plan.wrap.size:
-            out[:, plan.wrap] = np.mod(vals[:, plan.wrap], 65536.0)
+            cols = plan.wrap_cols
+            out[:, cols] = np.mod(vals[:, cols], 65536.0)
         return out
 
     def quantize(self, values: ArrayLike) -> NDArray[np.float64]:
@@ -194,27 +243,51 @@ class RecordLayout:
 
     def encode(self, values: ArrayLike) -> bytes:
         """Rows as big-endian bytes (``rows × itemsize``): :meth:`quantize`'s values (its
-        errors), written without its rounded copy — float64 cast to float32 once rounds
-        as quantize does."""
+        errors), written without its rounded copy — float64 packed as float32 rounds as
+        quantize's cast does (a C ``double`` → ``float`` conversion either way)."""
         vals = self._rows(values)
         self._check_integers(vals, None)
         plan = self._plan
-        with np.errstate(over="ignore"):
-            if plan.all_f4:
-                return vals.astype(">f4").tobytes()
-            rec = np.empty(vals.shape[0], dtype=self.dtype)
-            for i, kind in enumerate(self.columns):
-                col = vals[:, i]
-                if kind != "f4":
-                    col = (np.mod(col, 65536.0) if self._wraps(i) else col).astype(np.int64)
-                rec[plan.names[i]] = col
-        return rec.tobytes()
+        # A message holds a few dozen values: as Python numbers and one struct call,
+        # not a structured array filled column by column.
+        flat = vals.ravel().tolist()
+        w = self.width
+        for c in plan.plain_list:
+            flat[c::w] = map(int, flat[c::w])
+        for c in plan.wrap_list:
+            flat[c::w] = [int(x % 65536.0) for x in flat[c::w]]  # as np.mod: floored
+        packer = self._struct(vals.shape[0])
+        try:
+            return packer.pack(*flat)
+        except OverflowError:
+            # A float beyond float32's range, which the cast makes ±inf and struct
+            # refuses: give it the infinity.
+            for c in plan.f4_list:
+                flat[c::w] = [
+                    math.copysign(math.inf, x) if abs(x) >= _F32_ROUNDS_TO_INF else x
+                    for x in flat[c::w]
+                ]
+            return packer.pack(*flat)
 
     @cached_property
     def _row_structs(self) -> dict[int, struct.Struct]:
-        # rows -> the compiled struct of that many rows: a receiver sees the same few
-        # row counts every step (see unpack).
+        # rows -> the compiled struct of that many rows: a process sends and receives
+        # the same few row counts every step.
         return {}
+
+    def _struct(self, rows: int) -> struct.Struct:
+        """The big-endian struct of ``rows`` rows (cached for up to _STRUCTS_MAX counts)."""
+        cache = self._row_structs
+        packer = cache.get(rows)
+        if packer is None:
+            packer = struct.Struct(">" + self._struct_row * rows)
+            if len(cache) < _STRUCTS_MAX:
+                cache[rows] = packer
+        return packer
+
+    @cached_property
+    def _struct_row(self) -> str:
+        return "".join(_STRUCT_CODES[c] for c in self.columns)
 
     def unpack(self, data: bytes) -> tuple[float, ...]:
         """The rows' values, row after row, as Python numbers (ints for the integer
@@ -231,17 +304,7 @@ class RecordLayout:
                 f"compact payload of {len(data)} bytes is not a whole number of "
                 f"{self.itemsize}-byte rows"
             )
-        cache = self._row_structs
-        unpacker = cache.get(rows)
-        if unpacker is None:
-            unpacker = struct.Struct(">" + self._struct_row * rows)
-            if len(cache) < _STRUCTS_MAX:
-                cache[rows] = unpacker
-        return unpacker.unpack(data)
-
-    @cached_property
-    def _struct_row(self) -> str:
-        return "".join(_STRUCT_CODES[c] for c in self.columns)
+        return self._struct(rows).unpack(data)
 
     def decode(self, data: bytes) -> NDArray[np.float64]:
         """(R, width) float64 rows; CorruptPacketError when the length is not whole rows."""

@@ -459,7 +459,8 @@ def encode_packet_bytes(
         WireError: a row that cannot be encoded at its size, rows of several robots, a
             header the codec refuses, or a buffer over ``budget_bytes``.
     """
-    if batch.count and np.any(batch.sender != batch.sender[0]):
+    senders = batch.sender.tolist()  # a few rows: cheaper than an array comparison
+    if senders and senders.count(senders[0]) != len(senders):
         raise WireError("a packet carries one robot's messages; the batch has several senders")
     messages = encode_messages(batch, header.sender_id, schema, user=user)
     try:
