@@ -546,3 +546,85 @@ def test_key_files_and_environment(tmp_path: os.PathLike[str]) -> None:
     with pytest.raises(SwarmKeyError, match="not set"):
         SwarmKey.from_env("SWARMLINK_TEST_UNSET_VARIABLE", {})
     assert SwarmKey.generate() != SwarmKey.generate()
+
+
+# --- the framer against pymavlink ----------------------------------------------------------
+#
+# Framer.frame writes MAVLink 2 frames itself. What follows is its previous definition,
+# which had pymavlink build and sign a V2_EXTENSION message per part (verbatim but for
+# names): the same packets, clocks and ids must give the same bytes, frame after frame.
+
+
+class _RefFramer:
+    def __init__(self, key: SwarmKey, robot_id: int, *, component_id: int, clock) -> None:
+        sysid, link_id = ml.robot_stream(robot_id)
+        self.robot_id = robot_id
+        self._clock = clock
+        self._mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=component_id)
+        self._mav.signing.secret_key = key.secret_bytes()
+        self._mav.signing.link_id = link_id
+        self._mav.signing.sign_outgoing = True
+        self._mav.signing.timestamp = 0
+
+    def frame(self, packet: bytes) -> bytes:
+        data = bytes(packet)
+        count = ml.frame_parts(len(data))
+        signing = self._mav.signing
+        signing.timestamp = max(signing.timestamp, mavlink_timestamp(self._clock()), 1)
+        if signing.timestamp + count > (1 << 48) - 1:
+            raise FramingError("the signing timestamp would overflow its 48 bits")
+        out = bytearray()
+        for index in range(count):
+            part = data[index * PART_PAYLOAD_BYTES : (index + 1) * PART_PAYLOAD_BYTES]
+            message_type = 0x8000 | ((count - 1) << 12) | (index << 8) | len(part)
+            msg = mavlink.MAVLink_v2_extension_message(
+                0, 0, 0, message_type, part.ljust(PART_PAYLOAD_BYTES, b"\x00")
+            )
+            out += msg.pack(self._mav)  # signs and advances signing.timestamp by 1
+            self._mav.seq = (self._mav.seq + 1) % 256
+        return bytes(out)
+
+
+@SETTINGS
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(1, MAX_PACKET_BYTES),
+            st.sampled_from([0, 1, 2, 7, 0xFF, 0x100]),
+            st.floats(-1.0, 2.0),
+        ),
+        min_size=1,
+        max_size=12,
+    ),
+    robot_ids,
+    st.integers(0, 255),
+    st.sampled_from([T0, ml.MAVLINK_EPOCH_UNIX_S - 5.0, float("nan"), 1e13]),
+)
+def test_frames_are_what_pymavlink_writes(packets, robot_id, component_id, start) -> None:
+    clock, ref_clock = Clock(start), Clock(start)
+    framer = Framer(KEY, robot_id, component_id=component_id, clock=clock, check_sender=False)
+    ref = _RefFramer(KEY, robot_id, component_id=component_id, clock=ref_clock)
+    for size, fill, dt in packets:
+        # Packets ending in zero bytes (which MAVLink drops), ones, and random-ish bytes.
+        packet = bytes((fill * (i + 1) + size) & 0xFF for i in range(size))
+        if fill == 0:
+            packet = b"\x01" + bytes(size - 1)
+        try:
+            want = ref.frame(packet)
+        except FramingError as err:
+            with pytest.raises(FramingError, match=str(err)):
+                framer.frame(packet)
+        else:
+            assert framer.frame(packet) == want
+        assert framer.next_timestamp == ref._mav.signing.timestamp
+        clock.advance(dt)
+        ref_clock.advance(dt)
+
+
+def test_three_hundred_frames_wrap_the_sequence_number_as_pymavlink() -> None:
+    clock = Clock()
+    framer = Framer(KEY, 300, clock=clock)
+    ref = _RefFramer(KEY, 300, component_id=ml.DEFAULT_COMPONENT_ID, clock=clock)
+    for i in range(300):
+        packet = packet_of_size(230 if i % 3 else 600, 300, number=i)
+        assert framer.frame(packet) == ref.frame(packet)

@@ -56,6 +56,7 @@ import math
 import os
 import secrets
 import stat
+import struct
 import time
 import warnings
 from collections import Counter
@@ -113,6 +114,14 @@ _SIGNATURE_BLOCK_BYTES = 13
 _EXT_FIELD_BYTES = 5  # message_type u16 + three u8 targets
 _FULL_PAYLOAD_BYTES = 254
 _LOCAL_TYPE = 0x8000  # message_type bit 15: MAVLink's range for local experiments
+#: The frame header (magic, length, incompat and compat flags, seq, sysid, compid, the
+#: 24-bit message id as 16 + 8 bits), the V2_EXTENSION fields before its payload, the
+#: checksum, and link id + 48-bit timestamp (the first 7 bytes of "<BQ").
+_FRAME_HEAD = struct.Struct("<BBBBBBBHB")
+_MSG_ID_LOW, _MSG_ID_HIGH = MSG_ID & 0xFFFF, MSG_ID >> 16
+_EXT_FIELDS = struct.Struct("<HBBB")
+_CRC16 = struct.Struct("<H")
+_SIGN_HEAD = struct.Struct("<BQ")
 
 #: Packet bytes one V2_EXTENSION frame carries.
 PART_PAYLOAD_BYTES = 249
@@ -366,16 +375,17 @@ class Framer:
         self.key_id = key.key_id
         self._clock = clock
         self._check_sender = check_sender
-        self._mav = _mavlink.MAVLink(None, srcSystem=sysid, srcComponent=component_id)
-        self._mav.signing.secret_key = key.secret_bytes()
-        self._mav.signing.link_id = link_id
-        self._mav.signing.sign_outgoing = True
-        self._mav.signing.timestamp = 0
+        self._secret = key.secret_bytes()
+        self._sysid = sysid
+        self._link_id = link_id
+        # MAVLink's per-sender state: the sequence number and the signing timestamp.
+        self._seq = 0
+        self._timestamp = 0
 
     @property
     def next_timestamp(self) -> int:
         """Lowest signing timestamp the next frame may use (10 µs units)."""
-        return self._mav.signing.timestamp
+        return self._timestamp
 
     def frame(self, packet: bytes) -> bytes:
         """The signed transport frame of one packet (1..:data:`MAX_PACKET_BYTES` bytes)."""
@@ -397,19 +407,41 @@ class Framer:
                     f"{self.robot_id}"
                 )
         count = frame_parts(len(data))
-        signing = self._mav.signing
-        signing.timestamp = max(signing.timestamp, mavlink_timestamp(self._clock()), 1)
-        if signing.timestamp + count > _MAX_TIMESTAMP:
+        timestamp = max(self._timestamp, mavlink_timestamp(self._clock()), 1)
+        if timestamp + count > _MAX_TIMESTAMP:
+            self._timestamp = timestamp
             raise FramingError("the signing timestamp would overflow its 48 bits")
+        # What pymavlink's MAVLink_v2_extension_message(...).pack(mav) writes with signing
+        # on (a test compares the two byte for byte), without building a message object
+        # per frame: header, payload less its trailing zeros, CRC, link id + timestamp,
+        # and the first 6 bytes of SHA-256(key ‖ all of that).
+        seq, sysid, compid, link_id = self._seq, self._sysid, self.component_id, self._link_id
         out = bytearray()
         for index in range(count):
             part = data[index * PART_PAYLOAD_BYTES : (index + 1) * PART_PAYLOAD_BYTES]
             message_type = _LOCAL_TYPE | ((count - 1) << 12) | (index << 8) | len(part)
-            msg = _mavlink.MAVLink_v2_extension_message(
-                0, 0, 0, message_type, part.ljust(PART_PAYLOAD_BYTES, b"\x00")
+            # message_type's high byte is ≥ 0x80, so the stripped payload keeps ≥ 2 bytes
+            # (MAVLink 2 strips trailing zeros down to one byte at most).
+            payload = (_EXT_FIELDS.pack(message_type, 0, 0, 0) + part).rstrip(b"\x00")
+            head = _FRAME_HEAD.pack(
+                _MAGIC,
+                len(payload),
+                _IFLAG_SIGNED,
+                0,
+                seq,
+                sysid,
+                compid,
+                _MSG_ID_LOW,
+                _MSG_ID_HIGH,
             )
-            out += msg.pack(self._mav)  # signs and advances signing.timestamp by 1
-            self._mav.seq = (self._mav.seq + 1) % 256
+            signed = head + payload
+            signed += _CRC16.pack(_crc(signed[1:]))
+            signed += _SIGN_HEAD.pack(link_id, timestamp)[:7]
+            out += signed
+            out += hashlib.sha256(self._secret + signed).digest()[:6]
+            timestamp += 1
+            seq = (seq + 1) % 256
+        self._seq, self._timestamp = seq, timestamp
         return bytes(out)
 
     def __repr__(self) -> str:
