@@ -628,3 +628,10 @@ def test_three_hundred_frames_wrap_the_sequence_number_as_pymavlink() -> None:
     for i in range(300):
         packet = packet_of_size(230 if i % 3 else 600, 300, number=i)
         assert framer.frame(packet) == ref.frame(packet)
+
+
+@SETTINGS
+@given(st.binary(max_size=300))
+def test_checksum_is_pymavlinks_x25crc(data: bytes) -> None:
+    extra = bytes((mavlink.MAVLink_v2_extension_message.crc_extra,))
+    assert ml._crc(data) == mavlink.x25crc(data + extra).crc

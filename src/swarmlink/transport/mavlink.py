@@ -122,6 +122,10 @@ _MSG_ID_LOW, _MSG_ID_HIGH = MSG_ID & 0xFFFF, MSG_ID >> 16
 _EXT_FIELDS = struct.Struct("<HBBB")
 _CRC16 = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
+#: sysid, compid and the 24-bit message id (header bytes 5–9); the checksum, link id
+#: and 48-bit timestamp (as 32 + 16 bits) that follow the payload.
+_FRAME_IDS = struct.Struct("<BBHB")
+_FRAME_TRAILER = struct.Struct("<HBIH")
 
 #: Packet bytes one V2_EXTENSION frame carries.
 PART_PAYLOAD_BYTES = 249
@@ -547,8 +551,17 @@ class _Refused(Exception):
         self.detail = detail
 
 
+#: The CRC-16/MCRF4XX function pymavlink's x25crc runs when fastcrc is installed (None
+#: otherwise): called directly, without x25crc's object and type checks (~1.5 µs).
+_MCRF4XX = getattr(_mavlink, "mcrf4xx", None)
+_CRC_EXTRA_BYTE = bytes((_CRC_EXTRA,))
+
+
 def _crc(data: bytes) -> int:
-    return _mavlink.x25crc(data + bytes((_CRC_EXTRA,))).crc
+    """MAVLink's checksum of ``data`` (header[1:] + payload) with V2_EXTENSION's CRC_EXTRA."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(data + _CRC_EXTRA_BYTE, 0xFFFF)
+    return _mavlink.x25crc(data + _CRC_EXTRA_BYTE).crc
 
 
 class Verifier:
@@ -648,7 +661,7 @@ class Verifier:
                 raise _Refused(Reject.BAD_PAYLOAD, f"part {i} of {count} is not full")
         if len(parts) != count:
             raise _Refused(Reject.BAD_PAYLOAD, f"{len(parts)} of {count} parts")
-        packet = b"".join(p.data for p in parts)
+        packet = first.data if count == 1 else b"".join(p.data for p in parts)
         sender = (first.link_id << 8) | first.sysid
         if self._check_sender:
             claimed = int.from_bytes(packet[:2], "big") if len(packet) >= 2 else None
@@ -690,18 +703,21 @@ class Verifier:
             raise _Refused(Reject.MALFORMED, f"unknown incompat flags 0x{incompat:02x}")
         if not incompat & _IFLAG_SIGNED:
             raise _Refused(Reject.UNSIGNED, "MAVLink frame without signature")
-        end = pos + _HEADER_BYTES + plen + _CRC_BYTES + _SIGNATURE_BLOCK_BYTES
+        crc_at = pos + _HEADER_BYTES + plen
+        sig_at = crc_at + _CRC_BYTES
+        end = sig_at + _SIGNATURE_BLOCK_BYTES
         if end > len(data):
             raise _Refused(
                 Reject.MALFORMED, f"truncated: frame at offset {pos} needs {end - pos} bytes"
             )
-        msgid = int.from_bytes(data[pos + 7 : pos + 10], "little")
+        # The whole frame is there: its fields in two struct calls, not byte by byte.
+        sysid, compid, msg_low, msg_high = _FRAME_IDS.unpack_from(data, pos + 5)
+        msgid = msg_low | (msg_high << 16)
         if msgid != MSG_ID:
             raise _Refused(Reject.WRONG_MESSAGE, f"message id {msgid}, expected {MSG_ID}")
-        crc_at = pos + _HEADER_BYTES + plen
-        if _crc(data[pos + 1 : crc_at]) != int.from_bytes(data[crc_at : crc_at + 2], "little"):
+        crc, link_id, stamp_low, stamp_high = _FRAME_TRAILER.unpack_from(data, crc_at)
+        if _crc(data[pos + 1 : crc_at]) != crc:
             raise _Refused(Reject.BAD_CRC, f"checksum mismatch in frame at offset {pos}")
-        sig_at = crc_at + _CRC_BYTES
         expected = hashlib.sha256(self._secret + data[pos : sig_at + 7]).digest()[:6]
         if not hmac.compare_digest(expected, data[sig_at + 7 : end]):
             raise _Refused(Reject.BAD_SIGNATURE, f"signature mismatch in frame at offset {pos}")
@@ -709,7 +725,7 @@ class Verifier:
         if plen > _FULL_PAYLOAD_BYTES or plen < 1:
             raise _Refused(Reject.BAD_PAYLOAD, f"payload of {plen} bytes")
         body = data[pos + _HEADER_BYTES : crc_at].ljust(_FULL_PAYLOAD_BYTES, b"\x00")
-        message_type = int.from_bytes(body[:2], "little")
+        message_type = body[0] | (body[1] << 8)
         length, index = message_type & 0xFF, (message_type >> 8) & 0xF
         count = ((message_type >> 12) & 0x7) + 1
         if body[2:5] != b"\x00\x00\x00":
@@ -720,19 +736,12 @@ class Verifier:
             or index >= count
         ):
             raise _Refused(Reject.BAD_PAYLOAD, f"message_type 0x{message_type:04x}")
-        packet_part = body[_EXT_FIELD_BYTES : _EXT_FIELD_BYTES + length]
-        if any(body[_EXT_FIELD_BYTES + length :]):
+        after = _EXT_FIELD_BYTES + length
+        padding = body[after:]
+        if padding.count(0) != len(padding):  # (bytes.count is C; any() iterates)
             raise _Refused(Reject.BAD_PAYLOAD, "non-zero bytes after the part")
-        part = _Part(
-            sysid=data[pos + 5],
-            compid=data[pos + 6],
-            link_id=data[sig_at],
-            timestamp=int.from_bytes(data[sig_at + 1 : sig_at + 7], "little"),
-            length=length,
-            index=index,
-            count=count,
-            data=packet_part,
-        )
+        timestamp = stamp_low | (stamp_high << 32)
+        part = _Part(sysid, compid, link_id, timestamp, length, index, count, body[5:after])
         return part, end
 
     def __repr__(self) -> str:
