@@ -134,3 +134,111 @@ def test_points_in_polygon_matches_delaunay_for_convex_hulls(seed):
     np.testing.assert_array_equal(geo.points_in_polygon(probes, hull), oracle)
     # Orientation does not matter.
     np.testing.assert_array_equal(geo.points_in_polygon(probes, hull[::-1]), oracle)
+
+
+# --- the conversions against their previous definitions ------------------------------
+#
+# north_east_m / local_to_geodetic keep float origins as Python floats and remember
+# cos(origin latitude); geodetic_to_enu / enu_to_geodetic fill their output without
+# np.stack. The previous code, verbatim but for names, is the oracle: same bits.
+
+
+def _ref_north_east_m(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg):
+    lat = np.asarray(lat_deg, dtype=np.float64)
+    lon = np.asarray(lon_deg, dtype=np.float64)
+    lat0 = np.asarray(origin_lat_deg, dtype=np.float64)
+    lon0 = np.asarray(origin_lon_deg, dtype=np.float64)
+    north = geo.EARTH_RADIUS_M * np.radians(lat - lat0)
+    east = geo.EARTH_RADIUS_M * np.radians(geo._wrap_degrees(lon - lon0)) * np.cos(np.radians(lat0))
+    return north, east
+
+
+def _ref_local_to_geodetic(north_m, east_m, origin_lat_deg, origin_lon_deg):
+    lat0 = np.asarray(origin_lat_deg, dtype=np.float64)
+    lon0 = np.asarray(origin_lon_deg, dtype=np.float64)
+    cos0 = np.cos(np.radians(lat0))
+    if np.any(np.abs(cos0) < 1e-12):
+        raise ValueError("origin latitude must not be a pole (±90°)")
+    lat = lat0 + np.degrees(np.asarray(north_m, dtype=np.float64) / geo.EARTH_RADIUS_M)
+    lon = lon0 + np.degrees(np.asarray(east_m, dtype=np.float64) / (geo.EARTH_RADIUS_M * cos0))
+    return lat, geo._wrap_degrees(lon)
+
+
+def _ref_geodetic_to_enu(geodetic, origin_lat_deg, origin_lon_deg, origin_alt_m=0.0):
+    arr = np.asarray(geodetic, dtype=np.float64)
+    if arr.shape[-1] not in (2, 3):
+        raise ValueError(f"geodetic must end in 2 (lat, lon) or 3 (+alt) columns, got {arr.shape}")
+    north, east = _ref_north_east_m(arr[..., 0], arr[..., 1], origin_lat_deg, origin_lon_deg)
+    cols = [east, north]
+    if arr.shape[-1] == 3:
+        cols.append(arr[..., 2] - origin_alt_m)
+    return np.stack(cols, axis=-1)
+
+
+def _ref_enu_to_geodetic(enu_m, origin_lat_deg, origin_lon_deg, origin_alt_m=0.0):
+    arr = np.asarray(enu_m, dtype=np.float64)
+    if arr.shape[-1] not in (2, 3):
+        raise ValueError(f"enu_m must end in 2 (east, north) or 3 (+up) columns, got {arr.shape}")
+    lat, lon = _ref_local_to_geodetic(arr[..., 1], arr[..., 0], origin_lat_deg, origin_lon_deg)
+    up = arr[..., 2] if arr.shape[-1] == 3 else np.zeros_like(lat)
+    return np.stack([lat, lon, up + origin_alt_m], axis=-1)
+
+
+def _geo_outcome(fn, *args):
+    try:
+        out = fn(*args)
+    except ValueError as err:
+        return str(err)
+    outs = out if isinstance(out, tuple) else (out,)
+    return [(np.asarray(o).dtype.str, np.shape(o), np.asarray(o).tobytes()) for o in outs]
+
+
+_LATS = st.floats(-90, 90) | st.sampled_from([90.0, -90.0, 0.0, -0.0])
+_LONS = st.floats(-180, 180) | st.sampled_from([180.0, -180.0, 179.999999])
+_ANY = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 4),
+    st.integers(2, 4),
+    st.data(),
+    _LATS,
+    _LONS | _ANY,
+    st.floats(-100, 100),
+    st.booleans(),
+)
+def test_conversions_are_the_previous_ones_bit_for_bit(n, cols, data, lat0, lon0, alt0, arr0):
+    pts = np.array(
+        [
+            [data.draw(_LATS | _ANY), data.draw(_LONS | _ANY), data.draw(_ANY)][:cols]
+            + [0.0] * max(cols - 3, 0)
+            for _ in range(n)
+        ],
+        dtype=np.float64,
+    ).reshape(n, cols)
+    one = pts[0] if n else np.array([29.0, -13.0, 5.0][:cols] + [0.0] * max(cols - 3, 0))
+    origins = (np.float64(lat0), lon0) if arr0 else (lat0, lon0)
+    for arr in (pts, one):
+        for new, ref in (
+            (geo.geodetic_to_enu, _ref_geodetic_to_enu),
+            (geo.enu_to_geodetic, _ref_enu_to_geodetic),
+        ):
+            assert _geo_outcome(new, arr, *origins, alt0) == _geo_outcome(ref, arr, *origins, alt0)
+        if cols >= 2:
+            a, b = arr[..., 0], arr[..., 1]
+            assert _geo_outcome(geo.north_east_m, a, b, *origins) == _geo_outcome(
+                _ref_north_east_m, a, b, *origins
+            )
+            assert _geo_outcome(geo.local_to_geodetic, a, b, *origins) == _geo_outcome(
+                _ref_local_to_geodetic, a, b, *origins
+            )
+    # Origins as arrays (broadcasting) go through the same arithmetic.
+    if n:
+        lat_arr, lon_arr = pts[:, 0], np.full(n, lon0)
+        assert _geo_outcome(geo.north_east_m, pts[:, 0], pts[:, 1], lat_arr, lon_arr) == (
+            _geo_outcome(_ref_north_east_m, pts[:, 0], pts[:, 1], lat_arr, lon_arr)
+        )
+        assert _geo_outcome(geo.local_to_geodetic, pts[:, 0], pts[:, 1], lat_arr, lon_arr) == (
+            _geo_outcome(_ref_local_to_geodetic, pts[:, 0], pts[:, 1], lat_arr, lon_arr)
+        )

@@ -49,11 +49,42 @@ def north_east_m(
     """
     lat = np.asarray(lat_deg, dtype=np.float64)
     lon = np.asarray(lon_deg, dtype=np.float64)
-    lat0 = np.asarray(origin_lat_deg, dtype=np.float64)
-    lon0 = np.asarray(origin_lon_deg, dtype=np.float64)
+    # A float origin stays a Python float: the same float64 subtraction, without a 0-d
+    # array operand (which costs numpy ~0.4 µs more per operation).
+    lat0 = origin_lat_deg if type(origin_lat_deg) is float else np.asarray(origin_lat_deg, float)
+    lon0 = origin_lon_deg if type(origin_lon_deg) is float else np.asarray(origin_lon_deg, float)
     north = EARTH_RADIUS_M * np.radians(lat - lat0)
-    east = EARTH_RADIUS_M * np.radians(_wrap_degrees(lon - lon0)) * np.cos(np.radians(lat0))
+    east = EARTH_RADIUS_M * np.radians(_wrap_degrees(lon - lon0)) * _cos_deg(origin_lat_deg)
     return north, east
+
+
+#: cos(origin latitude) of the last few scalar origins: a robot process converts every
+#: received GPS fix against one origin, and np.radians + np.cos on a scalar cost ~1.5 µs.
+_COS_OF_ORIGIN: dict[float, np.float64] = {}
+
+
+def _cos_deg(lat_deg: ArrayLike) -> NDArray[np.float64] | np.float64:
+    """``np.cos(np.radians(lat_deg))`` (remembered for float latitudes)."""
+    if type(lat_deg) is not float:
+        return np.cos(np.radians(np.asarray(lat_deg, dtype=np.float64)))
+    cos0 = _COS_OF_ORIGIN.get(lat_deg)
+    if cos0 is None:
+        if len(_COS_OF_ORIGIN) >= 64:
+            _COS_OF_ORIGIN.clear()
+        cos0 = _COS_OF_ORIGIN[lat_deg] = np.cos(np.radians(np.asarray(lat_deg)))
+    return cos0
+
+
+def _stack_last(cols: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """``np.stack(cols, axis=-1)``, written into one array (np.stack's Python-level
+    checks cost more than the conversion of a few points)."""
+    shape = np.shape(cols[0])
+    if any(np.shape(c) != shape for c in cols):
+        return np.stack(cols, axis=-1)  # its error for arrays of different shapes
+    out = np.empty((*shape, len(cols)))
+    for i, c in enumerate(cols):
+        out[..., i] = c
+    return out
 
 
 def local_to_geodetic(
@@ -67,10 +98,10 @@ def local_to_geodetic(
     Exact inverse of :func:`north_east_m`. Raises ``ValueError`` at a pole origin, where
     east offsets have no longitude.
     """
-    lat0 = np.asarray(origin_lat_deg, dtype=np.float64)
-    lon0 = np.asarray(origin_lon_deg, dtype=np.float64)
-    cos0 = np.cos(np.radians(lat0))
-    if np.any(np.abs(cos0) < 1e-12):
+    lat0 = origin_lat_deg if type(origin_lat_deg) is float else np.asarray(origin_lat_deg, float)
+    lon0 = origin_lon_deg if type(origin_lon_deg) is float else np.asarray(origin_lon_deg, float)
+    cos0 = _cos_deg(origin_lat_deg)
+    if (abs(cos0) < 1e-12) if np.ndim(cos0) == 0 else np.any(np.abs(cos0) < 1e-12):
         raise ValueError("origin latitude must not be a pole (±90°)")
     lat = lat0 + np.degrees(np.asarray(north_m, dtype=np.float64) / EARTH_RADIUS_M)
     lon = lon0 + np.degrees(np.asarray(east_m, dtype=np.float64) / (EARTH_RADIUS_M * cos0))
@@ -88,7 +119,7 @@ def geodetic_to_enu(
     cols = [east, north]
     if arr.shape[-1] == 3:
         cols.append(arr[..., 2] - origin_alt_m)
-    return np.stack(cols, axis=-1)
+    return _stack_last(cols)
 
 
 def enu_to_geodetic(
@@ -103,7 +134,7 @@ def enu_to_geodetic(
         raise ValueError(f"enu_m must end in 2 (east, north) or 3 (+up) columns, got {arr.shape}")
     lat, lon = local_to_geodetic(arr[..., 1], arr[..., 0], origin_lat_deg, origin_lon_deg)
     up = arr[..., 2] if arr.shape[-1] == 3 else np.zeros_like(lat)
-    return np.stack([lat, lon, up + origin_alt_m], axis=-1)
+    return _stack_last([lat, lon, up + origin_alt_m])
 
 
 def range_azimuth(
