@@ -642,7 +642,8 @@ def decode_packet_bytes(
     """
     header, messages = codec._decode_packet_parts(data)
     sender_id = header.sender_id
-    _known((sender_id,), id_to_index, "the header")
+    if sender_id not in id_to_index:
+        _known((sender_id,), id_to_index, "the header")  # raises UnknownRobotError
     sender = int(id_to_index[sender_id])
     n = len(messages)
     # The integer columns, one list each (one array call for all of them at the end).
@@ -651,8 +652,10 @@ def decode_packet_bytes(
     user: list[tuple[str, BuzzValue]] = []
     width = 0
     pad = 3 * schema.chunk_size
+    classified = schema._classified
     for topic, value, size in messages:
-        kind, origin = schema._classify_cached(topic)
+        # (The cache's dict first: a receiver sees the same few topics every step.)
+        kind, origin = classified.get(topic) or schema._classify_cached(topic)
         if origin is None:
             origin = sender_id
         else:
@@ -684,14 +687,8 @@ def decode_packet_bytes(
     cols = np.array(
         [sender] * n + kinds + origins + epochs + counts + sizes + [-1] * n, dtype=np.int64
     ).reshape(7, n)
-    batch = MessageBatch(
-        sender=cols[0],
-        kind=cols[1],
-        origin=cols[2],
-        epoch=cols[3],
-        values=values,
-        n_values=cols[4],
-        size=cols[5],
-        ref=cols[6],
+    # (_gathered: MessageBatch's own positional constructor, ~0.7 µs less than keywords.)
+    batch = MessageBatch._gathered(
+        values, None, cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6]
     )
     return DecodedPacket(header, batch, tuple(user))
