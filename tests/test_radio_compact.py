@@ -433,3 +433,17 @@ def test_quantize_encode_and_checks_are_the_previous_ones(layout, draw):
             vals[:, col],
         )
         assert got == want
+
+
+def test_a_used_layout_still_pickles_and_copies():
+    # Layouts travel with engines and schemas to other processes: what encode/decode
+    # compile for themselves (structs) must not become part of the layout's state.
+    import copy
+    import pickle
+
+    data = POSITION.encode([[3, 70000, 1.5, -2.0]])
+    POSITION.decode(data)
+    POSITION.quantize([[3, 1, 0.1, 0.2]])
+    for other in (pickle.loads(pickle.dumps(POSITION)), copy.deepcopy(POSITION)):
+        assert other == POSITION
+        np.testing.assert_array_equal(other.decode(data), POSITION.decode(data))

@@ -42,9 +42,17 @@ __all__ = ["RecordLayout", "float32_layout", "unwrap_u16"]
 _KINDS = {"u2": 2, "u4": 4, "i2": 2, "f4": 4}
 #: The struct codes of the column kinds (big-endian, as the numpy codes).
 _STRUCT_CODES = {"u2": "H", "u4": "I", "i2": "h", "f4": "f"}
-#: Row counts whose compiled struct a layout keeps (a packet holds a few dozen rows;
-#: longer payloads get a struct each time rather than growing the cache).
-_STRUCTS_MAX = 256
+
+
+@lru_cache(maxsize=512)
+def _rows_struct(row_format: str, rows: int) -> struct.Struct:
+    """The compiled struct of ``rows`` rows of ``row_format`` (struct codes of one row).
+
+    A process sends and receives the same few layouts and row counts every step. Kept
+    here, not on the layout: a Struct cannot be pickled, and layouts travel with
+    engines and schemas to other processes.
+    """
+    return struct.Struct(">" + row_format * rows)
 
 
 @dataclass(frozen=True)
@@ -269,21 +277,9 @@ class RecordLayout:
                 ]
             return packer.pack(*flat)
 
-    @cached_property
-    def _row_structs(self) -> dict[int, struct.Struct]:
-        # rows -> the compiled struct of that many rows: a process sends and receives
-        # the same few row counts every step.
-        return {}
-
     def _struct(self, rows: int) -> struct.Struct:
-        """The big-endian struct of ``rows`` rows (cached for up to _STRUCTS_MAX counts)."""
-        cache = self._row_structs
-        packer = cache.get(rows)
-        if packer is None:
-            packer = struct.Struct(">" + self._struct_row * rows)
-            if len(cache) < _STRUCTS_MAX:
-                cache[rows] = packer
-        return packer
+        """The big-endian struct of ``rows`` rows of this layout."""
+        return _rows_struct(self._struct_row, rows)
 
     @cached_property
     def _struct_row(self) -> str:
