@@ -56,6 +56,7 @@ import math
 import os
 import secrets
 import stat
+import struct
 import time
 import warnings
 from collections import Counter
@@ -113,6 +114,18 @@ _SIGNATURE_BLOCK_BYTES = 13
 _EXT_FIELD_BYTES = 5  # message_type u16 + three u8 targets
 _FULL_PAYLOAD_BYTES = 254
 _LOCAL_TYPE = 0x8000  # message_type bit 15: MAVLink's range for local experiments
+#: The frame header (magic, length, incompat and compat flags, seq, sysid, compid, the
+#: 24-bit message id as 16 + 8 bits), the V2_EXTENSION fields before its payload, the
+#: checksum, and link id + 48-bit timestamp (the first 7 bytes of "<BQ").
+_FRAME_HEAD = struct.Struct("<BBBBBBBHB")
+_MSG_ID_LOW, _MSG_ID_HIGH = MSG_ID & 0xFFFF, MSG_ID >> 16
+_EXT_FIELDS = struct.Struct("<HBBB")
+_CRC16 = struct.Struct("<H")
+_SIGN_HEAD = struct.Struct("<BQ")
+#: sysid, compid and the 24-bit message id (header bytes 5–9); the checksum, link id
+#: and 48-bit timestamp (as 32 + 16 bits) that follow the payload.
+_FRAME_IDS = struct.Struct("<BBHB")
+_FRAME_TRAILER = struct.Struct("<HBIH")
 
 #: Packet bytes one V2_EXTENSION frame carries.
 PART_PAYLOAD_BYTES = 249
@@ -366,16 +379,17 @@ class Framer:
         self.key_id = key.key_id
         self._clock = clock
         self._check_sender = check_sender
-        self._mav = _mavlink.MAVLink(None, srcSystem=sysid, srcComponent=component_id)
-        self._mav.signing.secret_key = key.secret_bytes()
-        self._mav.signing.link_id = link_id
-        self._mav.signing.sign_outgoing = True
-        self._mav.signing.timestamp = 0
+        self._secret = key.secret_bytes()
+        self._sysid = sysid
+        self._link_id = link_id
+        # MAVLink's per-sender state: the sequence number and the signing timestamp.
+        self._seq = 0
+        self._timestamp = 0
 
     @property
     def next_timestamp(self) -> int:
         """Lowest signing timestamp the next frame may use (10 µs units)."""
-        return self._mav.signing.timestamp
+        return self._timestamp
 
     def frame(self, packet: bytes) -> bytes:
         """The signed transport frame of one packet (1..:data:`MAX_PACKET_BYTES` bytes)."""
@@ -397,19 +411,41 @@ class Framer:
                     f"{self.robot_id}"
                 )
         count = frame_parts(len(data))
-        signing = self._mav.signing
-        signing.timestamp = max(signing.timestamp, mavlink_timestamp(self._clock()), 1)
-        if signing.timestamp + count > _MAX_TIMESTAMP:
+        timestamp = max(self._timestamp, mavlink_timestamp(self._clock()), 1)
+        if timestamp + count > _MAX_TIMESTAMP:
+            self._timestamp = timestamp
             raise FramingError("the signing timestamp would overflow its 48 bits")
+        # What pymavlink's MAVLink_v2_extension_message(...).pack(mav) writes with signing
+        # on (a test compares the two byte for byte), without building a message object
+        # per frame: header, payload less its trailing zeros, CRC, link id + timestamp,
+        # and the first 6 bytes of SHA-256(key ‖ all of that).
+        seq, sysid, compid, link_id = self._seq, self._sysid, self.component_id, self._link_id
         out = bytearray()
         for index in range(count):
             part = data[index * PART_PAYLOAD_BYTES : (index + 1) * PART_PAYLOAD_BYTES]
             message_type = _LOCAL_TYPE | ((count - 1) << 12) | (index << 8) | len(part)
-            msg = _mavlink.MAVLink_v2_extension_message(
-                0, 0, 0, message_type, part.ljust(PART_PAYLOAD_BYTES, b"\x00")
+            # message_type's high byte is ≥ 0x80, so the stripped payload keeps ≥ 2 bytes
+            # (MAVLink 2 strips trailing zeros down to one byte at most).
+            payload = (_EXT_FIELDS.pack(message_type, 0, 0, 0) + part).rstrip(b"\x00")
+            head = _FRAME_HEAD.pack(
+                _MAGIC,
+                len(payload),
+                _IFLAG_SIGNED,
+                0,
+                seq,
+                sysid,
+                compid,
+                _MSG_ID_LOW,
+                _MSG_ID_HIGH,
             )
-            out += msg.pack(self._mav)  # signs and advances signing.timestamp by 1
-            self._mav.seq = (self._mav.seq + 1) % 256
+            signed = head + payload
+            signed += _CRC16.pack(_crc(signed[1:]))
+            signed += _SIGN_HEAD.pack(link_id, timestamp)[:7]
+            out += signed
+            out += hashlib.sha256(self._secret + signed).digest()[:6]
+            timestamp += 1
+            seq = (seq + 1) % 256
+        self._seq, self._timestamp = seq, timestamp
         return bytes(out)
 
     def __repr__(self) -> str:
@@ -515,8 +551,17 @@ class _Refused(Exception):
         self.detail = detail
 
 
+#: The CRC-16/MCRF4XX function pymavlink's x25crc runs when fastcrc is installed (None
+#: otherwise): called directly, without x25crc's object and type checks (~1.5 µs).
+_MCRF4XX = getattr(_mavlink, "mcrf4xx", None)
+_CRC_EXTRA_BYTE = bytes((_CRC_EXTRA,))
+
+
 def _crc(data: bytes) -> int:
-    return _mavlink.x25crc(data + bytes((_CRC_EXTRA,))).crc
+    """MAVLink's checksum of ``data`` (header[1:] + payload) with V2_EXTENSION's CRC_EXTRA."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(data + _CRC_EXTRA_BYTE, 0xFFFF)
+    return _mavlink.x25crc(data + _CRC_EXTRA_BYTE).crc
 
 
 class Verifier:
@@ -616,7 +661,7 @@ class Verifier:
                 raise _Refused(Reject.BAD_PAYLOAD, f"part {i} of {count} is not full")
         if len(parts) != count:
             raise _Refused(Reject.BAD_PAYLOAD, f"{len(parts)} of {count} parts")
-        packet = b"".join(p.data for p in parts)
+        packet = first.data if count == 1 else b"".join(p.data for p in parts)
         sender = (first.link_id << 8) | first.sysid
         if self._check_sender:
             claimed = int.from_bytes(packet[:2], "big") if len(packet) >= 2 else None
@@ -658,18 +703,21 @@ class Verifier:
             raise _Refused(Reject.MALFORMED, f"unknown incompat flags 0x{incompat:02x}")
         if not incompat & _IFLAG_SIGNED:
             raise _Refused(Reject.UNSIGNED, "MAVLink frame without signature")
-        end = pos + _HEADER_BYTES + plen + _CRC_BYTES + _SIGNATURE_BLOCK_BYTES
+        crc_at = pos + _HEADER_BYTES + plen
+        sig_at = crc_at + _CRC_BYTES
+        end = sig_at + _SIGNATURE_BLOCK_BYTES
         if end > len(data):
             raise _Refused(
                 Reject.MALFORMED, f"truncated: frame at offset {pos} needs {end - pos} bytes"
             )
-        msgid = int.from_bytes(data[pos + 7 : pos + 10], "little")
+        # The whole frame is there: its fields in two struct calls, not byte by byte.
+        sysid, compid, msg_low, msg_high = _FRAME_IDS.unpack_from(data, pos + 5)
+        msgid = msg_low | (msg_high << 16)
         if msgid != MSG_ID:
             raise _Refused(Reject.WRONG_MESSAGE, f"message id {msgid}, expected {MSG_ID}")
-        crc_at = pos + _HEADER_BYTES + plen
-        if _crc(data[pos + 1 : crc_at]) != int.from_bytes(data[crc_at : crc_at + 2], "little"):
+        crc, link_id, stamp_low, stamp_high = _FRAME_TRAILER.unpack_from(data, crc_at)
+        if _crc(data[pos + 1 : crc_at]) != crc:
             raise _Refused(Reject.BAD_CRC, f"checksum mismatch in frame at offset {pos}")
-        sig_at = crc_at + _CRC_BYTES
         expected = hashlib.sha256(self._secret + data[pos : sig_at + 7]).digest()[:6]
         if not hmac.compare_digest(expected, data[sig_at + 7 : end]):
             raise _Refused(Reject.BAD_SIGNATURE, f"signature mismatch in frame at offset {pos}")
@@ -677,7 +725,7 @@ class Verifier:
         if plen > _FULL_PAYLOAD_BYTES or plen < 1:
             raise _Refused(Reject.BAD_PAYLOAD, f"payload of {plen} bytes")
         body = data[pos + _HEADER_BYTES : crc_at].ljust(_FULL_PAYLOAD_BYTES, b"\x00")
-        message_type = int.from_bytes(body[:2], "little")
+        message_type = body[0] | (body[1] << 8)
         length, index = message_type & 0xFF, (message_type >> 8) & 0xF
         count = ((message_type >> 12) & 0x7) + 1
         if body[2:5] != b"\x00\x00\x00":
@@ -688,19 +736,12 @@ class Verifier:
             or index >= count
         ):
             raise _Refused(Reject.BAD_PAYLOAD, f"message_type 0x{message_type:04x}")
-        packet_part = body[_EXT_FIELD_BYTES : _EXT_FIELD_BYTES + length]
-        if any(body[_EXT_FIELD_BYTES + length :]):
+        after = _EXT_FIELD_BYTES + length
+        padding = body[after:]
+        if padding.count(0) != len(padding):  # (bytes.count is C; any() iterates)
             raise _Refused(Reject.BAD_PAYLOAD, "non-zero bytes after the part")
-        part = _Part(
-            sysid=data[pos + 5],
-            compid=data[pos + 6],
-            link_id=data[sig_at],
-            timestamp=int.from_bytes(data[sig_at + 1 : sig_at + 7], "little"),
-            length=length,
-            index=index,
-            count=count,
-            data=packet_part,
-        )
+        timestamp = stamp_low | (stamp_high << 32)
+        part = _Part(sysid, compid, link_id, timestamp, length, index, count, body[5:after])
         return part, end
 
     def __repr__(self) -> str:
