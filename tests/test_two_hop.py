@@ -17,6 +17,7 @@ import pytest
 from swarmlink.law import robustness_control
 from swarmlink.law.two_hop import (
     TwoHopStore,
+    _build_groups,
     _build_index,
     _slot_hash,
     merge_chunks,
@@ -121,6 +122,30 @@ def _random_table(rng, n, span, own, p_out=0.2, dim=2):
     return rows[:, 0], rows[:, 1], off, in_range
 
 
+def _reference_robustness(
+    cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, dim, beta,
+    thresholds, single, unknown,
+):  # fmt: skip
+    """robustness_control on the reference cache, fed as LawProgram._robustness feeds it."""
+    n = own.size
+    relay, reported = cache.sender // span, cache.sender % span
+    key_tab = tab_rec * (1 << 32) + tab_snd
+    key_rel = cache.receiver * (1 << 32) + relay
+    pos = np.minimum(np.searchsorted(key_tab, key_rel), key_tab.size - 1)
+    keep = np.flatnonzero((key_tab[pos] == key_rel) & (cache.arrived >= step - max_age))
+    pos = pos[keep]
+    offset = np.empty((keep.size, dim))
+    offset[:, :2] = tab_off[pos, :2] + cache.values[keep]
+    if dim == 3:
+        offset[:, 2] = tab_off[pos, 2]
+    return robustness_control(
+        tab_rec[in_range], tab_snd[in_range], tab_off[in_range][:, :dim], own,
+        cache.receiver[keep], relay[keep], reported[keep], offset, n, beta=beta,
+        threshold=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
+        id_span=span,
+    )  # fmt: skip
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_robustness_from_store_equals_robustness_control(seed):
     rng = np.random.default_rng(100 + seed)
@@ -144,26 +169,51 @@ def test_robustness_from_store_equals_robustness_control(seed):
         thresholds=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
     )  # fmt: skip
 
-    # The reference, fed as LawProgram._robustness feeds it.
-    relay, reported = cache.sender // span, cache.sender % span
-    key_tab = tab_rec * (1 << 32) + tab_snd
-    key_rel = cache.receiver * (1 << 32) + relay
-    pos = np.minimum(np.searchsorted(key_tab, key_rel), key_tab.size - 1)
-    keep = np.flatnonzero((key_tab[pos] == key_rel) & (cache.arrived >= step - max_age))
-    pos = pos[keep]
-    offset = np.empty((keep.size, dim))
-    offset[:, :2] = tab_off[pos, :2] + cache.values[keep]
-    if dim == 3:
-        offset[:, 2] = tab_off[pos, 2]
-    ref = robustness_control(
-        tab_rec[in_range], tab_snd[in_range], tab_off[in_range][:, :dim], own,
-        cache.receiver[keep], relay[keep], reported[keep], offset, n, beta=beta,
-        threshold=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
-        id_span=span,
+    ref = _reference_robustness(
+        cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, dim, beta,
+        thresholds, single, unknown,
     )  # fmt: skip
     np.testing.assert_array_equal(u_r, ref.u_r)
     np.testing.assert_array_equal(nu, ref.vulnerability)
     assert np.any(u_r != 0.0)  # the case is not trivial
+
+
+@pytest.mark.parametrize("beta", [0, 1, 2, 50])
+@pytest.mark.parametrize("unknown", ["relay", "skip"])
+def test_groups_split_between_main_and_delta_add_positions_in_relay_order(beta, unknown):
+    """u_r walks main's groups merged with the delta's rows: a reported robot whose
+    relays sit partly in main, partly in the delta (new relays after a compaction),
+    only in the delta, or only in expired rows, sums its positions in relay order as
+    the reference does (offsets of very different magnitudes: the order shows)."""
+    rng = np.random.default_rng(beta + len(unknown))
+    n, span, max_age = 12, 40, 4
+    own = rng.permutation(span)[:n]
+    store = TwoHopStore.empty(span)
+    cache = NeighborCache.empty(2)
+    split = 0
+    for step in range(7):  # step 0 compacts; later steps' new keys stay in the delta
+        parts = list(_random_chunks(rng, n, span, 8, 40, nan_fraction=0.15))
+        big = rng.random(parts[4].shape) < 0.3
+        parts[4] = np.where(big, parts[4] * 1e16, parts[4])
+        parts = tuple(parts)
+        store = merge_chunks(store, *parts, step, max_age)
+        cache = _reference_merge(cache, span, *parts, step)
+        split += store.delta_key.size > 0 and store.key.size > 0
+        tab_rec, tab_snd, tab_off, in_range = _random_table(rng, n, span, own, p_out=0.1)
+        thresholds = rng.random(n) * 0.3
+        for single in (False, True):
+            u_r, nu = robustness_from_store(
+                store, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, beta=beta,
+                thresholds=thresholds, single_neighbor_vulnerable=single,
+                unknown_position=unknown,
+            )  # fmt: skip
+            ref = _reference_robustness(
+                cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, 2,
+                beta, thresholds, single, unknown,
+            )  # fmt: skip
+            np.testing.assert_array_equal(u_r, ref.u_r)
+            np.testing.assert_array_equal(nu, ref.vulnerability)
+    assert split >= 5
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -217,6 +267,39 @@ def test_main_index_finds_every_row_of_its_receiver():
             assert index[base + h] >= 0
             h = (h + 1) & mask
     assert np.sort(index[index >= 0]).tolist() == list(range(key.size))
+
+
+def _reference_groups(key, span, n_recv):
+    """numpy reference of _build_groups: runs of equal (receiver, reported)."""
+    pair = key // span
+    starts = np.flatnonzero(np.diff(pair, prepend=-1) != 0) if key.size else np.zeros(0, int)
+    receiver = pair[starts] // span
+    first = np.searchsorted(receiver, np.arange(n_recv + 1))
+    return first, np.append(starts, key.size), pair[starts] % span
+
+
+@pytest.mark.parametrize("span", [1, 2, 7, 300, 65_537, 1 << 20])
+def test_main_groups_are_the_runs_of_one_reported_robot(span):
+    rng = np.random.default_rng(span)
+    n_recv = 40
+    if span == 1:
+        key = np.arange(n_recv, dtype=np.int64)
+    else:
+        # Dense runs, ids at both ends of the span (0, span - 1) and empty receivers.
+        rec = rng.integers(0, n_recv, 4000)
+        rep = rng.choice([0, 1, span - 1, span - 2, *rng.integers(0, span, 6)], 4000) % span
+        relay = rng.choice([0, span - 1, *rng.integers(0, span, 5)], 4000) % span
+        key = np.unique((rec * span + rep) * span + relay)
+        key = key[(key // (span * span)) % 9 != 4]
+    row_start = _build_index(key, span)[0]
+    got = _build_groups(key, span, row_start)
+    want = _reference_groups(key, span, row_start.size - 1)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    empty = np.zeros(0, np.int64)
+    for a, b in zip(_build_groups(empty, span, _build_index(empty, span)[0]),
+                    _reference_groups(empty, span, 0), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
 
 
 # -- in the engine: whole runs, compiled vs reference ----------------------------------

@@ -140,6 +140,19 @@ def _slot_hash(local):  # pragma: no cover
     return (local * np.int64(-7046029254386353131)) >> 29
 
 
+@numba.njit(cache=True, inline="always")
+def _reported_of(k, lo, span, inv_span):  # pragma: no cover
+    """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
+    estimate, corrected by one step (exact: the offset is far below 2**53)."""
+    off = k - lo
+    rep = np.int64(off * inv_span)
+    if rep * span > off:
+        rep -= 1
+    elif (rep + 1) * span <= off:
+        rep += 1
+    return rep
+
+
 @numba.njit(cache=True)
 def _build_index(key, span):  # pragma: no cover
     """Main's index: ``row_start`` (n+1,) each receiver's first row; ``slot_base`` (n+1,)
@@ -179,6 +192,42 @@ def _build_index(key, span):  # pragma: no cover
     return row_start, slot_base, index
 
 
+@numba.njit(cache=True)
+def _build_groups(key, span, row_start):  # pragma: no cover
+    """Main's groups of rows by reported robot (a receiver's rows sorted by (reported,
+    relay) are runs of one reported robot): ``grp_first`` (n+1,) each receiver's first
+    group; ``grp_start`` (G+1,) each group's first main row (then ``key.size``);
+    ``grp_rep`` (G,) its reported robot. u_r walks groups, not rows (it skips the
+    groups of 1-hop neighbours and reads positions only for single-relay ones)."""
+    span2 = span * span
+    n_recv = row_start.size - 1
+    inv_span = 1.0 / span
+    grp_first = np.empty(n_recv + 1, np.int64)
+    grp_start = np.empty(key.size + 1, np.int64)
+    grp_rep = np.empty(key.size, np.int32)
+    g = 0
+    for i in range(n_recv):
+        grp_first[i] = g
+        lo = i * span2
+        end = lo  # key past the current group: the first row always opens one
+        for r in range(row_start[i], row_start[i + 1]):
+            if key[r] >= end:
+                rep = _reported_of(key[r], lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = key.size
+    return grp_first, grp_start[: g + 1].copy(), grp_rep[:g].copy()
+
+
+def _main_index(key: NDArray[np.int64], span: int) -> tuple:
+    """Main's index: :func:`_build_index`'s hash tables and :func:`_build_groups`."""
+    row_start, slot_base, index = _build_index(key, span)
+    return row_start, slot_base, index, *_build_groups(key, span, row_start)
+
+
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 
 
@@ -189,19 +238,6 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     if pool is None:
         pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="two-hop")
     return pool
-
-
-@numba.njit(cache=True, inline="always")
-def _reported_of(k, lo, span, inv_span):  # pragma: no cover
-    """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
-    estimate, corrected by one step (exact: the offset is far below 2**53)."""
-    off = k - lo
-    rep = np.int64(off * inv_span)
-    if rep * span > off:
-        rep -= 1
-    elif (rep + 1) * span <= off:
-        rep += 1
-    return rep
 
 
 @numba.njit(cache=True, nogil=True)
@@ -236,6 +272,9 @@ def _advance_receivers(
     row_start,
     slot_base,
     index,
+    grp_first,
+    grp_start,
+    grp_rep,
     mark,
     ins_key,
     ins_val,
@@ -262,7 +301,6 @@ def _advance_receivers(
     """
     span2 = span * span
     big = np.iinfo(np.int64).max
-    n_rows = key.size
     n_d = dkey.size
     n_msg = msg_rec.size
     n_tab = tab_rec.size
@@ -279,15 +317,15 @@ def _advance_receivers(
         hi = lo + span2
         # -- the receiver's rows: main from the index, delta by a walk (it is small).
         if i < n_index:
-            p_beg = row_start[i]
-            p_end = row_start[i + 1]
             base = slot_base[i]
             mask = slot_base[i + 1] - base - 1
+            g_beg = grp_first[i]
+            g_end = grp_first[i + 1]
         else:
-            p_beg = n_rows
-            p_end = n_rows
             base = 0
             mask = -1
+            g_beg = 0
+            g_end = 0
         d_beg = dq
         while dq < n_d and dkey[dq] < hi:
             dq += 1
@@ -383,45 +421,67 @@ def _advance_receivers(
             t += 1
         t1 = t
         me = own[i]
-        pm = p_beg
-        pd = o_beg
         n_two = 0
         n_path = 0
         qx = 0.0
         qy = 0.0
         qz = 0.0
         q_cnt = 0
-        while True:
-            km = key[pm] if pm < p_end else big
-            kd = out_key[pd] if pd < o else big
-            if km == big and kd == big:
-                break
-            rep = _reported_of(min(km, kd), lo, span, inv_span)
-            first = lo + rep * span  # key of (i, rep, relay 0)
-            end = first + span
-            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
-                while pm < p_end and key[pm] < end:
-                    pm += 1
+        # Main's groups (one per reported robot) and the new delta's rows, merged by
+        # reported robot: each group is classified from its id alone (1-hop groups are
+        # skipped unread), its relays counted from keys and ages, and positions read
+        # only when it has at most β relays (c_ik > β never needs them).
+        gm = g_beg
+        pd = o_beg
+        rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
+        while gm < g_end or rep_d != big:
+            rep_m = grp_rep[gm] if gm < g_end else big
+            if rep_m <= rep_d:
+                rep = rep_m
+                a = grp_start[gm]
+                b = grp_start[gm + 1]
+                gm += 1
+            else:
+                rep = rep_d
+                a = 0
+                b = 0
+            d0 = pd
+            if rep_d == rep:
+                end = lo + (rep + 1) * span
                 while pd < o and out_key[pd] < end:
                     pd += 1
+                rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
+            d1 = pd
+            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
                 continue
-            # One reported robot: its rows, relays ascending (main and delta merged).
+            first = lo + rep * span  # key of (i, rep, relay 0)
             c = 0
+            for pp in range(a, b):
+                c += (arrived[pp] >= cutoff) & (mark[key[pp] - first] > 0)
+            for pp in range(d0, d1):
+                c += (out_arr[pp] >= cutoff) & (mark[out_key[pp] - first] > 0)
+            if c == 0:
+                continue
+            n_two += 1
+            if c > beta:
+                continue
+            n_path += 1
+            # Its rows, relays ascending (main and delta merged): the reference's order.
+            pm = a
+            pe = d0
             cnt = 0.0
             px = 0.0
             py = 0.0
             pz = 0.0
-            while True:
-                km = key[pm] if pm < p_end and key[pm] < end else big
-                kd = out_key[pd] if pd < o and out_key[pd] < end else big
-                if km == big and kd == big:
-                    break
+            while pm < b or pe < d1:
+                km = key[pm] if pm < b else big
+                kd = out_key[pe] if pe < d1 else big
                 if km < kd:
                     kk, v0, v1, age_ok = km, val[pm, 0], val[pm, 1], arrived[pm] >= cutoff
                     pm += 1
                 else:
-                    kk, v0, v1, age_ok = kd, out_val[pd, 0], out_val[pd, 1], out_arr[pd] >= cutoff
-                    pd += 1
+                    kk, v0, v1, age_ok = kd, out_val[pe, 0], out_val[pe, 1], out_arr[pe] >= cutoff
+                    pe += 1
                 if not age_ok:
                     continue
                 e = mark[kk - first]
@@ -445,17 +505,11 @@ def _advance_receivers(
                 px += x
                 py += y
                 pz += z
-                c += 1
-            if c == 0:
-                continue
-            n_two += 1
-            if c <= beta:
-                n_path += 1
-                if cnt > 0:
-                    qx += px / cnt
-                    qy += py / cnt
-                    qz += pz / cnt
-                    q_cnt += 1
+            if cnt > 0:
+                qx += px / cnt
+                qy += py / cnt
+                qz += pz / cnt
+                q_cnt += 1
         q[0] = qx
         q[1] = qy
         q[2] = qz
@@ -567,7 +621,7 @@ def _advance(
     busiest = int(np.bincount(rec).max()) if rec.size else 0
     if store.index is None and store.key.size >= 2**31:
         raise ValueError("a 2-hop store holds at most 2**31 - 1 main rows")
-    index = store.index if store.index is not None else _build_index(store.key, span)
+    index = store.index if store.index is not None else _main_index(store.key, span)
     parts = max(1, min(int(threads), n_recv))
     cut = [n_recv * h // parts for h in range(parts + 1)]
     if table is None:
@@ -594,7 +648,7 @@ def _advance(
             store.delta_key, store.delta_values, store.delta_arrived,
             rec, relay, chunk, reported, offsets, step, cutoff, span,
             table is not None, *tab,
-            *index, np.zeros(span, np.int64),
+            *index, np.zeros(span, np.int32),
             np.empty(busiest * slots, np.int64), np.empty((busiest * slots, 2)),
             np.empty(busiest * slots, np.int64),
             *out, u_r, nu,
