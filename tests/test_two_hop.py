@@ -245,6 +245,35 @@ def test_merge_and_robustness_in_one_pass_equal_the_two_calls(seed, threads):
         np.testing.assert_array_equal(a.arrived, b.arrived)
 
 
+@pytest.mark.parametrize("ahead", [1, 2, 5])
+def test_prefetching_rows_ahead_changes_nothing(monkeypatch, ahead):
+    """Prefetching (on for large stores only) is a hint: the same stores, u_r and ν."""
+    from swarmlink.law import two_hop
+
+    runs = []
+    for on in (False, True):
+        monkeypatch.setattr(two_hop, "_PREFETCH_MIN_ROWS", 0 if on else 1 << 62)
+        monkeypatch.setattr(two_hop, "_PREFETCH_AHEAD", ahead)
+        rng = np.random.default_rng(77)
+        n, span, max_age = 30, 50, 3
+        own = rng.permutation(span)[:n]
+        store = TwoHopStore.empty(span)
+        out = []
+        for step in range(14):
+            parts = _random_chunks(rng, n, span, 6, int(rng.integers(0, 200)), nan_fraction=0.05)
+            table = (*_random_table(rng, n, span, own), own)
+            store, u_r, nu = merge_chunks_and_robustness(
+                store, *parts, step, max_age, *table, beta=1, thresholds=rng.random(n),
+                threads=1 + step % 2,
+            )  # fmt: skip
+            full = store.compacted(step - max_age)
+            out.append((u_r, nu, full.key, full.values, full.arrived))
+        runs.append(out)
+    for a, b in zip(*runs, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_main_index_finds_every_row_of_its_receiver():
     rng = np.random.default_rng(11)
     span = 300
