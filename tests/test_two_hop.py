@@ -19,6 +19,8 @@ from swarmlink.law.two_hop import (
     TwoHopStore,
     _build_groups,
     _build_index,
+    _compacted_store,
+    _main_index,
     _slot_hash,
     merge_chunks,
     merge_chunks_and_robustness,
@@ -329,6 +331,58 @@ def test_main_groups_are_the_runs_of_one_reported_robot(span):
     for a, b in zip(_build_groups(empty, span, _build_index(empty, span)[0]),
                     _reference_groups(empty, span, 0), strict=True):  # fmt: skip
         np.testing.assert_array_equal(a, b)
+
+
+def _random_store(rng, span, n_recv, rows, delta_rows, steps):
+    """A main table and a disjoint delta, arrival steps in [0, steps)."""
+    span2 = span * span
+    keys = np.unique(rng.integers(0, n_recv * span2, rows + delta_rows))
+    keys = keys[(keys // span2) % 7 != 3]  # receivers without rows
+    in_delta = rng.random(keys.size) < delta_rows / max(rows + delta_rows, 1)
+    k, dk = keys[~in_delta], keys[in_delta]
+    return TwoHopStore(
+        k, rng.normal(0.0, 5.0, (k.size, 2)), rng.integers(0, steps, k.size), span,
+        dk, rng.normal(0.0, 5.0, (dk.size, 2)), rng.integers(0, steps, dk.size),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("span", [3, 50, 1 << 20])
+@pytest.mark.parametrize("expire", ["none", "few", "many", "all"])
+def test_compaction_in_place_equals_union_and_a_fresh_index(span, expire):
+    """_compacted_store (what merges call) folds the delta in over the store's own
+    buffers: its live rows are compacted()'s, its index is _main_index of its keys, and
+    expired main rows stay only while they are few (skipped when read). Repeated
+    compactions reuse and grow the buffers; arrays the store does not own are not
+    written."""
+    rng = np.random.default_rng(span + len(expire))
+    store = _random_store(rng, span, 30, 3000, 200, 100)
+    given = (store.key.copy(), store.values.copy(), store.arrived.copy())
+    cutoff = {"none": 0, "few": 1, "many": 30, "all": 100}[expire]
+    for round_ in range(4):
+        want = store.compacted(cutoff)
+        got = _compacted_store(store, cutoff)
+        live = got.arrived >= cutoff
+        np.testing.assert_array_equal(got.key[live], want.key)
+        np.testing.assert_array_equal(got.values[live], want.values)
+        np.testing.assert_array_equal(got.arrived[live], want.arrived)
+        assert live.sum() >= live.size - max(store.key.size // 64, 0)
+        assert got.delta_key.size == 0 and got.buffers is not None
+        for a, b in zip(got.index, _main_index(got.key, span), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        if round_ == 0:  # the caller's arrays: read, never written
+            for a, b in zip((store.key, store.values, store.arrived), given, strict=True):
+                np.testing.assert_array_equal(a, b)
+        # A new delta (more rows each round: the buffers grow), then compact again.
+        fresh = _random_store(rng, span, 34, 0, 400 * (round_ + 1), 100)
+        dk = np.setdiff1d(fresh.delta_key, got.key)
+        pick = np.isin(fresh.delta_key, dk)
+        store = replace(
+            got, delta_key=dk, delta_values=fresh.delta_values[pick],
+            delta_arrived=fresh.delta_arrived[pick],
+        )  # fmt: skip
+    empty = _compacted_store(TwoHopStore.empty(span), cutoff)
+    assert empty.key.size == 0 and empty.index[0].tolist() == [0]
 
 
 # -- in the engine: whole runs, compiled vs reference ----------------------------------

@@ -84,6 +84,11 @@ class TwoHopStore:
     #: main's index (:func:`_build_index`), built on first use and kept while main's keys
     #: stay (a merge changes only its values); None: not built yet.
     index: tuple | None = field(default=None, compare=False, repr=False)
+    #: the arrays main and its index are the first rows of (key, values, arrived, hash
+    #: slots, group starts, group ids), which compactions rewrite in place
+    #: (:func:`_compacted_store`); None: main's arrays came from elsewhere (the next
+    #: compaction copies them once).
+    buffers: tuple | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def empty(cls, span: int) -> TwoHopStore:
@@ -257,6 +262,205 @@ def _main_index(key: NDArray[np.int64], span: int) -> tuple:
     """Main's index: :func:`_build_index`'s hash tables and :func:`_build_groups`."""
     row_start, slot_base, index = _build_index(key, span)
     return row_start, slot_base, index, *_build_groups(key, span, row_start)
+
+
+@numba.njit(cache=True)
+def _compaction_plan(arrived, row_start, dkey, darr, cutoff, span, drop):  # pragma: no cover
+    """Sizes after folding the delta into main (its expired rows dropped; main's only
+    with ``drop``): ``row_start`` (n+1,) of the result (receivers past its last row
+    left out, as :func:`_build_index` sees a table), ``slot_base`` (n+1,) of its hash
+    tables, and how many of main's rows have expired."""
+    span2 = span * span
+    n_old = row_start.size - 1
+    n_b = dkey.size
+    n_recv = n_old
+    if n_b:
+        n_recv = max(n_recv, dkey[-1] // span2 + 1)
+    out = np.empty(n_recv + 1, np.int64)
+    m = 0
+    b = 0
+    expired = 0
+    for i in range(n_recv):
+        out[i] = m
+        if i < n_old:
+            gone = 0
+            for r in range(row_start[i], row_start[i + 1]):
+                gone += arrived[r] < cutoff
+            expired += gone
+            m += row_start[i + 1] - row_start[i] - (gone if drop else 0)
+        hi = (i + 1) * span2
+        while b < n_b and dkey[b] < hi:
+            m += darr[b] >= cutoff
+            b += 1
+    out[n_recv] = m
+    while n_recv > 0 and out[n_recv - 1] == m:
+        n_recv -= 1
+    out = out[: n_recv + 1].copy()
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = out[i + 1] - out[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    return out, slot_base, expired
+
+
+@numba.njit(cache=True)
+def _compact_in_place(
+    key,
+    val,
+    arr,
+    n_a,
+    dkey,
+    dval,
+    darr,
+    cutoff,
+    span,
+    drop,
+    row_start,
+    slot_base,
+    index,
+    grp_start,
+    grp_rep,
+):  # pragma: no cover
+    """Fold the delta into main's first ``n_a`` rows *in place*, then build the
+    result's index and groups (as :func:`_main_index`) without allocating: fresh pages
+    cost a fault each, more than the copy. Expired rows leave the delta, and main too
+    with ``drop`` (kept, they are skipped when read and leave at a later compaction).
+
+    With ``drop`` a forward pass closes the gaps from main's first expired row on;
+    then one backward merge places the delta's rows (rows after the last insertion
+    point do not move). ``row_start``/``slot_base`` from :func:`_compaction_plan` (same
+    ``drop``); the arrays hold ``row_start[-1]`` rows, ``slot_base[-1]`` slots and one
+    more group than the result has. Returns (grp_first, groups)."""
+    span2 = span * span
+    inv_span = 1.0 / span
+    n_b = dkey.size
+    n_recv = row_start.size - 1
+    m = row_start[n_recv]
+    a = n_a
+    if drop:
+        w = 0
+        while w < n_a and arr[w] >= cutoff:
+            w += 1
+        for r in range(w, n_a):
+            if arr[r] >= cutoff:
+                key[w] = key[r]
+                val[w, 0] = val[r, 0]
+                val[w, 1] = val[r, 1]
+                arr[w] = arr[r]
+                w += 1
+        a = w
+    # Backward merge: w - a is the number of delta rows still to place (>= 0).
+    w = m
+    b = n_b - 1
+    while b >= 0:
+        if darr[b] < cutoff:
+            b -= 1
+            continue
+        w -= 1
+        if a > 0 and key[a - 1] > dkey[b]:
+            a -= 1
+            key[w] = key[a]
+            val[w, 0] = val[a, 0]
+            val[w, 1] = val[a, 1]
+            arr[w] = arr[a]
+        else:
+            key[w] = dkey[b]
+            val[w, 0] = dval[b, 0]
+            val[w, 1] = dval[b, 1]
+            arr[w] = darr[b]
+            b -= 1
+    # Each receiver's hash table and groups, as _build_index and _build_groups.
+    grp_first = np.empty(n_recv + 1, np.int64)
+    g = 0
+    for i in range(n_recv):
+        lo = i * span2
+        base = slot_base[i]
+        mask = slot_base[i + 1] - base - 1
+        index[base : slot_base[i + 1]] = -1
+        grp_first[i] = g
+        end = lo
+        for r in range(row_start[i], row_start[i + 1]):
+            k = key[r]
+            h = _slot_hash(k - lo) & mask
+            while index[base + h] >= 0:
+                h = (h + 1) & mask
+            index[base + h] = r
+            if k >= end:
+                rep = _reported_of(k, lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = m
+    return grp_first, g
+
+
+def _grown(buffer: NDArray, rows: int, keep: int) -> NDArray:
+    """``buffer`` if it holds ``rows``, else a larger one (1/8 spare, so a growing
+    table reallocates rarely) with its first ``keep`` rows copied."""
+    if buffer.shape[0] >= rows:
+        return buffer
+    out = np.empty((rows + rows // 8 + 1024, *buffer.shape[1:]), buffer.dtype)
+    out[:keep] = buffer[:keep]
+    return out
+
+
+def _compacted_store(store: TwoHopStore, cutoff: int) -> TwoHopStore:
+    """The delta folded into main, with main's index, written over ``store``'s buffers
+    (a store passed to a merge is given up, as it gives up main's values). Main's
+    expired rows leave it once they are 1/64 of it (until then they are skipped: what
+    a store holds beyond its live rows never changes a result)."""
+    span = store.span
+    index = store.index if store.index is not None else _main_index(store.key, span)
+    n_a = store.key.size
+    plan = _compaction_plan(
+        store.arrived, index[0], store.delta_key, store.delta_arrived, cutoff, span, False
+    )
+    drop = plan[2] > n_a // 64
+    if drop:
+        plan = _compaction_plan(
+            store.arrived, index[0], store.delta_key, store.delta_arrived, cutoff, span, True
+        )
+    row_start, slot_base, _ = plan
+    rows = int(row_start[-1])
+    groups = int(index[5].size) + int(store.delta_key.size) + 1  # a bound
+    bufs = store.buffers
+    if bufs is None:  # main's arrays are not ours to overwrite: copied once
+        z = np.empty(0, np.int64)
+        bufs = (z, np.empty((0, 2)), z, np.empty(0, np.int32), z, np.empty(0, np.int32))
+        bufs = (*(_grown(bf, max(rows, n_a), 0) for bf in bufs[:3]), *bufs[3:])
+        bufs[0][:n_a] = store.key
+        bufs[1][:n_a] = store.values
+        bufs[2][:n_a] = store.arrived
+    kbuf, vbuf, abuf = (_grown(bf, max(rows, n_a), n_a) for bf in bufs[:3])
+    ibuf = _grown(bufs[3], int(slot_base[-1]), 0)
+    gs_buf = _grown(bufs[4], groups + 1, 0)
+    gr_buf = _grown(bufs[5], groups, 0)
+    grp_first, g = _compact_in_place(
+        kbuf, vbuf, abuf, n_a, store.delta_key, store.delta_values, store.delta_arrived,
+        cutoff, span, drop, row_start, slot_base, ibuf, gs_buf, gr_buf,
+    )  # fmt: skip
+    new_index = (
+        row_start,
+        slot_base,
+        ibuf[: slot_base[-1]],
+        grp_first,
+        gs_buf[: g + 1],
+        gr_buf[:g],
+    )
+    return TwoHopStore(
+        kbuf[:rows], vbuf[:rows], abuf[:rows], span, index=new_index,
+        buffers=(kbuf, vbuf, abuf, ibuf, gs_buf, gr_buf),
+    )  # fmt: skip
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -701,9 +905,11 @@ def _advance(
     outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
     # Copies even from one thread: views would keep the kernel's whole buffers alive.
     dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
-    new = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr, index)
+    new = TwoHopStore(
+        store.key, store.values, store.arrived, span, dkey, dval, darr, index, store.buffers
+    )
     if rec.size and (step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024):
-        new = new.compacted(cutoff)
+        new = _compacted_store(new, cutoff)
     if table is None:
         return new, None, None
     return new, u_r, nu
