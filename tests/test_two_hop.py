@@ -346,14 +346,18 @@ def _random_store(rng, span, n_recv, rows, delta_rows, steps):
     )  # fmt: skip
 
 
+@pytest.mark.parametrize("in_place", [True, False])
 @pytest.mark.parametrize("span", [3, 50, 1 << 20])
 @pytest.mark.parametrize("expire", ["none", "few", "many", "all"])
-def test_compaction_in_place_equals_union_and_a_fresh_index(span, expire):
-    """_compacted_store (what merges call) folds the delta in over the store's own
-    buffers: its live rows are compacted()'s, its index is _main_index of its keys, and
-    expired main rows stay only while they are few (skipped when read). Repeated
-    compactions reuse and grow the buffers; arrays the store does not own are not
-    written."""
+def test_compaction_in_place_equals_union_and_a_fresh_index(monkeypatch, span, expire, in_place):
+    """_compacted_store (what merges call) folds the delta in — over the store's own
+    buffers, or (small tables) into fresh arrays in one call: its live rows are
+    compacted()'s, its index is _main_index of its keys, and expired main rows stay
+    only while they are few (skipped when read). Repeated compactions reuse and grow
+    the buffers; arrays the store does not own are not written."""
+    from swarmlink.law import two_hop
+
+    monkeypatch.setattr(two_hop, "_IN_PLACE_MIN_ROWS", 0 if in_place else 1 << 62)
     rng = np.random.default_rng(span + len(expire))
     store = _random_store(rng, span, 30, 3000, 200, 100)
     given = (store.key.copy(), store.values.copy(), store.arrived.copy())
@@ -366,7 +370,7 @@ def test_compaction_in_place_equals_union_and_a_fresh_index(span, expire):
         np.testing.assert_array_equal(got.values[live], want.values)
         np.testing.assert_array_equal(got.arrived[live], want.arrived)
         assert live.sum() >= live.size - max(store.key.size // 64, 0)
-        assert got.delta_key.size == 0 and got.buffers is not None
+        assert got.delta_key.size == 0 and (got.buffers is not None) == in_place
         for a, b in zip(got.index, _main_index(got.key, span), strict=True):
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(a, b)

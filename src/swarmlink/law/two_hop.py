@@ -50,6 +50,9 @@ _COMPACT_EVERY = 10
 _PREFETCH_MIN_ROWS = 1 << 20
 #: How many receivers ahead the prefetches run.
 _PREFETCH_AHEAD = 2
+#: From this many rows a compaction writes over the store's own buffers (below, fresh
+#: arrays are as cheap and the in-place route's extra calls cost more than they save).
+_IN_PLACE_MIN_ROWS = 1 << 14
 
 
 @dataclass(frozen=True)
@@ -265,6 +268,104 @@ def _main_index(key: NDArray[np.int64], span: int) -> tuple:
 
 
 @numba.njit(cache=True)
+def _compact_indexed(key, val, arr, dkey, dval, darr, cutoff, span):  # pragma: no cover
+    """``_union`` and then :func:`_main_index` of the result, in one call (a small
+    table's compaction: a call costs more than its work). Returns the same arrays, bit
+    for bit (tested): (key, values, arrived, row_start, slot_base, index, grp_first,
+    grp_start, grp_rep)."""
+    span2 = span * span
+    inv_span = 1.0 / span
+    n_a = key.size
+    n_b = dkey.size
+    n_recv = 0
+    if n_a:
+        n_recv = key[-1] // span2 + 1
+    if n_b:
+        n_recv = max(n_recv, dkey[-1] // span2 + 1)
+    # Pass 1: each receiver's live rows, so every output has its exact size.
+    row_start = np.empty(n_recv + 1, np.int64)
+    a = 0
+    b = 0
+    m = 0
+    for i in range(n_recv):
+        row_start[i] = m
+        hi = (i + 1) * span2
+        while a < n_a and key[a] < hi:
+            m += arr[a] >= cutoff
+            a += 1
+        while b < n_b and dkey[b] < hi:
+            m += darr[b] >= cutoff
+            b += 1
+    row_start[n_recv] = m
+    # Receivers past the last live row have no entry (as _build_index sees the result).
+    while n_recv > 0 and row_start[n_recv - 1] == m:
+        n_recv -= 1
+    row_start = row_start[: n_recv + 1].copy()
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = row_start[i + 1] - row_start[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    out_key = np.empty(m, np.int64)
+    out_val = np.empty((m, 2))
+    out_arr = np.empty(m, np.int64)
+    index = np.full(total, -1, np.int32)
+    grp_first = np.empty(n_recv + 1, np.int64)
+    grp_start = np.empty(m + 1, np.int64)
+    grp_rep = np.empty(m, np.int32)
+    # Pass 2: per receiver, merge (as _union), then hash and group its rows.
+    a = 0
+    b = 0
+    m = 0
+    g = 0
+    for i in range(n_recv):
+        lo = i * span2
+        hi = lo + span2
+        while a < n_a or b < n_b:
+            take_a = a < n_a and key[a] < hi
+            take_b = b < n_b and dkey[b] < hi
+            if take_a and (not take_b or key[a] < dkey[b]):
+                if arr[a] >= cutoff:
+                    m = _put(out_key, out_val, out_arr, m, key[a], val[a, 0], val[a, 1], arr[a])
+                a += 1
+            elif take_b:
+                if darr[b] >= cutoff:
+                    m = _put(out_key, out_val, out_arr, m, dkey[b], dval[b, 0], dval[b, 1], darr[b])
+                b += 1
+            else:
+                break
+        base = slot_base[i]
+        mask = slot_base[i + 1] - base - 1
+        grp_first[i] = g
+        end = lo
+        for r in range(row_start[i], row_start[i + 1]):
+            k = out_key[r]
+            h = _slot_hash(k - lo) & mask
+            while index[base + h] >= 0:
+                h = (h + 1) & mask
+            index[base + h] = r
+            if k >= end:
+                rep = _reported_of(k, lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = m
+    return (
+        out_key, out_val, out_arr, row_start, slot_base, index,
+        grp_first, grp_start[: g + 1].copy(), grp_rep[:g].copy(),
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
 def _compaction_plan(arrived, row_start, dkey, darr, cutoff, span, drop):  # pragma: no cover
     """Sizes after folding the delta into main (its expired rows dropped; main's only
     with ``drop``): ``row_start`` (n+1,) of the result (receivers past its last row
@@ -420,8 +521,16 @@ def _compacted_store(store: TwoHopStore, cutoff: int) -> TwoHopStore:
     expired rows leave it once they are 1/64 of it (until then they are skipped: what
     a store holds beyond its live rows never changes a result)."""
     span = store.span
-    index = store.index if store.index is not None else _main_index(store.key, span)
     n_a = store.key.size
+    if n_a + store.delta_key.size < _IN_PLACE_MIN_ROWS:
+        # A small table (a node's): fresh arrays cost nothing to fault in, and fewer
+        # calls are faster.
+        key, val, arr, *index = _compact_indexed(
+            store.key, store.values, store.arrived,
+            store.delta_key, store.delta_values, store.delta_arrived, cutoff, span,
+        )  # fmt: skip
+        return TwoHopStore(key, val, arr, span, index=tuple(index))
+    index = store.index if store.index is not None else _main_index(store.key, span)
     plan = _compaction_plan(
         store.arrived, index[0], store.delta_key, store.delta_arrived, cutoff, span, False
     )
