@@ -7,17 +7,26 @@ neighbours: 300 000 rows at 1 000 robots, 30 M at 100 000), and ~12·d arrive ev
 keeps them in a table sorted by ``(receiver, reported, relay)``, and one compiled kernel
 walks the receivers in order (:func:`_advance_receivers`); per receiver it
 
-* indexes the receiver's rows by reported robot (the first row of each group of relays),
-  so each arrival finds its row by a short scan of its group and refreshes it *in
-  place* — no sort of the arrivals; keys not held go, sorted, to a small delta; rows
-  older than the age limit leave the delta at once and main when the delta is folded
-  in (every ``_COMPACT_EVERY`` steps) — nothing that did not change is copied;
-* then, on the steps that compute u_r, reads the same rows (still in cache) grouped by
-  reported robot with relays ascending, main and delta merged: exactly the order in
-  which the reference kernel :func:`swarmlink.law.robustness.robustness_control` adds
-  them, so the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines
-  both ways with loss, failures, stale reports, stochastic thresholds and the
-  single-neighbour rule).
+* finds each arrival's row through main's index (a small open-addressing hash table
+  per receiver) and refreshes it *in place* — no sort of the arrivals; keys not held
+  go, sorted, to a small delta; rows older than the age limit leave the delta at once
+  and main when the delta is folded in (every ``_COMPACT_EVERY`` steps) — nothing that
+  did not change is copied;
+* then, on the steps that compute u_r, walks the receiver's *groups* (its rows of one
+  reported robot, listed in main's index) merged with its delta rows: a group of the
+  receiver itself or of a 1-hop neighbour is skipped unread, the others' relays are
+  counted from keys and ages alone, and positions are read only for a group of at most
+  β relays, relays ascending, main and delta merged: exactly the order in which the
+  reference kernel :func:`swarmlink.law.robustness.robustness_control` adds them, so
+  the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines both ways
+  with loss, failures, stale reports, stochastic thresholds and the single-neighbour
+  rule).
+
+A compaction (:func:`_compacted_store`) folds the delta into main *in place*, over
+buffers the store owns (fresh pages for a table of 10 MB–1 GB cost more in faults than
+the merge), and builds main's index and groups in the same call. From 2**20 main rows
+(beyond what the caches keep between steps) the kernel prefetches each receiver's rows
+two receivers ahead.
 
 :func:`merge_chunks` (store only), :func:`robustness_from_store` (u_r only) and
 :func:`merge_chunks_and_robustness` (both, what the law program calls) are that one
@@ -73,8 +82,10 @@ class TwoHopStore:
         index: where each receiver's main rows are, and a hash of their keys.
 
     Ownership: a merge refreshes ``values``/``arrived`` of main *in place* (copying
-    ~d² rows per robot every step is what made the engine slow) and returns the new
-    store; the store passed in must not be used afterwards (the law program never does).
+    ~d² rows per robot every step is what made the engine slow), and a compaction of a
+    large store rewrites main's own buffers; it returns the new store, and the store
+    passed in must not be used afterwards (the law program never does). Arrays a store
+    was built with are never rewritten by a compaction (it copies them once).
     """
 
     key: NDArray[np.int64]
@@ -84,8 +95,9 @@ class TwoHopStore:
     delta_key: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     delta_values: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     delta_arrived: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    #: main's index (:func:`_build_index`), built on first use and kept while main's keys
-    #: stay (a merge changes only its values); None: not built yet.
+    #: main's index (:func:`_main_index`: hash tables and groups), built by a compaction
+    #: or on first use and kept while main's keys stay (a merge changes only its
+    #: values); None: not built yet.
     index: tuple | None = field(default=None, compare=False, repr=False)
     #: the arrays main and its index are the first rows of (key, values, arrived, hash
     #: slots, group starts, group ids), which compactions rewrite in place
@@ -639,8 +651,8 @@ def _advance_receivers(
     sort) or its delta row by bisection (the delta is small).
     Arrivals are applied in input order (of equal keys the last wins); keys neither
     table holds are sorted (stable) and merged with the receiver's unexpired delta rows
-    into ``out_*``. u_r then reads main and the new delta as one sorted sequence:
-    grouped by reported robot, relays ascending — the order in which
+    into ``out_*``. u_r then walks main's groups merged with the new delta's rows by
+    reported robot, and adds a group's positions relays ascending — the order in which
     :func:`swarmlink.law.robustness.robustness_control` adds the same numbers.
     ``mark`` is (span,) zeros (zeros again on return).
     """
