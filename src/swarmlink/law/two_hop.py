@@ -24,9 +24,9 @@ walks the receivers in order (:func:`_advance_receivers`); per receiver it
 
 A compaction (:func:`_compacted_store`) folds the delta into main *in place*, over
 buffers the store owns (fresh pages for a table of 10 MB–1 GB cost more in faults than
-the merge), and builds main's index and groups in the same call. From 2**20 main rows
-(beyond what the caches keep between steps) the kernel prefetches each receiver's rows
-two receivers ahead.
+the merge), and builds main's index and groups in the same call. From 2**16 main rows
+(beyond what a core's L2 keeps between steps) the kernel prefetches each receiver's
+rows two receivers ahead.
 
 :func:`merge_chunks` (store only), :func:`robustness_from_store` (u_r only) and
 :func:`merge_chunks_and_robustness` (both, what the law program calls) are that one
@@ -52,11 +52,11 @@ __all__ = ["TwoHopStore", "merge_chunks", "merge_chunks_and_robustness", "robust
 
 #: Fold the delta into main every this many steps (or when it passes 1/16 of main).
 _COMPACT_EVERY = 10
-#: From this many main rows (32 MiB of rows; beyond what caches keep between steps at
-#: 10 000 robots) each receiver's rows are prefetched two receivers ahead: its arrivals
-#: then find their rows without waiting on memory (−20–40 % of the pass at 10 000
-#: robots); a smaller table is still cached and the prefetches only cost (+5–10 %).
-_PREFETCH_MIN_ROWS = 1 << 20
+#: From this many main rows (2 MiB of rows: more than a core's L2 keeps between steps)
+#: each receiver's rows are prefetched two receivers ahead, so its arrivals find their
+#: rows without waiting on memory (in the engine: −4 % of the pass at 1 000 robots,
+#: −10 % at 10 000); a node's table is cached anyway.
+_PREFETCH_MIN_ROWS = 1 << 16
 #: How many receivers ahead the prefetches run.
 _PREFETCH_AHEAD = 2
 #: From this many rows a compaction writes over the store's own buffers (below, fresh
