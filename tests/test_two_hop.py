@@ -17,7 +17,10 @@ import pytest
 from swarmlink.law import robustness_control
 from swarmlink.law.two_hop import (
     TwoHopStore,
+    _build_groups,
     _build_index,
+    _compacted_store,
+    _main_index,
     _slot_hash,
     merge_chunks,
     merge_chunks_and_robustness,
@@ -121,6 +124,30 @@ def _random_table(rng, n, span, own, p_out=0.2, dim=2):
     return rows[:, 0], rows[:, 1], off, in_range
 
 
+def _reference_robustness(
+    cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, dim, beta,
+    thresholds, single, unknown,
+):  # fmt: skip
+    """robustness_control on the reference cache, fed as LawProgram._robustness feeds it."""
+    n = own.size
+    relay, reported = cache.sender // span, cache.sender % span
+    key_tab = tab_rec * (1 << 32) + tab_snd
+    key_rel = cache.receiver * (1 << 32) + relay
+    pos = np.minimum(np.searchsorted(key_tab, key_rel), key_tab.size - 1)
+    keep = np.flatnonzero((key_tab[pos] == key_rel) & (cache.arrived >= step - max_age))
+    pos = pos[keep]
+    offset = np.empty((keep.size, dim))
+    offset[:, :2] = tab_off[pos, :2] + cache.values[keep]
+    if dim == 3:
+        offset[:, 2] = tab_off[pos, 2]
+    return robustness_control(
+        tab_rec[in_range], tab_snd[in_range], tab_off[in_range][:, :dim], own,
+        cache.receiver[keep], relay[keep], reported[keep], offset, n, beta=beta,
+        threshold=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
+        id_span=span,
+    )  # fmt: skip
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_robustness_from_store_equals_robustness_control(seed):
     rng = np.random.default_rng(100 + seed)
@@ -144,26 +171,51 @@ def test_robustness_from_store_equals_robustness_control(seed):
         thresholds=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
     )  # fmt: skip
 
-    # The reference, fed as LawProgram._robustness feeds it.
-    relay, reported = cache.sender // span, cache.sender % span
-    key_tab = tab_rec * (1 << 32) + tab_snd
-    key_rel = cache.receiver * (1 << 32) + relay
-    pos = np.minimum(np.searchsorted(key_tab, key_rel), key_tab.size - 1)
-    keep = np.flatnonzero((key_tab[pos] == key_rel) & (cache.arrived >= step - max_age))
-    pos = pos[keep]
-    offset = np.empty((keep.size, dim))
-    offset[:, :2] = tab_off[pos, :2] + cache.values[keep]
-    if dim == 3:
-        offset[:, 2] = tab_off[pos, 2]
-    ref = robustness_control(
-        tab_rec[in_range], tab_snd[in_range], tab_off[in_range][:, :dim], own,
-        cache.receiver[keep], relay[keep], reported[keep], offset, n, beta=beta,
-        threshold=thresholds, single_neighbor_vulnerable=single, unknown_position=unknown,
-        id_span=span,
+    ref = _reference_robustness(
+        cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, dim, beta,
+        thresholds, single, unknown,
     )  # fmt: skip
     np.testing.assert_array_equal(u_r, ref.u_r)
     np.testing.assert_array_equal(nu, ref.vulnerability)
     assert np.any(u_r != 0.0)  # the case is not trivial
+
+
+@pytest.mark.parametrize("beta", [0, 1, 2, 50])
+@pytest.mark.parametrize("unknown", ["relay", "skip"])
+def test_groups_split_between_main_and_delta_add_positions_in_relay_order(beta, unknown):
+    """u_r walks main's groups merged with the delta's rows: a reported robot whose
+    relays sit partly in main, partly in the delta (new relays after a compaction),
+    only in the delta, or only in expired rows, sums its positions in relay order as
+    the reference does (offsets of very different magnitudes: the order shows)."""
+    rng = np.random.default_rng(beta + len(unknown))
+    n, span, max_age = 12, 40, 4
+    own = rng.permutation(span)[:n]
+    store = TwoHopStore.empty(span)
+    cache = NeighborCache.empty(2)
+    split = 0
+    for step in range(7):  # step 0 compacts; later steps' new keys stay in the delta
+        parts = list(_random_chunks(rng, n, span, 8, 40, nan_fraction=0.15))
+        big = rng.random(parts[4].shape) < 0.3
+        parts[4] = np.where(big, parts[4] * 1e16, parts[4])
+        parts = tuple(parts)
+        store = merge_chunks(store, *parts, step, max_age)
+        cache = _reference_merge(cache, span, *parts, step)
+        split += store.delta_key.size > 0 and store.key.size > 0
+        tab_rec, tab_snd, tab_off, in_range = _random_table(rng, n, span, own, p_out=0.1)
+        thresholds = rng.random(n) * 0.3
+        for single in (False, True):
+            u_r, nu = robustness_from_store(
+                store, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, beta=beta,
+                thresholds=thresholds, single_neighbor_vulnerable=single,
+                unknown_position=unknown,
+            )  # fmt: skip
+            ref = _reference_robustness(
+                cache, span, step, max_age, tab_rec, tab_snd, tab_off, in_range, own, 2,
+                beta, thresholds, single, unknown,
+            )  # fmt: skip
+            np.testing.assert_array_equal(u_r, ref.u_r)
+            np.testing.assert_array_equal(nu, ref.vulnerability)
+    assert split >= 5
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -195,6 +247,35 @@ def test_merge_and_robustness_in_one_pass_equal_the_two_calls(seed, threads):
         np.testing.assert_array_equal(a.arrived, b.arrived)
 
 
+@pytest.mark.parametrize("ahead", [1, 2, 5])
+def test_prefetching_rows_ahead_changes_nothing(monkeypatch, ahead):
+    """Prefetching (on for large stores only) is a hint: the same stores, u_r and ν."""
+    from swarmlink.law import two_hop
+
+    runs = []
+    for on in (False, True):
+        monkeypatch.setattr(two_hop, "_PREFETCH_MIN_ROWS", 0 if on else 1 << 62)
+        monkeypatch.setattr(two_hop, "_PREFETCH_AHEAD", ahead)
+        rng = np.random.default_rng(77)
+        n, span, max_age = 30, 50, 3
+        own = rng.permutation(span)[:n]
+        store = TwoHopStore.empty(span)
+        out = []
+        for step in range(14):
+            parts = _random_chunks(rng, n, span, 6, int(rng.integers(0, 200)), nan_fraction=0.05)
+            table = (*_random_table(rng, n, span, own), own)
+            store, u_r, nu = merge_chunks_and_robustness(
+                store, *parts, step, max_age, *table, beta=1, thresholds=rng.random(n),
+                threads=1 + step % 2,
+            )  # fmt: skip
+            full = store.compacted(step - max_age)
+            out.append((u_r, nu, full.key, full.values, full.arrived))
+        runs.append(out)
+    for a, b in zip(*runs, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 def test_main_index_finds_every_row_of_its_receiver():
     rng = np.random.default_rng(11)
     span = 300
@@ -217,6 +298,95 @@ def test_main_index_finds_every_row_of_its_receiver():
             assert index[base + h] >= 0
             h = (h + 1) & mask
     assert np.sort(index[index >= 0]).tolist() == list(range(key.size))
+
+
+def _reference_groups(key, span, n_recv):
+    """numpy reference of _build_groups: runs of equal (receiver, reported)."""
+    pair = key // span
+    starts = np.flatnonzero(np.diff(pair, prepend=-1) != 0) if key.size else np.zeros(0, int)
+    receiver = pair[starts] // span
+    first = np.searchsorted(receiver, np.arange(n_recv + 1))
+    return first, np.append(starts, key.size), pair[starts] % span
+
+
+@pytest.mark.parametrize("span", [1, 2, 7, 300, 65_537, 1 << 20])
+def test_main_groups_are_the_runs_of_one_reported_robot(span):
+    rng = np.random.default_rng(span)
+    n_recv = 40
+    if span == 1:
+        key = np.arange(n_recv, dtype=np.int64)
+    else:
+        # Dense runs, ids at both ends of the span (0, span - 1) and empty receivers.
+        rec = rng.integers(0, n_recv, 4000)
+        rep = rng.choice([0, 1, span - 1, span - 2, *rng.integers(0, span, 6)], 4000) % span
+        relay = rng.choice([0, span - 1, *rng.integers(0, span, 5)], 4000) % span
+        key = np.unique((rec * span + rep) * span + relay)
+        key = key[(key // (span * span)) % 9 != 4]
+    row_start = _build_index(key, span)[0]
+    got = _build_groups(key, span, row_start)
+    want = _reference_groups(key, span, row_start.size - 1)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    empty = np.zeros(0, np.int64)
+    for a, b in zip(_build_groups(empty, span, _build_index(empty, span)[0]),
+                    _reference_groups(empty, span, 0), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+
+
+def _random_store(rng, span, n_recv, rows, delta_rows, steps):
+    """A main table and a disjoint delta, arrival steps in [0, steps)."""
+    span2 = span * span
+    keys = np.unique(rng.integers(0, n_recv * span2, rows + delta_rows))
+    keys = keys[(keys // span2) % 7 != 3]  # receivers without rows
+    in_delta = rng.random(keys.size) < delta_rows / max(rows + delta_rows, 1)
+    k, dk = keys[~in_delta], keys[in_delta]
+    return TwoHopStore(
+        k, rng.normal(0.0, 5.0, (k.size, 2)), rng.integers(0, steps, k.size), span,
+        dk, rng.normal(0.0, 5.0, (dk.size, 2)), rng.integers(0, steps, dk.size),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("in_place", [True, False])
+@pytest.mark.parametrize("span", [3, 50, 1 << 20])
+@pytest.mark.parametrize("expire", ["none", "few", "many", "all"])
+def test_compaction_in_place_equals_union_and_a_fresh_index(monkeypatch, span, expire, in_place):
+    """_compacted_store (what merges call) folds the delta in — over the store's own
+    buffers, or (small tables) into fresh arrays in one call: its live rows are
+    compacted()'s, its index is _main_index of its keys, and expired main rows stay
+    only while they are few (skipped when read). Repeated compactions reuse and grow
+    the buffers; arrays the store does not own are not written."""
+    from swarmlink.law import two_hop
+
+    monkeypatch.setattr(two_hop, "_IN_PLACE_MIN_ROWS", 0 if in_place else 1 << 62)
+    rng = np.random.default_rng(span + len(expire))
+    store = _random_store(rng, span, 30, 3000, 200, 100)
+    given = (store.key.copy(), store.values.copy(), store.arrived.copy())
+    cutoff = {"none": 0, "few": 1, "many": 30, "all": 100}[expire]
+    for round_ in range(4):
+        want = store.compacted(cutoff)
+        got = _compacted_store(store, cutoff)
+        live = got.arrived >= cutoff
+        np.testing.assert_array_equal(got.key[live], want.key)
+        np.testing.assert_array_equal(got.values[live], want.values)
+        np.testing.assert_array_equal(got.arrived[live], want.arrived)
+        assert live.sum() >= live.size - max(store.key.size // 64, 0)
+        assert got.delta_key.size == 0 and (got.buffers is not None) == in_place
+        for a, b in zip(got.index, _main_index(got.key, span), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        if round_ == 0:  # the caller's arrays: read, never written
+            for a, b in zip((store.key, store.values, store.arrived), given, strict=True):
+                np.testing.assert_array_equal(a, b)
+        # A new delta (more rows each round: the buffers grow), then compact again.
+        fresh = _random_store(rng, span, 34, 0, 400 * (round_ + 1), 100)
+        dk = np.setdiff1d(fresh.delta_key, got.key)
+        pick = np.isin(fresh.delta_key, dk)
+        store = replace(
+            got, delta_key=dk, delta_values=fresh.delta_values[pick],
+            delta_arrived=fresh.delta_arrived[pick],
+        )  # fmt: skip
+    empty = _compacted_store(TwoHopStore.empty(span), cutoff)
+    assert empty.key.size == 0 and empty.index[0].tolist() == [0]
 
 
 # -- in the engine: whole runs, compiled vs reference ----------------------------------

@@ -7,17 +7,26 @@ neighbours: 300 000 rows at 1 000 robots, 30 M at 100 000), and ~12·d arrive ev
 keeps them in a table sorted by ``(receiver, reported, relay)``, and one compiled kernel
 walks the receivers in order (:func:`_advance_receivers`); per receiver it
 
-* indexes the receiver's rows by reported robot (the first row of each group of relays),
-  so each arrival finds its row by a short scan of its group and refreshes it *in
-  place* — no sort of the arrivals; keys not held go, sorted, to a small delta; rows
-  older than the age limit leave the delta at once and main when the delta is folded
-  in (every ``_COMPACT_EVERY`` steps) — nothing that did not change is copied;
-* then, on the steps that compute u_r, reads the same rows (still in cache) grouped by
-  reported robot with relays ascending, main and delta merged: exactly the order in
-  which the reference kernel :func:`swarmlink.law.robustness.robustness_control` adds
-  them, so the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines
-  both ways with loss, failures, stale reports, stochastic thresholds and the
-  single-neighbour rule).
+* finds each arrival's row through main's index (a small open-addressing hash table
+  per receiver) and refreshes it *in place* — no sort of the arrivals; keys not held
+  go, sorted, to a small delta; rows older than the age limit leave the delta at once
+  and main when the delta is folded in (every ``_COMPACT_EVERY`` steps) — nothing that
+  did not change is copied;
+* then, on the steps that compute u_r, walks the receiver's *groups* (its rows of one
+  reported robot, listed in main's index) merged with its delta rows: a group of the
+  receiver itself or of a 1-hop neighbour is skipped unread, the others' relays are
+  counted from keys and ages alone, and positions are read only for a group of at most
+  β relays, relays ascending, main and delta merged: exactly the order in which the
+  reference kernel :func:`swarmlink.law.robustness.robustness_control` adds them, so
+  the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines both ways
+  with loss, failures, stale reports, stochastic thresholds and the single-neighbour
+  rule).
+
+A compaction (:func:`_compacted_store`) folds the delta into main *in place*, over
+buffers the store owns (fresh pages for a table of 10 MB–1 GB cost more in faults than
+the merge), and builds main's index and groups in the same call. From 2**16 main rows
+(beyond what a core's L2 keeps between steps) the kernel prefetches each receiver's
+rows two receivers ahead.
 
 :func:`merge_chunks` (store only), :func:`robustness_from_store` (u_r only) and
 :func:`merge_chunks_and_robustness` (both, what the law program calls) are that one
@@ -33,12 +42,26 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 __all__ = ["TwoHopStore", "merge_chunks", "merge_chunks_and_robustness", "robustness_from_store"]
 
 #: Fold the delta into main every this many steps (or when it passes 1/16 of main).
 _COMPACT_EVERY = 10
+#: From this many main rows (2 MiB of rows: more than a core's L2 keeps between steps)
+#: each receiver's rows are prefetched two receivers ahead, so its arrivals find their
+#: rows without waiting on memory (in the engine: −4 % of the pass at 1 000 robots,
+#: −10 % at 10 000); a node's table is cached anyway.
+_PREFETCH_MIN_ROWS = 1 << 16
+#: How many receivers ahead the prefetches run.
+_PREFETCH_AHEAD = 2
+#: From this many rows a compaction writes over the store's own buffers (below, fresh
+#: arrays are as cheap and the in-place route's extra calls cost more than they save).
+_IN_PLACE_MIN_ROWS = 1 << 14
 
 
 @dataclass(frozen=True)
@@ -59,8 +82,10 @@ class TwoHopStore:
         index: where each receiver's main rows are, and a hash of their keys.
 
     Ownership: a merge refreshes ``values``/``arrived`` of main *in place* (copying
-    ~d² rows per robot every step is what made the engine slow) and returns the new
-    store; the store passed in must not be used afterwards (the law program never does).
+    ~d² rows per robot every step is what made the engine slow), and a compaction of a
+    large store rewrites main's own buffers; it returns the new store, and the store
+    passed in must not be used afterwards (the law program never does). Arrays a store
+    was built with are never rewritten by a compaction (it copies them once).
     """
 
     key: NDArray[np.int64]
@@ -70,9 +95,15 @@ class TwoHopStore:
     delta_key: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     delta_values: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     delta_arrived: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    #: main's index (:func:`_build_index`), built on first use and kept while main's keys
-    #: stay (a merge changes only its values); None: not built yet.
+    #: main's index (:func:`_main_index`: hash tables and groups), built by a compaction
+    #: or on first use and kept while main's keys stay (a merge changes only its
+    #: values); None: not built yet.
     index: tuple | None = field(default=None, compare=False, repr=False)
+    #: the arrays main and its index are the first rows of (key, values, arrived, hash
+    #: slots, group starts, group ids), which compactions rewrite in place
+    #: (:func:`_compacted_store`); None: main's arrays came from elsewhere (the next
+    #: compaction copies them once).
+    buffers: tuple | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def empty(cls, span: int) -> TwoHopStore:
@@ -140,6 +171,39 @@ def _slot_hash(local):  # pragma: no cover
     return (local * np.int64(-7046029254386353131)) >> 29
 
 
+@intrinsic
+def _prefetch(typingctx, arr, idx):  # pragma: no cover
+    """Hint that ``arr[idx]`` will be read soon (LLVM's prefetch: read, keep in all
+    cache levels); it changes no value, only when the line arrives."""
+    sig = types.void(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        i32 = ir.IntType(32)
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _reported_of(k, lo, span, inv_span):  # pragma: no cover
+    """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
+    estimate, corrected by one step (exact: the offset is far below 2**53)."""
+    off = k - lo
+    rep = np.int64(off * inv_span)
+    if rep * span > off:
+        rep -= 1
+    elif (rep + 1) * span <= off:
+        rep += 1
+    return rep
+
+
 @numba.njit(cache=True)
 def _build_index(key, span):  # pragma: no cover
     """Main's index: ``row_start`` (n+1,) each receiver's first row; ``slot_base`` (n+1,)
@@ -179,6 +243,347 @@ def _build_index(key, span):  # pragma: no cover
     return row_start, slot_base, index
 
 
+@numba.njit(cache=True)
+def _build_groups(key, span, row_start):  # pragma: no cover
+    """Main's groups of rows by reported robot (a receiver's rows sorted by (reported,
+    relay) are runs of one reported robot): ``grp_first`` (n+1,) each receiver's first
+    group; ``grp_start`` (G+1,) each group's first main row (then ``key.size``);
+    ``grp_rep`` (G,) its reported robot. u_r walks groups, not rows (it skips the
+    groups of 1-hop neighbours and reads positions only for single-relay ones)."""
+    span2 = span * span
+    n_recv = row_start.size - 1
+    inv_span = 1.0 / span
+    grp_first = np.empty(n_recv + 1, np.int64)
+    grp_start = np.empty(key.size + 1, np.int64)
+    grp_rep = np.empty(key.size, np.int32)
+    g = 0
+    for i in range(n_recv):
+        grp_first[i] = g
+        lo = i * span2
+        end = lo  # key past the current group: the first row always opens one
+        for r in range(row_start[i], row_start[i + 1]):
+            if key[r] >= end:
+                rep = _reported_of(key[r], lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = key.size
+    return grp_first, grp_start[: g + 1].copy(), grp_rep[:g].copy()
+
+
+def _main_index(key: NDArray[np.int64], span: int) -> tuple:
+    """Main's index: :func:`_build_index`'s hash tables and :func:`_build_groups`."""
+    row_start, slot_base, index = _build_index(key, span)
+    return row_start, slot_base, index, *_build_groups(key, span, row_start)
+
+
+@numba.njit(cache=True)
+def _compact_indexed(key, val, arr, dkey, dval, darr, cutoff, span):  # pragma: no cover
+    """``_union`` and then :func:`_main_index` of the result, in one call (a small
+    table's compaction: a call costs more than its work). Returns the same arrays, bit
+    for bit (tested): (key, values, arrived, row_start, slot_base, index, grp_first,
+    grp_start, grp_rep)."""
+    span2 = span * span
+    inv_span = 1.0 / span
+    n_a = key.size
+    n_b = dkey.size
+    n_recv = 0
+    if n_a:
+        n_recv = key[-1] // span2 + 1
+    if n_b:
+        n_recv = max(n_recv, dkey[-1] // span2 + 1)
+    # Pass 1: each receiver's live rows, so every output has its exact size.
+    row_start = np.empty(n_recv + 1, np.int64)
+    a = 0
+    b = 0
+    m = 0
+    for i in range(n_recv):
+        row_start[i] = m
+        hi = (i + 1) * span2
+        while a < n_a and key[a] < hi:
+            m += arr[a] >= cutoff
+            a += 1
+        while b < n_b and dkey[b] < hi:
+            m += darr[b] >= cutoff
+            b += 1
+    row_start[n_recv] = m
+    # Receivers past the last live row have no entry (as _build_index sees the result).
+    while n_recv > 0 and row_start[n_recv - 1] == m:
+        n_recv -= 1
+    row_start = row_start[: n_recv + 1].copy()
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = row_start[i + 1] - row_start[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    out_key = np.empty(m, np.int64)
+    out_val = np.empty((m, 2))
+    out_arr = np.empty(m, np.int64)
+    index = np.full(total, -1, np.int32)
+    grp_first = np.empty(n_recv + 1, np.int64)
+    grp_start = np.empty(m + 1, np.int64)
+    grp_rep = np.empty(m, np.int32)
+    # Pass 2: per receiver, merge (as _union), then hash and group its rows.
+    a = 0
+    b = 0
+    m = 0
+    g = 0
+    for i in range(n_recv):
+        lo = i * span2
+        hi = lo + span2
+        while a < n_a or b < n_b:
+            take_a = a < n_a and key[a] < hi
+            take_b = b < n_b and dkey[b] < hi
+            if take_a and (not take_b or key[a] < dkey[b]):
+                if arr[a] >= cutoff:
+                    m = _put(out_key, out_val, out_arr, m, key[a], val[a, 0], val[a, 1], arr[a])
+                a += 1
+            elif take_b:
+                if darr[b] >= cutoff:
+                    m = _put(out_key, out_val, out_arr, m, dkey[b], dval[b, 0], dval[b, 1], darr[b])
+                b += 1
+            else:
+                break
+        base = slot_base[i]
+        mask = slot_base[i + 1] - base - 1
+        grp_first[i] = g
+        end = lo
+        for r in range(row_start[i], row_start[i + 1]):
+            k = out_key[r]
+            h = _slot_hash(k - lo) & mask
+            while index[base + h] >= 0:
+                h = (h + 1) & mask
+            index[base + h] = r
+            if k >= end:
+                rep = _reported_of(k, lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = m
+    return (
+        out_key, out_val, out_arr, row_start, slot_base, index,
+        grp_first, grp_start[: g + 1].copy(), grp_rep[:g].copy(),
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _compaction_plan(arrived, row_start, dkey, darr, cutoff, span, drop):  # pragma: no cover
+    """Sizes after folding the delta into main (its expired rows dropped; main's only
+    with ``drop``): ``row_start`` (n+1,) of the result (receivers past its last row
+    left out, as :func:`_build_index` sees a table), ``slot_base`` (n+1,) of its hash
+    tables, and how many of main's rows have expired."""
+    span2 = span * span
+    n_old = row_start.size - 1
+    n_b = dkey.size
+    n_recv = n_old
+    if n_b:
+        n_recv = max(n_recv, dkey[-1] // span2 + 1)
+    out = np.empty(n_recv + 1, np.int64)
+    m = 0
+    b = 0
+    expired = 0
+    for i in range(n_recv):
+        out[i] = m
+        if i < n_old:
+            gone = 0
+            for r in range(row_start[i], row_start[i + 1]):
+                gone += arrived[r] < cutoff
+            expired += gone
+            m += row_start[i + 1] - row_start[i] - (gone if drop else 0)
+        hi = (i + 1) * span2
+        while b < n_b and dkey[b] < hi:
+            m += darr[b] >= cutoff
+            b += 1
+    out[n_recv] = m
+    while n_recv > 0 and out[n_recv - 1] == m:
+        n_recv -= 1
+    out = out[: n_recv + 1].copy()
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = out[i + 1] - out[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    return out, slot_base, expired
+
+
+@numba.njit(cache=True)
+def _compact_in_place(
+    key,
+    val,
+    arr,
+    n_a,
+    dkey,
+    dval,
+    darr,
+    cutoff,
+    span,
+    drop,
+    row_start,
+    slot_base,
+    index,
+    grp_start,
+    grp_rep,
+):  # pragma: no cover
+    """Fold the delta into main's first ``n_a`` rows *in place*, then build the
+    result's index and groups (as :func:`_main_index`) without allocating: fresh pages
+    cost a fault each, more than the copy. Expired rows leave the delta, and main too
+    with ``drop`` (kept, they are skipped when read and leave at a later compaction).
+
+    With ``drop`` a forward pass closes the gaps from main's first expired row on;
+    then one backward merge places the delta's rows (rows after the last insertion
+    point do not move). ``row_start``/``slot_base`` from :func:`_compaction_plan` (same
+    ``drop``); the arrays hold ``row_start[-1]`` rows, ``slot_base[-1]`` slots and one
+    more group than the result has. Returns (grp_first, groups)."""
+    span2 = span * span
+    inv_span = 1.0 / span
+    n_b = dkey.size
+    n_recv = row_start.size - 1
+    m = row_start[n_recv]
+    a = n_a
+    if drop:
+        w = 0
+        while w < n_a and arr[w] >= cutoff:
+            w += 1
+        for r in range(w, n_a):
+            if arr[r] >= cutoff:
+                key[w] = key[r]
+                val[w, 0] = val[r, 0]
+                val[w, 1] = val[r, 1]
+                arr[w] = arr[r]
+                w += 1
+        a = w
+    # Backward merge: w - a is the number of delta rows still to place (>= 0).
+    w = m
+    b = n_b - 1
+    while b >= 0:
+        if darr[b] < cutoff:
+            b -= 1
+            continue
+        w -= 1
+        if a > 0 and key[a - 1] > dkey[b]:
+            a -= 1
+            key[w] = key[a]
+            val[w, 0] = val[a, 0]
+            val[w, 1] = val[a, 1]
+            arr[w] = arr[a]
+        else:
+            key[w] = dkey[b]
+            val[w, 0] = dval[b, 0]
+            val[w, 1] = dval[b, 1]
+            arr[w] = darr[b]
+            b -= 1
+    # Each receiver's hash table and groups, as _build_index and _build_groups.
+    grp_first = np.empty(n_recv + 1, np.int64)
+    g = 0
+    for i in range(n_recv):
+        lo = i * span2
+        base = slot_base[i]
+        mask = slot_base[i + 1] - base - 1
+        index[base : slot_base[i + 1]] = -1
+        grp_first[i] = g
+        end = lo
+        for r in range(row_start[i], row_start[i + 1]):
+            k = key[r]
+            h = _slot_hash(k - lo) & mask
+            while index[base + h] >= 0:
+                h = (h + 1) & mask
+            index[base + h] = r
+            if k >= end:
+                rep = _reported_of(k, lo, span, inv_span)
+                grp_start[g] = r
+                grp_rep[g] = rep
+                g += 1
+                end = lo + (rep + 1) * span
+    grp_first[n_recv] = g
+    grp_start[g] = m
+    return grp_first, g
+
+
+def _grown(buffer: NDArray, rows: int, keep: int) -> NDArray:
+    """``buffer`` if it holds ``rows``, else a larger one (1/8 spare, so a growing
+    table reallocates rarely) with its first ``keep`` rows copied."""
+    if buffer.shape[0] >= rows:
+        return buffer
+    out = np.empty((rows + rows // 8 + 1024, *buffer.shape[1:]), buffer.dtype)
+    out[:keep] = buffer[:keep]
+    return out
+
+
+def _compacted_store(store: TwoHopStore, cutoff: int) -> TwoHopStore:
+    """The delta folded into main, with main's index, written over ``store``'s buffers
+    (a store passed to a merge is given up, as it gives up main's values). Main's
+    expired rows leave it once they are 1/64 of it (until then they are skipped: what
+    a store holds beyond its live rows never changes a result)."""
+    span = store.span
+    n_a = store.key.size
+    if n_a + store.delta_key.size < _IN_PLACE_MIN_ROWS:
+        # A small table (a node's): fresh arrays cost nothing to fault in, and fewer
+        # calls are faster.
+        key, val, arr, *index = _compact_indexed(
+            store.key, store.values, store.arrived,
+            store.delta_key, store.delta_values, store.delta_arrived, cutoff, span,
+        )  # fmt: skip
+        return TwoHopStore(key, val, arr, span, index=tuple(index))
+    index = store.index if store.index is not None else _main_index(store.key, span)
+    plan = _compaction_plan(
+        store.arrived, index[0], store.delta_key, store.delta_arrived, cutoff, span, False
+    )
+    drop = plan[2] > n_a // 64
+    if drop:
+        plan = _compaction_plan(
+            store.arrived, index[0], store.delta_key, store.delta_arrived, cutoff, span, True
+        )
+    row_start, slot_base, _ = plan
+    rows = int(row_start[-1])
+    groups = int(index[5].size) + int(store.delta_key.size) + 1  # a bound
+    bufs = store.buffers
+    if bufs is None:  # main's arrays are not ours to overwrite: copied once
+        z = np.empty(0, np.int64)
+        bufs = (z, np.empty((0, 2)), z, np.empty(0, np.int32), z, np.empty(0, np.int32))
+        bufs = (*(_grown(bf, max(rows, n_a), 0) for bf in bufs[:3]), *bufs[3:])
+        bufs[0][:n_a] = store.key
+        bufs[1][:n_a] = store.values
+        bufs[2][:n_a] = store.arrived
+    kbuf, vbuf, abuf = (_grown(bf, max(rows, n_a), n_a) for bf in bufs[:3])
+    ibuf = _grown(bufs[3], int(slot_base[-1]), 0)
+    gs_buf = _grown(bufs[4], groups + 1, 0)
+    gr_buf = _grown(bufs[5], groups, 0)
+    grp_first, g = _compact_in_place(
+        kbuf, vbuf, abuf, n_a, store.delta_key, store.delta_values, store.delta_arrived,
+        cutoff, span, drop, row_start, slot_base, ibuf, gs_buf, gr_buf,
+    )  # fmt: skip
+    new_index = (
+        row_start,
+        slot_base,
+        ibuf[: slot_base[-1]],
+        grp_first,
+        gs_buf[: g + 1],
+        gr_buf[:g],
+    )
+    return TwoHopStore(
+        kbuf[:rows], vbuf[:rows], abuf[:rows], span, index=new_index,
+        buffers=(kbuf, vbuf, abuf, ibuf, gs_buf, gr_buf),
+    )  # fmt: skip
+
+
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 
 
@@ -189,19 +594,6 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     if pool is None:
         pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="two-hop")
     return pool
-
-
-@numba.njit(cache=True, inline="always")
-def _reported_of(k, lo, span, inv_span):  # pragma: no cover
-    """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
-    estimate, corrected by one step (exact: the offset is far below 2**53)."""
-    off = k - lo
-    rep = np.int64(off * inv_span)
-    if rep * span > off:
-        rep -= 1
-    elif (rep + 1) * span <= off:
-        rep += 1
-    return rep
 
 
 @numba.njit(cache=True, nogil=True)
@@ -236,7 +628,11 @@ def _advance_receivers(
     row_start,
     slot_base,
     index,
+    grp_first,
+    grp_start,
+    grp_rep,
     mark,
+    ahead,
     ins_key,
     ins_val,
     ins_order,
@@ -255,14 +651,13 @@ def _advance_receivers(
     sort) or its delta row by bisection (the delta is small).
     Arrivals are applied in input order (of equal keys the last wins); keys neither
     table holds are sorted (stable) and merged with the receiver's unexpired delta rows
-    into ``out_*``. u_r then reads main and the new delta as one sorted sequence:
-    grouped by reported robot, relays ascending — the order in which
+    into ``out_*``. u_r then walks main's groups merged with the new delta's rows by
+    reported robot, and adds a group's positions relays ascending — the order in which
     :func:`swarmlink.law.robustness.robustness_control` adds the same numbers.
     ``mark`` is (span,) zeros (zeros again on return).
     """
     span2 = span * span
     big = np.iinfo(np.int64).max
-    n_rows = key.size
     n_d = dkey.size
     n_msg = msg_rec.size
     n_tab = tab_rec.size
@@ -277,17 +672,27 @@ def _advance_receivers(
     for i in range(i0, i1):
         lo = i * span2
         hi = lo + span2
+        nx = i + ahead
+        if ahead > 0 and nx < i1 and nx < n_index:
+            # The rows (and hash table) of a receiver a little ahead: in cache by then.
+            for g in range(row_start[nx], row_start[nx + 1], 8):
+                _prefetch(key, g)
+                _prefetch(arrived, g)
+            for g in range(row_start[nx], row_start[nx + 1], 4):
+                _prefetch(val, g)
+            for g in range(slot_base[nx], slot_base[nx + 1], 16):
+                _prefetch(index, g)
         # -- the receiver's rows: main from the index, delta by a walk (it is small).
         if i < n_index:
-            p_beg = row_start[i]
-            p_end = row_start[i + 1]
             base = slot_base[i]
             mask = slot_base[i + 1] - base - 1
+            g_beg = grp_first[i]
+            g_end = grp_first[i + 1]
         else:
-            p_beg = n_rows
-            p_end = n_rows
             base = 0
             mask = -1
+            g_beg = 0
+            g_end = 0
         d_beg = dq
         while dq < n_d and dkey[dq] < hi:
             dq += 1
@@ -383,45 +788,67 @@ def _advance_receivers(
             t += 1
         t1 = t
         me = own[i]
-        pm = p_beg
-        pd = o_beg
         n_two = 0
         n_path = 0
         qx = 0.0
         qy = 0.0
         qz = 0.0
         q_cnt = 0
-        while True:
-            km = key[pm] if pm < p_end else big
-            kd = out_key[pd] if pd < o else big
-            if km == big and kd == big:
-                break
-            rep = _reported_of(min(km, kd), lo, span, inv_span)
-            first = lo + rep * span  # key of (i, rep, relay 0)
-            end = first + span
-            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
-                while pm < p_end and key[pm] < end:
-                    pm += 1
+        # Main's groups (one per reported robot) and the new delta's rows, merged by
+        # reported robot: each group is classified from its id alone (1-hop groups are
+        # skipped unread), its relays counted from keys and ages, and positions read
+        # only when it has at most β relays (c_ik > β never needs them).
+        gm = g_beg
+        pd = o_beg
+        rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
+        while gm < g_end or rep_d != big:
+            rep_m = grp_rep[gm] if gm < g_end else big
+            if rep_m <= rep_d:
+                rep = rep_m
+                a = grp_start[gm]
+                b = grp_start[gm + 1]
+                gm += 1
+            else:
+                rep = rep_d
+                a = 0
+                b = 0
+            d0 = pd
+            if rep_d == rep:
+                end = lo + (rep + 1) * span
                 while pd < o and out_key[pd] < end:
                     pd += 1
+                rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
+            d1 = pd
+            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
                 continue
-            # One reported robot: its rows, relays ascending (main and delta merged).
+            first = lo + rep * span  # key of (i, rep, relay 0)
             c = 0
+            for pp in range(a, b):
+                c += (arrived[pp] >= cutoff) & (mark[key[pp] - first] > 0)
+            for pp in range(d0, d1):
+                c += (out_arr[pp] >= cutoff) & (mark[out_key[pp] - first] > 0)
+            if c == 0:
+                continue
+            n_two += 1
+            if c > beta:
+                continue
+            n_path += 1
+            # Its rows, relays ascending (main and delta merged): the reference's order.
+            pm = a
+            pe = d0
             cnt = 0.0
             px = 0.0
             py = 0.0
             pz = 0.0
-            while True:
-                km = key[pm] if pm < p_end and key[pm] < end else big
-                kd = out_key[pd] if pd < o and out_key[pd] < end else big
-                if km == big and kd == big:
-                    break
+            while pm < b or pe < d1:
+                km = key[pm] if pm < b else big
+                kd = out_key[pe] if pe < d1 else big
                 if km < kd:
                     kk, v0, v1, age_ok = km, val[pm, 0], val[pm, 1], arrived[pm] >= cutoff
                     pm += 1
                 else:
-                    kk, v0, v1, age_ok = kd, out_val[pd, 0], out_val[pd, 1], out_arr[pd] >= cutoff
-                    pd += 1
+                    kk, v0, v1, age_ok = kd, out_val[pe, 0], out_val[pe, 1], out_arr[pe] >= cutoff
+                    pe += 1
                 if not age_ok:
                     continue
                 e = mark[kk - first]
@@ -445,17 +872,11 @@ def _advance_receivers(
                 px += x
                 py += y
                 pz += z
-                c += 1
-            if c == 0:
-                continue
-            n_two += 1
-            if c <= beta:
-                n_path += 1
-                if cnt > 0:
-                    qx += px / cnt
-                    qy += py / cnt
-                    qz += pz / cnt
-                    q_cnt += 1
+            if cnt > 0:
+                qx += px / cnt
+                qy += py / cnt
+                qz += pz / cnt
+                q_cnt += 1
         q[0] = qx
         q[1] = qy
         q[2] = qz
@@ -567,7 +988,8 @@ def _advance(
     busiest = int(np.bincount(rec).max()) if rec.size else 0
     if store.index is None and store.key.size >= 2**31:
         raise ValueError("a 2-hop store holds at most 2**31 - 1 main rows")
-    index = store.index if store.index is not None else _build_index(store.key, span)
+    index = store.index if store.index is not None else _main_index(store.key, span)
+    ahead = _PREFETCH_AHEAD if store.key.size >= _PREFETCH_MIN_ROWS else 0
     parts = max(1, min(int(threads), n_recv))
     cut = [n_recv * h // parts for h in range(parts + 1)]
     if table is None:
@@ -594,7 +1016,7 @@ def _advance(
             store.delta_key, store.delta_values, store.delta_arrived,
             rec, relay, chunk, reported, offsets, step, cutoff, span,
             table is not None, *tab,
-            *index, np.zeros(span, np.int64),
+            *index, np.zeros(span, np.int32), ahead,
             np.empty(busiest * slots, np.int64), np.empty((busiest * slots, 2)),
             np.empty(busiest * slots, np.int64),
             *out, u_r, nu,
@@ -604,9 +1026,11 @@ def _advance(
     outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
     # Copies even from one thread: views would keep the kernel's whole buffers alive.
     dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
-    new = TwoHopStore(store.key, store.values, store.arrived, span, dkey, dval, darr, index)
+    new = TwoHopStore(
+        store.key, store.values, store.arrived, span, dkey, dval, darr, index, store.buffers
+    )
     if rec.size and (step % _COMPACT_EVERY == 0 or dkey.size > store.key.size // 16 + 1024):
-        new = new.compacted(cutoff)
+        new = _compacted_store(new, cutoff)
     if table is None:
         return new, None, None
     return new, u_r, nu
