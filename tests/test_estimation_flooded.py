@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmlink import graph
 from swarmlink.datasets import ghedini_layout
 from swarmlink.estimation.base import FloodRecords, NeighborValues
-from swarmlink.estimation.flooded_state import FloodedState, FloodedStateParams
+from swarmlink.estimation.flooded_state import (
+    FloodedState,
+    FloodedStateParams,
+    _lowest_eigenpairs,
+)
 
 RANGE_M = 16.0
 WIDTH_M = graph.weight_width(RANGE_M, 0.2)
@@ -469,3 +474,44 @@ def test_init_rejects_bad_ids():
         est.init(np.array([1, 1]), np.random.default_rng(0))
     with pytest.raises(ValueError):
         FloodedStateParams(records_per_step=0)
+
+
+def test_lowest_eigenpairs_is_scipy_eigh_bit_for_bit():
+    """The direct ``syevr`` call gives what ``scipy.linalg.eigh(subset_by_index)`` gives."""
+    rng = np.random.default_rng(7)
+    for k in (2, 3, 49, 50, 64, 97):
+        pos = rng.uniform(0, 3 * RANGE_M, size=(k, 2))
+        d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(axis=2)
+        adj = np.where(d2 <= RANGE_M**2, np.exp(-d2 / (2 * WIDTH_M**2)), 0.0)
+        np.fill_diagonal(adj, 0.0)
+        lap = np.diag(adj.sum(axis=1)) - adj
+        for top in sorted({1, min(k - 1, 4)}):
+            w, v = _lowest_eigenpairs(lap, top)
+            w_ref, v_ref = scipy.linalg.eigh(lap, subset_by_index=[0, top])
+            assert w.tobytes() == w_ref.tobytes()
+            assert v.shape == v_ref.shape and np.array_equal(v, v_ref)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_selection_shortcuts_match_the_full_sort(seed):
+    """Rows holding one record (or none) skip the partition and sort: the selection is
+    the one the full per-row sort gives over every row."""
+    rng = np.random.default_rng(seed)
+    n, span = 9, 30
+    est = make(records_per_step=int(rng.integers(1, 8)))
+    ids = np.sort(rng.choice(span, n, replace=False))
+    state = est.init(ids, rng, id_span=span)
+    stamp = np.where(rng.random((n, span)) < 0.4, rng.integers(0, 50, (n, span)), -1)
+    count = rng.integers(0, 3, n)  # some rows with 0 or 1 record, some with many
+    for i in np.flatnonzero(count < 2):
+        stamp[i] = -1
+        if count[i] == 1:
+            stamp[i, rng.integers(span)] = rng.integers(0, 50)
+    sent = np.where(rng.random((n, span)) < 0.5, stamp - rng.integers(0, 3, (n, span)), -1)
+    relay = rng.integers(-1, 40, (n, span))
+    state = replace(state, stamp=stamp, sent_stamp=sent, last_relay=relay)
+    held = stamp >= 0
+    robot, origin = est._select(state)
+    robot_ref, origin_ref = est._select_rows(state, held, np.arange(n))
+    assert np.array_equal(robot, robot_ref) and np.array_equal(origin, origin_ref)
+    assert robot.dtype == robot_ref.dtype and origin.dtype == origin_ref.dtype

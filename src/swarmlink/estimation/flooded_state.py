@@ -60,6 +60,9 @@ __all__ = ["FloodedState", "FloodedStateParams", "FloodedStateState"]
 #: ones one at a time, lowest eigenpairs only.
 _BATCH_MAX_NODES = 48
 
+#: Sort key of an id slot that holds no record (after every held one).
+_KEY_NONE = np.iinfo(np.int64).max
+
 
 @dataclass(frozen=True)
 class FloodedStateParams:
@@ -217,29 +220,56 @@ class FloodedState:
         return robot, origin
 
     def _select(self, state: FloodedStateState) -> tuple[NDArray, NDArray]:
-        n, span = state.n_local, state.id_span
+        n = state.n_local
         held = state.stamp >= 0
-        own = np.zeros_like(held)
-        own[np.arange(n), state.robot_id] = True
-        news = held & (state.stamp > state.sent_stamp) & ~own
+        count = held.sum(axis=1)
+        multi = np.flatnonzero(count >= 2)
+        if multi.size == n:
+            return self._select_rows(state, held, multi)
+        # A row holding one record sends that one (its key is below every empty slot's,
+        # so the partition and the sort put it first): found without them. A robot
+        # process holds every robot's row, and the others hold their own fix only.
+        one = np.flatnonzero(count == 1)
+        one_origin = held[one].argmax(axis=1)
+        if multi.size == 0:
+            return one, one_origin
+        robot, origin = self._select_rows(state, held, multi)
+        robot = np.concatenate([one, robot])
+        origin = np.concatenate([one_origin, origin])
+        order = np.argsort(robot, kind="stable")  # grouped by robot, each group's order kept
+        return robot[order], origin[order]
+
+    def _select_rows(self, state: FloodedStateState, held, rows) -> tuple[NDArray, NDArray]:
+        """:meth:`_select` of the local robots ``rows`` (ascending): each row's
+        partition and sort read that row alone, so a subset gets the same answer."""
+        span = state.id_span
+        stamp, sent, relay = state.stamp, state.sent_stamp, state.last_relay
+        robot_id = state.robot_id
+        if rows.size < state.n_local:
+            stamp, held, sent, relay = stamp[rows], held[rows], sent[rows], relay[rows]
+            robot_id = robot_id[rows]
+        local = np.arange(rows.size)
         # Own first, then news relayed longest ago, then the freshest; a flat sort key.
-        big = np.int64(1) << np.int64(40)
-        key = np.where(own, -big, np.where(news, state.last_relay, big + (big - state.stamp)))
-        key = np.where(held, key, np.iinfo(np.int64).max)
+        # Built in the precedence of the three masks: news (stamp newer than the one
+        # last sent) or the freshest, then the slots that hold nothing, then the own slot.
+        big = 1 << 40
+        key = np.where(stamp > sent, relay, big + (big - stamp))
+        key = np.where(held, key, _KEY_NONE)
+        key[local, robot_id] = np.where(held[local, robot_id], -big, _KEY_NONE)
         k = self.params.records_per_step or span
         k = min(k, span)
+        r = local[:, None]
         if k < span:
             part = np.argpartition(key, k - 1, axis=1)[:, :k]
         else:
-            part = np.broadcast_to(np.arange(span), (n, span)).copy()
-        part_key = np.take_along_axis(key, part, axis=1)
-        order = np.argsort(part_key, axis=1, kind="stable")
-        origin = np.take_along_axis(part, order, axis=1)
-        ok = np.take_along_axis(held, origin, axis=1)
+            part = np.broadcast_to(np.arange(span), key.shape)
+        # Fancy indexing with a row column: take_along_axis's values, without its wrapper.
+        order = np.argsort(key[r, part], axis=1, kind="stable")
+        origin = part[r, order]
+        ok = held[r, origin]
         # Old records are still news to nobody: only news and the own record go out
         # (plus the freshest records as re-sends when there is room).
-        robot = np.broadcast_to(np.arange(n)[:, None], origin.shape)
-        return robot[ok], origin[ok]
+        return rows[np.nonzero(ok)[0]], origin[ok]
 
     def outgoing(self, state: FloodedStateState) -> Broadcast:
         """Records ``(origin, stamp mod 2^16, position)`` to send, own first (≤ K each)."""
@@ -295,12 +325,14 @@ class FloodedState:
             position.reshape(n * span, p.dimension)[f] = vals[pick]
         stale = (stamp >= 0) & (stamp < (step - p.record_max_age_steps)[:, None])
         stamp[stale] = -1
-
-        lam, connected, vectors, cluster, mean_age = self._decompose(state, stamp, position)
         held = stamp >= 0
         n_origins = held.sum(axis=1)
-        weights = _slot_weights(span)
-        origin_hash = (held * weights[None, :]).sum(axis=1, dtype=np.uint64)
+
+        lam, connected, vectors, cluster, mean_age = self._decompose(
+            state, stamp, held, n_origins, position
+        )
+        # The set's fingerprint: Σ weights of the held slots, mod 2^64 (exact in any order).
+        origin_hash = (held * _slot_weights(span)[None, :]).sum(axis=1, dtype=np.uint64)
         changed = (n_origins != state.n_origins) | (origin_hash != state.origin_hash)
         # The first step at which the origin set is as it is now.
         settled_since = np.where(changed, step + 1, state.settled_since)
@@ -321,93 +353,111 @@ class FloodedState:
             mean_age=mean_age,
         )
 
-    def _decompose(self, state: FloodedStateState, stamp, position):
+    def _decompose(self, state: FloodedStateState, stamp, held, count, position):
         """Exact eigendecomposition of every robot's believed graph; robots that believe
         the same graph (same origins, same positions: e.g. a static swarm once the flood
-        has settled) share one decomposition."""
-        held = stamp >= 0
+        has settled) share one decomposition. ``held``: ``stamp >= 0``; ``count``: its
+        row sums."""
         n = state.n_local
         ages = np.where(held, state.step[:, None] - stamp, 0)
-        count = held.sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean_age = np.where(count > 0, ages.sum(axis=1) / np.maximum(count, 1), np.nan)
+        # The divisor is at least 1: no division warnings to silence.
+        mean_age = np.where(count > 0, ages.sum(axis=1) / np.maximum(count, 1), np.nan)
         if np.count_nonzero(count >= 2) <= 1:
             # At most one graph to decompose (a robot process: one live row): nothing
             # to share, so no fingerprints.
-            return (*self._decompose_rows(stamp, position), mean_age)
+            return (*self._decompose_rows(held, count, position), mean_age)
         bits = np.where(held[:, :, None], position, 0.0).view(np.uint64)
         weights = _slot_weights(held.shape[1] * position.shape[2]).reshape(held.shape[1], -1)
         fingerprint = (bits * weights[None]).sum(axis=(1, 2), dtype=np.uint64)
         fingerprint ^= (held * _slot_weights(held.shape[1])[None, :]).sum(axis=1, dtype=np.uint64)
         _, first, inverse = np.unique(fingerprint, return_index=True, return_inverse=True)
         if first.size == n:
-            return (*self._decompose_rows(stamp, position), mean_age)
-        lam, connected, vectors, cluster = self._decompose_rows(stamp[first], position[first])
+            return (*self._decompose_rows(held, count, position), mean_age)
+        lam, connected, vectors, cluster = self._decompose_rows(
+            held[first], count[first], position[first]
+        )
         inv = inverse.ravel()
         return lam[inv], connected[inv], vectors[inv], cluster[inv], mean_age
 
-    def _decompose_rows(self, stamp, position):
-        """Exact lowest eigenpairs of each row's believed graph.
+    def _decompose_rows(self, held, count, position):
+        """Exact lowest eigenpairs of each row's believed graph (``held``: (n, S) slots
+        with a record, ``count``: their row sums).
 
         Rows are grouped by graph size k (no padding, so a robot's result never depends
         on the others'): up to ``_BATCH_MAX_NODES`` nodes one batched LAPACK ``eigh``
-        per group, above that ``scipy.linalg.eigh`` for the c + 2 lowest pairs only
+        per group, above that LAPACK's ``syevr`` for the c + 2 lowest pairs only
         (~8× faster than a full decomposition at 50 nodes). Connected ⇔ λ2 above
         rounding (1e-10 × the largest degree); disconnected graphs give λ2 ≈ 1e-16.
         """
         p = self.params
-        n, span = stamp.shape
+        n, span = held.shape
         c = p.max_cluster
-        held = stamp >= 0
-        count = held.sum(axis=1)
         lam = np.full(n, np.nan)
         connected = np.zeros(n, dtype=bool)
         vectors = np.zeros((n, span, c))
         cluster = np.ones(n, dtype=np.int64)
         s2 = 2.0 * p.width_m * p.width_m
         r2 = p.comm_range_m**2
-        for k in np.unique(count):
-            if k < 2:
-                continue
-            rows = np.flatnonzero(count == k)
-            slots = np.nonzero(held[rows])[1].reshape(rows.size, k)  # id order per row
+        # Rows with a graph (≥ 2 robots), grouped by size in increasing size order.
+        cand = np.flatnonzero(count >= 2)
+        if cand.size == 0:
+            return lam, connected, vectors, cluster
+        sizes = count[cand]
+        if cand.size == 1:
+            groups = [(int(sizes[0]), cand)]  # a robot process: its own row only
+        else:
+            groups = [(int(k), cand[sizes == k]) for k in np.unique(sizes)]
+        for k, rows in groups:
+            b = rows.size
+            slots = np.nonzero(held[rows])[1].reshape(b, k)  # id order per row
             pos = position[rows[:, None], slots]  # (b, k, m)
             # Squared distances coordinate by coordinate, summed in coordinate order: the
             # same numbers as the einsum over a (b, k, k, m) difference it replaced in
             # 2-D, 4× faster; in 3-D that einsum summed (x² + z²) + y² (1-ulp changes).
-            d2 = np.zeros((rows.size, k, k))
+            # The first coordinate's square is the sum's start (0 + a² is a²).
+            d2 = None
             for m in range(pos.shape[2]):
                 x = pos[:, :, m]
                 diff = x[:, :, None] - x[:, None, :]
-                d2 += diff * diff
+                np.multiply(diff, diff, out=diff)
+                if d2 is None:
+                    d2 = diff
+                else:
+                    d2 += diff
             adj = np.where(d2 <= r2, np.exp(-d2 / s2), 0.0)
-            idx = np.arange(k)
-            adj[:, idx, idx] = 0.0
+            # The diagonal as a strided view of the flat rows (no index arrays).
+            adj.reshape(b, k * k)[:, :: k + 1] = 0.0
             degree = adj.sum(axis=2)
             lap = -adj
-            lap[:, idx, idx] = degree
+            lap.reshape(b, k * k)[:, :: k + 1] = degree
             top = min(k - 1, c + 1)
             if k <= _BATCH_MAX_NODES:
                 w, v = np.linalg.eigh(lap)
                 w, v = w[:, : top + 1], v[:, :, : top + 1]
+            elif b == 1:
+                w, v = _lowest_eigenpairs(lap[0], top)
+                w, v = w[None], v[None]
             else:
                 pairs = [_lowest_eigenpairs(m, top) for m in lap]
                 w = np.stack([q[0] for q in pairs])
                 v = np.stack([q[1] for q in pairs])
-            lam[rows] = np.maximum(w[:, 1], 0.0)
-            connected[rows] = w[:, 1] > 1e-10 * np.maximum(degree.max(axis=1), 1.0)
-            size = np.ones(rows.size, dtype=np.int64)
-            for m in range(1, min(c, top)):
-                near = w[:, 1 + m] - w[:, 1] <= p.cluster_rel_tol * np.maximum(w[:, 1], 0.0)
-                size += near & (size == m)
-            cluster[rows] = size
+            w1 = w[:, 1]
+            lam[rows] = np.maximum(w1, 0.0)
+            connected[rows] = w1 > 1e-10 * np.maximum(degree.max(axis=1), 1.0)
             mc = min(c, top)
+            if mc > 1:
+                size = np.ones(b, dtype=np.int64)
+                tol = p.cluster_rel_tol * np.maximum(w1, 0.0)
+                for m in range(1, mc):
+                    size += (w[:, 1 + m] - w1 <= tol) & (size == m)
+                cluster[rows] = size
             if mc:
                 vec = v[:, :, 1 : 1 + mc]  # (b, k, mc)
                 # Sign: first non-negligible entry (id order) positive, as graph.fiedler.
                 lead = np.argmax(np.abs(vec) > 1e-9, axis=1)  # (b, mc)
-                first = np.take_along_axis(vec, lead[:, None, :], axis=1)
-                vectors[rows[:, None], slots, :mc] = vec * np.where(first < 0, -1.0, 1.0)
+                first = vec[np.arange(b)[:, None], lead, np.arange(mc)]  # (b, mc)
+                sign = np.where(first < 0, -1.0, 1.0)
+                vectors[rows[:, None], slots, :mc] = vec * sign[:, None, :]
         return lam, connected, vectors, cluster
 
     def lambda2(self, state: FloodedStateState) -> NDArray[np.float64]:
@@ -447,12 +497,37 @@ class FloodedState:
 
 def _lowest_eigenpairs(lap: NDArray[np.float64], top: int) -> tuple[NDArray, NDArray]:
     """Eigenpairs 0..top of a symmetric matrix; LAPACK's MRRR (``evr``) can fail on
-    nearly repeated eigenvalues ("Internal Error"), then the full ``eigh`` is used."""
-    try:
-        return scipy.linalg.eigh(lap, subset_by_index=[0, top])
-    except np.linalg.LinAlgError:
+    nearly repeated eigenvalues ("Internal Error"), then the full ``eigh`` is used.
+
+    The ``syevr`` call ``scipy.linalg.eigh(lap, subset_by_index=[0, top])`` makes (same
+    routine, arguments and workspace sizes, so the same bits: tests bind the two),
+    without its wrapper's per-call checks and workspace query (~15 µs a call).
+    """
+    lwork, liwork = _evr_workspace(lap.shape[0])
+    w, v, m, _, info = scipy.linalg.lapack.dsyevr(
+        lap,
+        compute_v=1,
+        range="I",
+        lower=1,
+        il=1,
+        iu=top + 1,
+        lwork=lwork,
+        liwork=liwork,
+        overwrite_a=0,
+    )
+    if info != 0:
         w, v = np.linalg.eigh(lap)
         return w[: top + 1], v[:, : top + 1]
+    return w[:m], v[:, :m]
+
+
+@functools.lru_cache(maxsize=64)
+def _evr_workspace(k: int) -> tuple[int, int]:
+    """``syevr``'s optimal workspace sizes for a k × k matrix, as scipy computes them."""
+    work, iwork, info = scipy.linalg.lapack.dsyevr_lwork(k, lower=1)
+    if info != 0:
+        raise ValueError(f"syevr workspace query failed: {info}")
+    return int(work), int(iwork)
 
 
 @functools.lru_cache(maxsize=16)
