@@ -32,6 +32,7 @@ __all__ = [
     "FloodRecords",
     "MissingPolicy",
     "NeighborValues",
+    "any_outside",
     "per_robot_uniform",
     "usable_edges",
 ]
@@ -238,3 +239,10 @@ def per_robot_uniform(
     z = mix64(ids.astype(np.uint64) * golden + base + golden)
     unit = (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
     return low + (high - low) * unit
+
+
+def any_outside(values: NDArray[np.int64], stop: int) -> bool:
+    """Whether any of the int64 ``values`` lies outside ``[0, stop)``. Read as unsigned,
+    a negative value is above every stop: one pass where a min and a max take two (range
+    checks of received ids run every step)."""
+    return bool(np.count_nonzero(values.view(np.uint64) >= stop))

@@ -7,6 +7,7 @@ baselines only, never a robot's controller.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -33,7 +34,8 @@ __all__ = [
 
 
 def _check_gain(name: str, value: float) -> None:
-    if not (np.isfinite(value) and value >= 0):
+    # math.isfinite: the law checks its gains every step, np.isfinite costs 4× more.
+    if not (math.isfinite(value) and value >= 0):
         raise ValueError(f"gain {name} must be finite and >= 0, got {value}")
 
 
@@ -96,20 +98,28 @@ def saturate(u: ArrayLike, v_max_mps: float | None) -> NDArray[np.float64]:
     vel = np.array(u, dtype=np.float64)
     if vel.ndim != 2:
         raise ValueError(f"u must be (n, m), got shape {vel.shape}")
-    if not np.all(np.isfinite(vel)):
+    if not np.isfinite(vel).all():
         raise ValueError("u must be finite (a control term produced inf/NaN)")
     if v_max_mps is None or v_max_mps == np.inf:
         return vel
     if not (v_max_mps >= 0):
         raise ValueError(f"v_max_mps must be >= 0, inf or None, got {v_max_mps}")
     with np.errstate(over="ignore", under="ignore"):
-        norm = np.linalg.norm(vel, axis=1)
+        # np.linalg.norm(vel, axis=1) for real rows, without its wrapper: the same sum.
+        norm = np.sqrt(np.add.reduce(vel * vel, axis=1))
     # A huge finite command (1e200) overflows ‖row‖ to inf and a tiny one underflows it
-    # to 0: those rows are measured scaled by their largest entry instead.
-    odd = ~np.isfinite(norm) | ((norm == 0) & np.any(vel != 0, axis=1))
-    over = (norm > v_max_mps) & ~odd
+    # to 0: those rows are measured scaled by their largest entry instead. (The squares
+    # of finite rows are never NaN, so "not finite" is inf.)
+    zero = norm == 0
+    if np.count_nonzero(norm == np.inf) or np.count_nonzero(vel[zero]):
+        odd = ~np.isfinite(norm) | (zero & np.any(vel != 0, axis=1))
+    else:
+        odd = None  # no odd row (the usual case)
+    over = norm > v_max_mps
+    if odd is not None:
+        over &= ~odd
     vel[over] *= (v_max_mps / norm[over])[:, None]
-    if odd.any():
+    if odd is not None and odd.any():
         scale = np.max(np.abs(vel[odd]), axis=1)
         unit = vel[odd] / scale[:, None]
         unit_norm = np.linalg.norm(unit, axis=1)
@@ -117,6 +127,18 @@ def saturate(u: ArrayLike, v_max_mps: float | None) -> NDArray[np.float64]:
         rows = np.flatnonzero(odd)[clip]
         vel[rows] = unit[clip] * (v_max_mps / unit_norm[clip])[:, None]
     return vel
+
+
+def _weighted_terms(u_c, u_r, u_lj, sigma: float, psi: float, zeta: float):
+    """``σ·u_c + ψ·u_r + ζ·u_LJ`` after :func:`combined_control`'s checks of the gains
+    and shapes, unsaturated (the law program adds its goal and collision terms before
+    it saturates once); finiteness is left to :func:`saturate`."""
+    for name, gain in (("sigma", sigma), ("psi", psi), ("zeta", zeta)):
+        _check_gain(name, gain)
+    terms = [np.asarray(t, dtype=np.float64) for t in (u_c, u_r, u_lj)]
+    if not terms[0].shape == terms[1].shape == terms[2].shape:
+        raise ValueError(f"u_c, u_r, u_lj must have the same shape, got {[t.shape for t in terms]}")
+    return sigma * terms[0] + psi * terms[1] + zeta * terms[2]
 
 
 def combined_control(
@@ -132,12 +154,7 @@ def combined_control(
 
     Gains must be finite and ≥ 0; see :func:`saturate` for ``v_max_mps``.
     """
-    for name, gain in (("sigma", sigma), ("psi", psi), ("zeta", zeta)):
-        _check_gain(name, gain)
-    terms = [np.asarray(t, dtype=np.float64) for t in (u_c, u_r, u_lj)]
-    if not terms[0].shape == terms[1].shape == terms[2].shape:
-        raise ValueError(f"u_c, u_r, u_lj must have the same shape, got {[t.shape for t in terms]}")
-    return saturate(sigma * terms[0] + psi * terms[1] + zeta * terms[2], v_max_mps)
+    return saturate(_weighted_terms(u_c, u_r, u_lj, sigma, psi, zeta), v_max_mps)
 
 
 @dataclass(frozen=True)

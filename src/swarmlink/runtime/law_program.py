@@ -24,16 +24,22 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmlink.estimation.base import Broadcast, FloodRecords, MissingPolicy, NeighborValues
+from swarmlink.estimation.base import (
+    Broadcast,
+    FloodRecords,
+    MissingPolicy,
+    NeighborValues,
+    any_outside,
+)
 from swarmlink.graph import gaussian_weights
 from swarmlink.law import (
-    combined_control,
     connectivity_control,
     coverage_control,
     robustness_control,
     saturate,
 )
 from swarmlink.law.collision import collision_avoidance, obstacle_offsets
+from swarmlink.law.combined import _weighted_terms
 from swarmlink.law.goal import goal_control
 from swarmlink.law.guard import link_guard
 from swarmlink.law.two_hop import (
@@ -390,7 +396,7 @@ class LawProgram:
         # 1. store receptions.
         width = state.estimates.width
         if width:
-            est_rows = np.flatnonzero(inbox.kind == _ESTIMATE)
+            est_rows = (inbox.kind == _ESTIMATE).nonzero()[0]
             estimates = state.estimates.merge(
                 inbox_receiver[est_rows],
                 inbox_sender_id[est_rows],
@@ -412,13 +418,12 @@ class LawProgram:
         )  # fmt: skip
 
         # 2. estimator over the neighbour table (believed links, own range measurements).
-        weights = gaussian_weights(table.range_m[in_range], p.width_m)
         if width:
             neighbors = estimates.view(
                 step_index,
                 table.receiver[in_range],
                 table.sender[in_range],
-                weights,
+                gaussian_weights(table.range_m[in_range], p.width_m),
                 n_receivers=n,
                 # Every held value goes in; the estimator applies its own missing-value
                 # policy (it needs the whole believed neighbourhood for its degree).
@@ -426,14 +431,19 @@ class LawProgram:
                 max_age_steps=p.max_age_steps,
             )
         else:
-            keep = in_range & (table.age <= p.max_age_steps)
+            fresh = table.age <= p.max_age_steps
+            keep = in_range & fresh
+            rows = keep.nonzero()[0]
             neighbors = NeighborValues(
-                table.receiver[keep],
-                table.sender[keep],
-                gaussian_weights(table.range_m[keep], p.width_m),
-                np.zeros((int(keep.sum()), 0)),
-                table.age[keep],
+                table.receiver[rows],
+                table.sender[rows],
+                gaussian_weights(table.range_m[rows], p.width_m),
+                np.zeros((rows.size, 0)),
+                table.age[rows],
                 n,
+                # Each entry's place among the in-range ones (the table is sorted by
+                # receiver and sender, so this is what the key search below would find).
+                fresh[in_range].nonzero()[0],
             )
         est_state = est.step(state.estimator, neighbors, records)
         lambda2 = np.asarray(est.lambda2(est_state), dtype=np.float64)
@@ -453,7 +463,7 @@ class LawProgram:
         else:
             key_tab = table.receiver[in_range] * (1 << 32) + table.sender[in_range]
             key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
-            pos = np.searchsorted(key_tab, key_nb)  # neighbour-table rows are sorted
+            pos = key_tab.searchsorted(key_nb)  # neighbour-table rows are sorted
         nb_off = tab_off[pos]
         # u_c needs only v_i − v_j per link, as the robot believes it.
         if hasattr(est, "edge_fiedler_diff"):
@@ -484,7 +494,8 @@ class LawProgram:
             u_r, vulnerability = p.robustness_gain * terms.u_r, terms.vulnerability
         else:
             u_r, vulnerability = state.last_u_r, np.full(n, np.nan)
-        u = combined_control(u_c, u_r, u_lj, p.sigma, p.psi, p.zeta, None)
+        # Saturated once, below, after the goal and collision terms.
+        u = _weighted_terms(u_c, u_r, u_lj, p.sigma, p.psi, p.zeta)
         if self.goals_m is not None and p.goal_speed_mps > 0:
             u = u + goal_control(own_pos, self.goals_m, p.goal_speed_mps, p.goal_slowdown_m)
         if p.collision_gain > 0:
@@ -531,7 +542,7 @@ class LawProgram:
 
     def _received_records(self, state, inbox_receiver, inbox) -> FloodRecords:
         """Flood records delivered this step (one per message, or packed rows)."""
-        rows = np.flatnonzero(inbox.kind == _FLOOD)
+        rows = (inbox.kind == _FLOOD).nonzero()[0]
         rec_width = state.record_width
         if rows.size == 0 or rec_width == 0:
             return FloodRecords.empty(max(rec_width, 1))
@@ -549,7 +560,7 @@ class LawProgram:
         ok = np.arange(most)[None, :] < per_msg[:, None]
         packed = flat[ok]
         return FloodRecords(
-            receiver=np.repeat(inbox_receiver[rows], per_msg),
+            receiver=inbox_receiver[rows].repeat(per_msg),
             origin=packed[:, 0].astype(np.int64),
             epoch=packed[:, 1].astype(np.int64),
             values=packed[:, 2:],
@@ -561,7 +572,7 @@ class LawProgram:
         """This step's 2-hop reports stored: (reports, u_r terms or None). With the
         compiled store and ``robustness = (table, in_range, rng)``, u_r and ν come from
         the same kernel pass (:func:`merge_chunks_and_robustness`)."""
-        rows = np.flatnonzero(inbox.kind == _NEIGHBORS)
+        rows = (inbox.kind == _NEIGHBORS).nonzero()[0]
         reports = state.reports
         compiled = isinstance(reports, TwoHopStore)
         if not compiled and step_index % _PURGE_EVERY_STEPS == 0:
@@ -623,7 +634,7 @@ class LawProgram:
             rel = refs - low
             slot = np.full(window, -1, dtype=np.int64)
             slot[rel] = np.arange(rel.size)  # some delivery of each chunk
-            present = np.flatnonzero(slot >= 0)
+            present = (slot >= 0).nonzero()[0]
             first = slot[present]
             slot[present] = np.arange(present.size)
             which = slot[rel]
@@ -634,8 +645,7 @@ class LawProgram:
         triples = inbox.value_columns(rows[first], 3 * state.chunk_size).reshape(first.size, -1, 3)
         valid = np.isfinite(triples[:, :, 0])
         reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
-        named = reported[valid]
-        if named.size and (named.max() >= state.id_span or named.min() < 0):
+        if any_outside(reported[valid], state.id_span):
             raise ValueError(f"2-hop chunks name robot ids outside [0, {state.id_span})")
         # Stored as the relay's east/north offset to the reported robot (bearing from
         # north toward east), converted once on receipt rather than every step.
@@ -701,7 +711,7 @@ class LawProgram:
     def _outgoing(self, state, est_state, table, alive) -> MessageBatch:
         p = self.params
         out: Broadcast = self.estimator.outgoing(est_state)
-        senders = np.flatnonzero(alive)
+        senders = alive.nonzero()[0]
         k = out.values.shape[1]
         batches = []
         if k:
@@ -745,12 +755,15 @@ class LawProgram:
         own = rec.origin == state.ids[rec.receiver]
         order = np.lexsort((~own, rec.receiver))
         counts = np.bincount(rec.receiver, minlength=n)
-        first = np.cumsum(counts) - counts
-        rank = np.empty(rec.n_records, dtype=np.int64)
-        rank[order] = np.arange(rec.n_records) - first[rec.receiver[order]]
-        send = (alive[rec.receiver] & (rank < state.records_per_step))[order]
+        first = counts.cumsum() - counts
+        # In sorted order: each record's rank among its robot's, own first.
+        by_robot = rec.receiver[order]
+        rank = np.arange(rec.n_records) - first[by_robot]
+        send = alive[by_robot] & (rank < state.records_per_step)
         pick = order[send]
-        sender = rec.receiver[pick]
+        sender = by_robot[send]
+        # A robot sends its first ranks 0, 1, …: the rank is the slot in its message.
+        slot = rank[send]
         origin, epoch = rec.origin[pick], rec.epoch[pick]
         values = rec.values[pick]
         topic = SUFFIX[MessageKind.FLOOD]
@@ -772,11 +785,11 @@ class LawProgram:
         table[:, 0], table[:, 1], table[:, 2:] = origin, epoch, values
         rows = layout.quantize(table)
         per = np.bincount(sender, minlength=n)
-        who = np.flatnonzero(per)
+        who = per.nonzero()[0]
         most = int(per.max(initial=0))
-        packed = np.full((who.size, most, layout.width), np.nan)
-        slot = np.arange(sender.size) - (np.cumsum(per) - per)[sender]
-        packed[np.searchsorted(who, sender), slot] = rows
+        packed = np.empty((who.size, most, layout.width))
+        packed.fill(np.nan)
+        packed[who.searchsorted(sender), slot] = rows
         return MessageBatch._owned(
             who,
             MessageKind.FLOOD,
@@ -791,7 +804,7 @@ class LawProgram:
         n = state.ids.size
         m = state.chunk_size
         counts = np.bincount(table.receiver, minlength=n)
-        first = np.cumsum(counts) - counts
+        first = counts.cumsum() - counts
         has = senders[counts[senders] > 0]
         if has.size == 0:
             return MessageBatch.empty()
@@ -849,19 +862,20 @@ def _with_position_records(
     that packet's step)."""
     n, dim = own_pos.shape
     local = np.arange(n)
-    # Rounded as the flood carries positions (float32), so every copy of one fix is the
-    # same number whether it came in a header or was relayed.
-    wire = float32_layout(dim)
-    own_vals = wire.quantize(own_pos)
-    nb_vals = wire.quantize(own_pos[table.receiver] + table.offset_m[:, :dim])
     width = records.values.shape[1] if records.n_records else dim
     if width != dim:
         raise ValueError(f"position records have {dim} values, received records have {width}")
+    # Rounded as the flood carries positions (float32), so every copy of one fix is the
+    # same number whether it came in a header or was relayed (own fixes and header
+    # positions rounded in one call: the rounding is per value).
+    sensed = np.concatenate([own_pos, own_pos[table.receiver] + table.offset_m[:, :dim]])
+    now = np.empty(n, dtype=np.int64)
+    now.fill(step_index)
     return FloodRecords(
         receiver=np.concatenate([records.receiver, local, table.receiver]),
         origin=np.concatenate([records.origin, ids, table.sender]),
-        epoch=np.concatenate(
-            [records.epoch, np.full(n, step_index, dtype=np.int64), step_index - table.age]
+        epoch=np.concatenate([records.epoch, now, step_index - table.age]),
+        values=np.concatenate(
+            [records.values.reshape(-1, dim), float32_layout(dim).quantize(sensed)]
         ),
-        values=np.concatenate([records.values.reshape(-1, dim), own_vals, nb_vals]),
     )

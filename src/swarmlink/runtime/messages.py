@@ -199,12 +199,12 @@ class MessageBatch:
             values,
             None,
             sender,
-            np.full(n, kind, dtype=np.int64),
+            _filled(n, kind),
             origin,
             np.zeros(n, dtype=np.int64),
-            n_values if np.ndim(n_values) == 1 else np.full(n, n_values, dtype=np.int64),
-            size if np.ndim(size) == 1 else np.full(n, size, dtype=np.int64),
-            np.full(n, -1, dtype=np.int64),
+            n_values if _is_column(n_values) else _filled(n, n_values),
+            size if _is_column(size) else _filled(n, size),
+            _filled(n, -1),
         )
 
     @property
@@ -279,6 +279,18 @@ class MessageBatch:
             self.size,
             ref,
         )
+
+
+def _filled(n: int, value) -> NDArray[np.int64]:
+    """``np.full(n, value, dtype=np.int64)`` (a third of its cost: no Python wrapper)."""
+    out = np.empty(n, dtype=np.int64)
+    out.fill(value)
+    return out
+
+
+def _is_column(value) -> bool:
+    """``np.ndim(value) == 1`` for what :meth:`MessageBatch._owned` is given."""
+    return isinstance(value, np.ndarray) and value.ndim == 1
 
 
 def _column(value, n: int) -> NDArray[np.int64]:
