@@ -296,10 +296,11 @@ class FloodedState:
         step = state.step
         # What was sent last step (the selection is a pure function of the state).
         robot_s, origin_s = self._selection(state)
+        sent = robot_s * span + origin_s  # flat slots: 1-D fancy indexing is cheaper
         last_relay = state.last_relay.copy()
         sent_stamp = state.sent_stamp.copy()
-        last_relay[robot_s, origin_s] = step[robot_s]
-        sent_stamp[robot_s, origin_s] = state.stamp[robot_s, origin_s]
+        last_relay.ravel()[sent] = step[robot_s]
+        sent_stamp.ravel()[sent] = state.stamp.ravel()[sent]
 
         stamp = state.stamp.copy()
         position = state.position.copy()

@@ -115,20 +115,23 @@ class NodeEngine(Engine):
         if not got:
             z = np.zeros(0, dtype=np.int64)
             return z, z, np.zeros(0), np.zeros(0), z, z, np.zeros((0, 3)), z, MessageBatch.empty()
-        rx = np.full(len(got), self.me, dtype=np.int64)
-        tx = np.array([p.sender_index for p in got], dtype=np.int64)
         batches = [p.messages for p in got]
-        n_messages = sum(b.count for b in batches)
+        inbox = MessageBatch.concat(batches)
+        rx = np.empty(len(got), dtype=np.int64)
+        rx.fill(self.me)
+        msg_rx = np.empty(inbox.count, dtype=np.int64)
+        msg_rx.fill(self.me)  # every message is this robot's
         return (
             rx,
-            tx,
+            np.array([p.sender_index for p in got], dtype=np.int64),
             np.array([p.send_time_s for p in got]),
             np.array([p.arrival_s for p in got]),
             np.array([p.frame_bytes for p in got], dtype=np.int64),
             np.array([p.number for p in got], dtype=np.int64),
-            np.stack([p.header_position_m for p in got]),
-            np.full(n_messages, self.me, dtype=np.int64),  # every message is this robot's
-            MessageBatch.concat(batches),
+            # (3,) float rows: np.array stacks them as np.stack does, without its wrapper.
+            np.array([p.header_position_m for p in got], dtype=np.float64),
+            msg_rx,
+            inbox,
         )
 
     def _index_user_payloads(self, got: list[ReceivedPacket]) -> list[ReceivedPacket]:

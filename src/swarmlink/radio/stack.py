@@ -349,7 +349,7 @@ def _enqueue_checked(
     big_n = state.n_robots
     cfg = state.config
     oversize = size > cfg.max_message_bytes
-    any_oversize = bool(oversize.any()) if n else False
+    any_oversize = bool(np.count_nonzero(oversize))
     dropped = np.zeros(n, dtype=bool)
     if cfg.max_queue_messages is not None and n and not oversize.all():
         candidate = ~oversize
@@ -357,7 +357,7 @@ def _enqueue_checked(
         _, rank = _rank_within_owner(own[cand_idx])
         position = state.queue_length()[own[cand_idx]] + rank
         dropped[cand_idx[position >= cfg.max_queue_messages]] = True
-        any_dropped = bool(dropped.any())
+        any_dropped = bool(np.count_nonzero(dropped))
     else:
         any_dropped = False
     if any_oversize or any_dropped or not fast:
@@ -373,13 +373,15 @@ def _enqueue_checked(
     n_acc = a_own.size
     if state.next_seq + n_acc > _MAX_SEQ:
         raise OverflowError("message sequence counter exhausted (2^39 messages)")
-    a_prio = (
-        a_prio if isinstance(a_prio, np.ndarray) else np.full(n_acc, int(a_prio), dtype=np.int64)
-    )
+    if not isinstance(a_prio, np.ndarray):
+        fill, a_prio = int(a_prio), np.empty(n_acc, dtype=np.int64)
+        a_prio.fill(fill)
     seq = np.arange(state.next_seq, state.next_seq + n_acc, dtype=np.int64)
     key = (a_own << (_PRIORITY_BITS + _SEQ_BITS)) | (a_prio << _SEQ_BITS) | seq
-    new = (key, a_own, a_prio, seq, a_size, a_ref, np.full(n_acc, step, dtype=np.int64))
-    if n_acc > 1 and (not fast or np.any(key[1:] < key[:-1])):
+    enqueue_step = np.empty(n_acc, dtype=np.int64)
+    enqueue_step.fill(step)
+    new = (key, a_own, a_prio, seq, a_size, a_ref, enqueue_step)
+    if n_acc > 1 and (not fast or np.count_nonzero(key[1:] < key[:-1])):
         order = np.argsort(key, kind="stable")
         new = tuple(a[order] for a in new)
     if n_acc == 0 and fast:
@@ -498,18 +500,20 @@ def _pack(state, step, now_s, can_send, *, fast: bool) -> tuple[StackState, Pack
         allowed = can_send.astype(bool)  # a copy
     else:
         allowed = np.broadcast_to(np.asarray(can_send, dtype=bool), (big_n,)).copy()
-    skipped = np.zeros(big_n, dtype=bool)
     now = None
     if now_s is not None:
         now = np.asarray(now_s, dtype=np.float64)
         if now.shape != (big_n,):
             now = np.broadcast_to(now, (big_n,))
-        if not np.isfinite(now).all():
+        # (count_nonzero: the cheap reduction; this runs every step)
+        if np.count_nonzero(np.isfinite(now)) != big_n:
             raise ValueError("now_s must be finite")
         too_soon = now < state.next_send_time_s - _PACING_TOLERANCE_S
         skipped = allowed & too_soon
         allowed &= ~too_soon
-    if state.n_queued and step < int(state.enqueue_step.max()):
+    else:
+        skipped = np.zeros(big_n, dtype=bool)
+    if np.count_nonzero(state.enqueue_step > step):
         raise ValueError(f"step {step} precedes a queued message's enqueue step")
 
     owner = state.owner
@@ -520,7 +524,11 @@ def _pack(state, step, now_s, can_send, *, fast: bool) -> tuple[StackState, Pack
     owner_cost = np.bincount(owner, weights=cost, minlength=big_n)
     # Every owner's whole queue fits and may go: the usual case (the queues drain every
     # step), with nothing to select or keep.
-    all_fit = fast and bool((owner_cost <= room).all()) and bool(allowed[owner].all())
+    all_fit = (
+        fast
+        and not np.count_nonzero(owner_cost > room)
+        and np.count_nonzero(allowed[owner]) == owner.size
+    )
     if all_fit:
         fits = None
         sent_owner, sent_size = owner, size_bytes
@@ -529,7 +537,7 @@ def _pack(state, step, now_s, can_send, *, fast: bool) -> tuple[StackState, Pack
         remaining = (z,) * len(_QUEUE_FIELDS)
         q_len = np.zeros(big_n, dtype=np.int64)
         q_bytes = np.zeros(big_n, dtype=np.int64)
-        n_messages = counts.astype(np.int64)
+        n_messages = counts  # bincount's own int64 array, shared with nothing
         msg_bytes = owner_cost.astype(np.int64)
     else:
         cum = np.cumsum(cost)
@@ -548,7 +556,8 @@ def _pack(state, step, now_s, can_send, *, fast: bool) -> tuple[StackState, Pack
         q_bytes = np.bincount(rest_owner, weights=rest_size, minlength=big_n).astype(np.int64)
         n_messages = np.bincount(sent_owner, minlength=big_n).astype(np.int64)
         msg_bytes = np.bincount(sent_owner, weights=sent_cost, minlength=big_n).astype(np.int64)
-    transmitted = allowed & (cfg.send_empty_packets | (n_messages > 0))
+    # Buzz sends empty packets (the default): every allowed robot transmits.
+    transmitted = allowed if cfg.send_empty_packets else allowed & (n_messages > 0)
     payload = np.where(transmitted, cfg.buffer_header_bytes + msg_bytes, 0)
     frame_bytes = np.where(transmitted, cfg.packet_header_bytes + payload, 0)
     n_frames = np.where(transmitted, cfg.frames_for(frame_bytes), 0)

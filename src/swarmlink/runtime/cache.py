@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from swarmlink._kernels import COMPILE_MIN_ITEMS
-from swarmlink.estimation.base import MissingPolicy, NeighborValues
+from swarmlink.estimation.base import MissingPolicy, NeighborValues, any_outside
 from swarmlink.graph import EdgeList
 
 __all__ = ["MAX_ROBOT_ID", "NeighborCache"]
@@ -37,7 +37,8 @@ def _encode(receiver: NDArray[np.int64], sender: NDArray[np.int64]) -> NDArray[n
 
 
 def _check_ids(name: str, ids: NDArray[np.int64]) -> None:
-    if ids.size and (ids.min() < 0 or ids.max() > MAX_ROBOT_ID):
+    # (int64 ids; read as unsigned a negative id is above the limit: one pass, no min/max)
+    if np.count_nonzero(ids.view(np.uint64) > MAX_ROBOT_ID):
         raise ValueError(f"{name} ids must lie in [0, {MAX_ROBOT_ID}]")
 
 
@@ -315,7 +316,7 @@ class NeighborCache:
         _check_ids("sender", snd)
         if rec.size == 0:
             return self
-        if self.arrived.size and step < int(self.arrived.max()):
+        if np.count_nonzero(self.arrived > step):
             raise ValueError(f"step {step} precedes stored arrivals (latest {self.arrived.max()})")
         new_key = _encode(rec, snd)
         # Sort only the deliveries (stable: the last of each key in input order wins),
@@ -375,7 +376,7 @@ class NeighborCache:
         w = np.ones(rec.size) if weight is None else np.asarray(weight, np.float64).ravel()
         if w.shape != rec.shape:
             raise ValueError(f"weight must have shape {rec.shape}, got {w.shape}")
-        if rec.size and (rec.min() < 0 or rec.max() >= n_receivers):
+        if any_outside(rec, n_receivers):
             raise ValueError(f"receiver indices must lie in [0, {n_receivers})")
         _check_ids("sender", snd)
         if max_age_steps is not None and max_age_steps < 0:
@@ -383,7 +384,7 @@ class NeighborCache:
         policy = MissingPolicy(policy)
         want = _encode(rec, snd)
         order = None
-        if want.size > 1 and not bool(np.all(want[1:] >= want[:-1])):
+        if want.size > 1 and np.count_nonzero(want[1:] < want[:-1]):
             # Neighbour-table links come sorted already; a stable sort of sorted keys is
             # the identity, so only unsorted input pays for it.
             order = np.argsort(want, kind="stable")
@@ -431,6 +432,6 @@ class NeighborCache:
     def purge(self, older_than_step: int) -> NeighborCache:
         """Forget values that arrived before ``older_than_step``."""
         keep = self.arrived >= older_than_step
-        if keep.all():
+        if np.count_nonzero(keep) == keep.size:
             return self
         return NeighborCache._sorted(self.key[keep], self.values[keep], self.arrived[keep])

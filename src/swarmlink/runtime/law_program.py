@@ -167,6 +167,8 @@ class LawStepOutput:
 CHUNK_LAYOUT = RecordLayout(("u2", "f4", "f4"))
 #: The same with 32-bit ids, for swarms whose ids pass Buzz's 16 bits (``wide_ids``).
 WIDE_CHUNK_LAYOUT = RecordLayout(("u4", "f4", "f4"))
+#: Bytes of the id column of a chunk row (CHUNK_LAYOUT / WIDE_CHUNK_LAYOUT).
+_ID_BYTES = {"u2": 2, "u4": 4}
 #: Most neighbour entries per chunk: Buzz float tables (the field encoding), compact rows.
 _MAX_CHUNK_BUZZ = 6
 _MAX_CHUNK_COMPACT = 12
@@ -815,14 +817,21 @@ class LawProgram:
         rows = first[has, None] + local
         valid = slots[None, :] < take[:, None]
         rows = np.where(valid, rows, 0)
-        ids = table.sender[rows].astype(np.float64)
+        sender_ids = table.sender[rows]
+        ids = sender_ids.astype(np.float64)
         rng_m, azimuth = table.range_m[rows], table.azimuth_rad[rows]
         topic = SUFFIX[MessageKind.NEIGHBORS]
         if self.params.compact_payloads:
             # Column by column on contiguous (senders, m) arrays: the wire's rounding
-            # (RecordLayout.quantize) without gathering rows of a row-major table.
+            # (RecordLayout.quantize) without gathering rows of a row-major table. An id
+            # column decodes to the id itself: only its range is checked (integers by
+            # construction), as quantize_column would (same error).
             layout = self.chunk_layout
-            ids = layout.quantize_column(0, ids)
+            kind = layout.columns[0]
+            if any_outside(sender_ids, 1 << (8 * _ID_BYTES[kind])):
+                raise ValueError(
+                    f"column 0 ({kind}) must lie in [0, {(1 << (8 * _ID_BYTES[kind])) - 1}]"
+                )
             rng_m = layout.quantize_column(1, rng_m)
             azimuth = layout.quantize_column(2, azimuth)
             size = self._row_sizes(MessageKind.NEIGHBORS, layout, take)

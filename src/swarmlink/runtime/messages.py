@@ -229,29 +229,29 @@ class MessageBatch:
     @staticmethod
     def concat(batches: list[MessageBatch]) -> MessageBatch:
         """One batch of all messages, in the given order."""
-        batches = [b for b in batches if b.count]
+        batches = [b for b in batches if b.sender.size]
         if not batches:
             return MessageBatch.empty()
         if len(batches) == 1:
             return batches[0]
         widths = [b._src.shape[1] for b in batches]
         width = max(widths)
-        total = sum(b.count for b in batches)
-        values = (
-            np.empty((total, width)) if min(widths) == width else np.full((total, width), np.nan)
-        )
+        counts = [b.sender.size for b in batches]
+        values = np.empty((sum(counts), width))
+        if min(widths) != width:
+            values.fill(np.nan)
         row = 0
-        for b in batches:
-            rows = values[row : row + b.count]
+        for b, count, w in zip(batches, counts, widths, strict=True):
+            rows = values[row : row + count]
             if b._rows is None:
-                rows[:, : b.width] = b._src
-            elif b.width == width and b._src.dtype == np.float64:
+                rows[:, :w] = b._src
+            elif w == width and b._src.dtype == np.float64:
                 # Gather the lazy rows straight into place (no gathered copy to concatenate);
                 # ``wrap`` is ``raise`` without out's buffering: take() checked the rows.
-                np.take(b._src, b._rows, axis=0, out=rows, mode="wrap")
+                b._src.take(b._rows, axis=0, out=rows, mode="wrap")
             else:
-                rows[:, : b.width] = b._src.take(b._rows, axis=0)
-            row += b.count
+                rows[:, :w] = b._src.take(b._rows, axis=0)
+            row += count
         cat = np.concatenate
         return MessageBatch._gathered(
             values,
