@@ -72,3 +72,60 @@ def test_single_robot_steps_equal_swarm_rows(estimator):
             np.testing.assert_array_equal(out.messages.size, swarm_out.messages.size[mine])
             np.testing.assert_array_equal(out.messages.kind, swarm_out.messages.kind[mine])
     assert isinstance(swarm_out.messages, MessageBatch)
+
+
+def test_flooded_law_link_index_matches_the_key_search(monkeypatch):
+    """Without estimator values (flooded state), the program says which in-range entry
+    each neighbour is; the key search it replaces gives the same steps, bit for bit."""
+    from swarmlink.runtime import law_program
+
+    sc = load_scenario(
+        "khepera-lab",
+        ["estimator.kind=flooded_state", "duration_s=4", "radio.channel.loss_prob=0.3"],
+    )
+
+    def run():
+        engine = build_engine(sc)
+        out = []
+        for _ in range(sc.n_steps):
+            engine.step()
+            o = engine.last_law_output
+            out.append((o.velocity_mps.copy(), o.lambda2_estimate.copy()))
+        return out
+
+    fast = run()
+    plain = law_program.NeighborValues
+
+    def without_link(*args, **kwargs):
+        return plain(*args[:6], **{k: v for k, v in kwargs.items() if k != "link"})
+
+    monkeypatch.setattr(law_program, "NeighborValues", without_link)
+    slow = run()
+    for (u, lam), (u_ref, lam_ref) in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(u, u_ref)
+        np.testing.assert_array_equal(lam, lam_ref)
+
+
+def test_neighbor_chunks_reject_ids_the_wire_cannot_carry():
+    """Chunk ids are range-checked (not re-quantized) with quantize_column's error."""
+    from swarmlink.estimation.flooded_state import FloodedState
+    from swarmlink.runtime.law_program import CHUNK_LAYOUT, LawParams, LawProgram
+
+    law = LawProgram(FloodedState(), LawParams(psi=1.0))
+    state = law.init(np.arange(2), 2, np.random.default_rng(0))
+    one = np.ones(1)
+    for bad in (70_000, -1):
+        table = NeighborEntries(
+            np.zeros(1, np.int64),
+            np.array([bad]),
+            one,
+            one,
+            one,
+            np.ones((1, 3)),
+            np.zeros(1, np.int64),
+        )
+        with pytest.raises(ValueError) as got:
+            law._neighbor_chunks(state, table, np.array([0]))
+        with pytest.raises(ValueError) as want:
+            CHUNK_LAYOUT.quantize_column(0, np.array([float(bad)]))
+        assert str(got.value) == str(want.value)

@@ -105,7 +105,9 @@ class NodeEngine(Engine):
         self.user_lookup = self.script.sent_message if self.script is not None else None
 
     def _tick_times(self, step: int) -> NDArray[np.float64]:
-        return np.full(self.n, self.clock_s)
+        tick = np.empty(self.n)
+        tick.fill(self.clock_s)  # np.full without its wrapper
+        return tick
 
     def _collect_deliveries(self, k: int, alive: NDArray[np.bool_]):
         got = sorted(self.pending, key=lambda p: p.arrival_s)

@@ -167,7 +167,8 @@ class LawStepOutput:
 CHUNK_LAYOUT = RecordLayout(("u2", "f4", "f4"))
 #: The same with 32-bit ids, for swarms whose ids pass Buzz's 16 bits (``wide_ids``).
 WIDE_CHUNK_LAYOUT = RecordLayout(("u4", "f4", "f4"))
-#: Bytes of the id column of a chunk row (CHUNK_LAYOUT / WIDE_CHUNK_LAYOUT).
+#: Bytes of the id column of a chunk row (CHUNK_LAYOUT / WIDE_CHUNK_LAYOUT, whose other
+#: two columns are float32).
 _ID_BYTES = {"u2": 2, "u4": 4}
 #: Most neighbour entries per chunk: Buzz float tables (the field encoding), compact rows.
 _MAX_CHUNK_BUZZ = 6
@@ -219,6 +220,7 @@ class LawProgram:
         # kind -> (layout, message sizes of 0..VALUE_WIDTH rows): sizes are looked up, not
         # recomputed every step.
         self._size_tables: dict = {}
+        self._fixed_thresholds: NDArray[np.float64] | None = None
 
     def _row_sizes(self, kind: MessageKind, layout: RecordLayout, rows):
         """``layout.message_size(len(SUFFIX[kind]), rows)`` for row counts 0..VALUE_WIDTH."""
@@ -617,10 +619,16 @@ class LawProgram:
         return reports.merge(rec, relay * state.id_span + rep, vals, step_index), None
 
     def _thresholds(self, n: int, rng) -> NDArray[np.float64]:
-        """The r each robot compares ν with: the draws robustness_control would make."""
+        """The r each robot compares ν with: the draws robustness_control would make
+        (a fixed threshold: one read-only array per size, made once)."""
         if self.params.threshold is None:
             return rng.random(n)
-        return np.full(n, float(self.params.threshold))
+        cached = getattr(self, "_fixed_thresholds", None)  # (programs pickled before it)
+        if cached is None or cached.size != n:
+            cached = np.full(n, float(self.params.threshold))
+            cached.setflags(write=False)
+            self._fixed_thresholds = cached
+        return cached
 
     def _decode_chunks(self, state, rows, inbox):
         """The distinct 2-hop chunks among the delivered messages ``rows``: each row's
@@ -629,7 +637,8 @@ class LawProgram:
         (same ``ref``) carries the same entries: decoded once per chunk, not per copy."""
         refs = inbox.ref[rows]
         low = int(refs.min())
-        window = int(refs.max()) - low + 1
+        # (no max when there are no refs to share: messages decoded from the wire)
+        window = int(refs.max()) - low + 1 if low >= 0 else 0
         if low >= 0 and window <= 8 * rows.size + 1024:
             # Refs are consecutive per step's batch, so a direct-address table over their
             # (short) window finds the distinct chunks without sorting.
@@ -818,30 +827,28 @@ class LawProgram:
         valid = slots[None, :] < take[:, None]
         rows = np.where(valid, rows, 0)
         sender_ids = table.sender[rows]
-        ids = sender_ids.astype(np.float64)
-        rng_m, azimuth = table.range_m[rows], table.azimuth_rad[rows]
+        values = np.empty((has.size, m, 3))
+        values[:, :, 0] = sender_ids
+        values[:, :, 1] = table.range_m[rows]
+        values[:, :, 2] = table.azimuth_rad[rows]
         topic = SUFFIX[MessageKind.NEIGHBORS]
         if self.params.compact_payloads:
-            # Column by column on contiguous (senders, m) arrays: the wire's rounding
-            # (RecordLayout.quantize) without gathering rows of a row-major table. An id
-            # column decodes to the id itself: only its range is checked (integers by
-            # construction), as quantize_column would (same error).
+            # The wire's rounding (RecordLayout.quantize), column-wise on the (senders, m)
+            # block rather than on rows of a row-major table. An id column decodes to the
+            # id itself: only its range is checked (integers by construction), as
+            # quantize_column would (same error). Range and azimuth are both float32
+            # columns: rounded in one call.
             layout = self.chunk_layout
             kind = layout.columns[0]
             if any_outside(sender_ids, 1 << (8 * _ID_BYTES[kind])):
                 raise ValueError(
                     f"column 0 ({kind}) must lie in [0, {(1 << (8 * _ID_BYTES[kind])) - 1}]"
                 )
-            rng_m = layout.quantize_column(1, rng_m)
-            azimuth = layout.quantize_column(2, azimuth)
+            values[:, :, 1:] = layout.quantize_column(1, values[:, :, 1:])
             size = self._row_sizes(MessageKind.NEIGHBORS, layout, take)
         else:
             size = codec.float_table_message_size(len(topic), 3 * take)
-        values = np.empty((has.size, m, 3))
-        values[:, :, 0] = ids
-        values[:, :, 1] = rng_m
-        values[:, :, 2] = azimuth
-        if not valid.all():
+        if np.count_nonzero(valid) != valid.size:
             values[~valid] = np.nan
         return MessageBatch._owned(
             has,

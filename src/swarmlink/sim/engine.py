@@ -455,8 +455,9 @@ class Engine:
         )
         entries = self.table_policy.entries(self.table, k)
         # Dead robots hear nothing and keep no table.
-        keep = None if alive.all() else alive[entries.receiver]
-        if keep is not None and not keep.all():
+        # (count_nonzero: the cheap reduction, twice a step)
+        keep = None if np.count_nonzero(alive) == alive.size else alive[entries.receiver]
+        if keep is not None and np.count_nonzero(keep) != keep.size:
             entries = NeighborEntries(
                 entries.receiver[keep],
                 entries.sender[keep],
