@@ -21,9 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 from swarmlink.estimation.base import (
     Broadcast,
     FloodRecords,
@@ -411,6 +413,9 @@ class LawProgram:
             estimates = state.estimates
         records = self._received_records(state, inbox_receiver, inbox)
         in_range = table.range_m <= p.comm_range_m
+        # The in-range entries' columns, gathered once (they feed the view, the
+        # control terms and the guard).
+        tab_rec, tab_snd, tab_range, tab_off = in_range_links(table, in_range, dim)
         if own_pos is not None and getattr(est, "wants_positions", False):
             records = _with_position_records(records, state.ids, step_index, own_pos, table)
         robustness_now = p.psi > 0 and step_index % p.robustness_every_steps == 0
@@ -425,9 +430,9 @@ class LawProgram:
         if width:
             neighbors = estimates.view(
                 step_index,
-                table.receiver[in_range],
-                table.sender[in_range],
-                gaussian_weights(table.range_m[in_range], p.width_m),
+                tab_rec,
+                tab_snd,
+                gaussian_weights(tab_range, p.width_m),
                 n_receivers=n,
                 # Every held value goes in; the estimator applies its own missing-value
                 # policy (it needs the whole believed neighbourhood for its degree).
@@ -457,7 +462,6 @@ class LawProgram:
             valid &= np.asarray(est.valid(est_state), dtype=bool)
 
         # 3. control terms.
-        tab_rec, tab_off = table.receiver[in_range], table.offset_m[in_range][:, :dim]
         u_lj = coverage_control(
             tab_rec, tab_off, n, a=p.lj_a, b=p.lj_b, delta_m=p.lj_delta_m, iota=p.lj_iota
         )
@@ -465,10 +469,10 @@ class LawProgram:
         if neighbors.link is not None:  # the view says which in-range entry each is
             pos = neighbors.link
         else:
-            key_tab = table.receiver[in_range] * (1 << 32) + table.sender[in_range]
+            key_tab = tab_rec * (1 << 32) + tab_snd
             key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
             pos = key_tab.searchsorted(key_nb)  # neighbour-table rows are sorted
-        nb_off = tab_off[pos]
+        nb_off = tab_off.take(pos, axis=0)  # take(): same rows, faster than [pos]
         # u_c needs only v_i − v_j per link, as the robot believes it.
         if hasattr(est, "edge_fiedler_diff"):
             diff = np.asarray(est.edge_fiedler_diff(est_state, neighbors), dtype=np.float64)
@@ -818,41 +822,35 @@ class LawProgram:
         n = state.ids.size
         m = state.chunk_size
         counts = np.bincount(table.receiver, minlength=n)
-        first = counts.cumsum() - counts
         has = senders[counts[senders] > 0]
         if has.size == 0:
             return MessageBatch.empty()
-        slots = np.arange(m)
-        # Entry j of sender s this step: (cursor + j) mod count, no repeats within a chunk.
         take = np.minimum(counts[has], m)
-        local = (state.chunk_cursor[has, None] + slots[None, :]) % counts[has, None]
-        rows = first[has, None] + local
-        valid = slots[None, :] < take[:, None]
-        rows = np.where(valid, rows, 0)
-        sender_ids = table.sender[rows]
-        values = np.empty((has.size, m, 3))
-        values[:, :, 0] = sender_ids
-        values[:, :, 1] = table.range_m[rows]
-        values[:, :, 2] = table.azimuth_rad[rows]
-        topic = SUFFIX[MessageKind.NEIGHBORS]
-        if self.params.compact_payloads:
-            # The wire's rounding (RecordLayout.quantize), column-wise on the (senders, m)
-            # block rather than on rows of a row-major table. An id column decodes to the
-            # id itself: only its range is checked (integers by construction), as
-            # quantize_column would (same error). Range and azimuth are both float32
-            # columns: rounded in one call.
-            layout = self.chunk_layout
-            kind = layout.columns[0]
-            if any_outside(sender_ids, 1 << (8 * _ID_BYTES[kind])):
-                raise ValueError(
-                    f"column 0 ({kind}) must lie in [0, {(1 << (8 * _ID_BYTES[kind])) - 1}]"
-                )
-            values[:, :, 1:] = layout.quantize_column(1, values[:, :, 1:])
+        compact = self.params.compact_payloads
+        layout = self.chunk_layout
+        if has.size * m >= COMPILE_MIN_ITEMS:
+            # One compiled pass gathers, rounds and pads each chunk (the numpy route makes
+            # a dozen passes over the (senders, m) block: ~0.4 ms a step at 1 000 robots).
+            values, highest = _chunk_values(
+                counts,
+                has,
+                np.ascontiguousarray(state.chunk_cursor, dtype=np.int64),
+                m,
+                table.sender,
+                table.range_m,
+                table.azimuth_rad,
+                compact,
+            )
+            if compact and highest >= 1 << (8 * _ID_BYTES[layout.columns[0]]):
+                _chunk_id_error(layout)
+        else:
+            values = _chunk_values_reference(
+                counts, has, state.chunk_cursor, m, table, layout if compact else None
+            )
+        if compact:
             size = self._row_sizes(MessageKind.NEIGHBORS, layout, take)
         else:
-            size = codec.float_table_message_size(len(topic), 3 * take)
-        if np.count_nonzero(valid) != valid.size:
-            values[~valid] = np.nan
+            size = codec.float_table_message_size(len(SUFFIX[MessageKind.NEIGHBORS]), 3 * take)
         return MessageBatch._owned(
             has,
             MessageKind.NEIGHBORS,
@@ -861,6 +859,143 @@ class LawProgram:
             3 * take,
             np.asarray(size, dtype=np.int64),
         )
+
+
+def in_range_links(
+    table: NeighborEntries, in_range: NDArray[np.bool_], dim: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Receiver, sender, range (m) and (E', dim) offset of the table entries ``in_range``.
+
+    From COMPILE_MIN_ITEMS entries one compiled pass gathers all four (the boolean masks
+    make five passes, the offsets' over a strided (E, 3) view: ~0.4 ms a step at 1 000
+    robots, 4 ms at 10 000); same values, the offsets as a contiguous array.
+    """
+    if in_range.size < COMPILE_MIN_ITEMS or table.offset_m.shape[1] < dim:
+        return _in_range_links_reference(table, in_range, dim)
+    return _in_range_links(
+        in_range, table.receiver, table.sender, table.range_m, table.offset_m, int(dim)
+    )
+
+
+def _in_range_links_reference(
+    table: NeighborEntries, in_range: NDArray[np.bool_], dim: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Numpy reference of :func:`in_range_links` (boolean masks)."""
+    return (
+        table.receiver[in_range],
+        table.sender[in_range],
+        table.range_m[in_range],
+        table.offset_m[in_range][:, :dim],
+    )
+
+
+@numba.njit(cache=True)
+def _in_range_links(in_range, receiver, sender, range_m, offset_m, dim):  # pragma: no cover
+    """:func:`_in_range_links_reference` in two passes (count, fill), compiled."""
+    count = 0
+    for e in range(in_range.size):
+        if in_range[e]:
+            count += 1
+    rec = np.empty(count, dtype=np.int64)
+    snd = np.empty(count, dtype=np.int64)
+    rng_m = np.empty(count, dtype=np.float64)
+    off = np.empty((count, dim), dtype=np.float64)
+    o = 0
+    for e in range(in_range.size):
+        if in_range[e]:
+            rec[o] = receiver[e]
+            snd[o] = sender[e]
+            rng_m[o] = range_m[e]
+            for c in range(dim):
+                off[o, c] = offset_m[e, c]
+            o += 1
+    return rec, snd, rng_m, off
+
+
+def _chunk_id_error(layout: RecordLayout) -> None:
+    kind = layout.columns[0]
+    raise ValueError(f"column 0 ({kind}) must lie in [0, {(1 << (8 * _ID_BYTES[kind])) - 1}]")
+
+
+def _chunk_values_reference(
+    counts: NDArray[np.int64],
+    has: NDArray[np.int64],
+    cursor: NDArray[np.int64],
+    m: int,
+    table: NeighborEntries,
+    layout: RecordLayout | None,
+) -> NDArray[np.float64]:
+    """(senders, m, 3) chunk rows (sender id, range, azimuth) of the senders ``has``:
+    entry j of sender s is its table row ``(cursor + j) mod count``, empty slots NaN;
+    ``layout``: the wire's rounding (None: values as they are). Numpy reference of
+    :func:`_chunk_values` (and the route below COMPILE_MIN_ITEMS)."""
+    first = counts.cumsum() - counts
+    slots = np.arange(m)
+    # Entry j of sender s this step: (cursor + j) mod count, no repeats within a chunk.
+    take = np.minimum(counts[has], m)
+    local = (cursor[has, None] + slots[None, :]) % counts[has, None]
+    rows = first[has, None] + local
+    valid = slots[None, :] < take[:, None]
+    rows = np.where(valid, rows, 0)
+    sender_ids = table.sender[rows]
+    values = np.empty((has.size, m, 3))
+    values[:, :, 0] = sender_ids
+    values[:, :, 1] = table.range_m[rows]
+    values[:, :, 2] = table.azimuth_rad[rows]
+    if layout is not None:
+        # The wire's rounding (RecordLayout.quantize), column-wise on the (senders, m)
+        # block rather than on rows of a row-major table. An id column decodes to the
+        # id itself: only its range is checked (integers by construction), as
+        # quantize_column would (same error). Range and azimuth are both float32
+        # columns: rounded in one call.
+        if any_outside(sender_ids, 1 << (8 * _ID_BYTES[layout.columns[0]])):
+            _chunk_id_error(layout)
+        values[:, :, 1:] = layout.quantize_column(1, values[:, :, 1:])
+    if np.count_nonzero(valid) != valid.size:
+        values[~valid] = np.nan
+    return values
+
+
+@numba.njit(cache=True)
+def _chunk_values(counts, has, cursor, m, sender, range_m, azimuth, rounded):  # pragma: no cover
+    """:func:`_chunk_values_reference` in one pass (compiled), and the largest id read
+    as unsigned (what its range check looks at: the reference also reads table row 0
+    for each empty slot)."""
+    n_has = has.size
+    values = np.empty((n_has, m, 3))
+    first = np.empty(counts.size, dtype=np.int64)
+    acc = 0
+    for i in range(counts.size):
+        first[i] = acc
+        acc += counts[i]
+    highest = np.uint64(0)
+    padded = False
+    for h in range(n_has):
+        s = has[h]
+        c = counts[s]
+        for j in range(m):
+            if j >= c:
+                padded = True
+                values[h, j, 0] = np.nan
+                values[h, j, 1] = np.nan
+                values[h, j, 2] = np.nan
+                continue
+            row = first[s] + (cursor[s] + j) % c
+            sid = sender[row]
+            if np.uint64(sid) > highest:
+                highest = np.uint64(sid)
+            values[h, j, 0] = sid
+            r = range_m[row]
+            a = azimuth[row]
+            if rounded:
+                # float64 -> float32 -> float64: the C casts astype makes.
+                r = np.float64(np.float32(r))
+                a = np.float64(np.float32(a))
+            values[h, j, 1] = r
+            values[h, j, 2] = a
+    if padded and sender.size and np.uint64(sender[0]) > highest:
+        highest = np.uint64(sender[0])
+    return values, highest
 
 
 @dataclass(frozen=True)
