@@ -112,3 +112,52 @@ def test_in_range_links_kernel_matches_reference(seed, dim):
         # the public route (kernel from COMPILE_MIN_ITEMS, reference below)
         for g, w in zip(lp.in_range_links(table, in_range, dim), want, strict=True):
             _same(g, w)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_chunk_ids_kernel_matches_reference(seed):
+    rng = np.random.default_rng(200 + seed)
+    span = int(rng.choice([300, 1 << 16, 1 << 32]))
+    triples = rng.normal(0.0, 1.0, (int(rng.integers(0, 400)), 12, 3))
+    ids = rng.integers(0, span, triples.shape[:2]).astype(np.float64)
+    ids[rng.random(ids.shape) < 0.2] = np.nan  # empty slots
+    ids[rng.random(ids.shape) < 0.05] = np.inf
+    if ids.size:
+        ids.flat[0] = span - 1  # the largest id, and fractions that truncate into range
+        ids.flat[-1] = -0.75
+    triples[:, :, 0] = ids
+    strided = np.repeat(triples, 2, axis=0)[::2]  # a strided view, as value_columns gives
+    for t in (triples, strided):
+        want, want_out = lp._chunk_ids_reference(t, span)
+        got, got_out = lp._chunk_ids(t, span)
+        assert not want_out and not got_out
+        _same(got, want)
+    for bad in (-1.0, -3.5, float(span), span + 0.5, 1e300, -1e300):
+        t = triples.copy()
+        if not t.size:
+            t = np.zeros((1, 12, 3))
+        t[0, 0, 0] = bad
+        with np.errstate(invalid="ignore"):  # the reference's cast of 1e300
+            assert lp._chunk_ids(t, span)[1] and lp._chunk_ids_reference(t, span)[1]
+
+
+def test_pi_neighbor_fiedler_kernel_matches_reference():
+    from swarmlink.estimation import pi_consensus as pi
+
+    rng = np.random.default_rng(7)
+    v = rng.normal(0.0, 2.0, (5000, 10))
+    v[:, pi.MSG_N_ESTIMATE] = rng.integers(-2, 2000, 5000)
+    col = rng.integers(0, 5000, (8, 3))
+    v[col[0], pi.MSG_Y2] = np.nan
+    v[col[1], pi.MSG_N_ESTIMATE] = np.nan
+    v[col[2], pi.MSG_X] = np.inf
+    v[col[3], pi.MSG_Y2] = 0.0
+    v[col[4], pi.MSG_Y2] = -0.0
+    v[col[5], pi.MSG_N_ESTIMATE] = 1.0
+    v[col[6], pi.MSG_Y2] = 1e-12
+    v[col[7], pi.MSG_Y2] = np.inf
+    want = pi.PIConsensus._fiedler(v[:, pi.MSG_X], v[:, pi.MSG_Y2], v[:, pi.MSG_N_ESTIMATE])
+    with np.errstate(all="ignore"):
+        got = pi._fiedler_rows(v, pi.MSG_X, pi.MSG_Y2, pi.MSG_N_ESTIMATE)
+    _same(got, want)
+    _same(pi._fiedler_rows(v[:0], 0, 2, 6), np.zeros(0))

@@ -115,6 +115,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 from swarmlink.estimation.base import (
     Broadcast,
     FloodRecords,
@@ -172,6 +173,21 @@ def pack_minima(
     bits = truncate_minimum(minima).view(np.uint32)
     tag = ((np.asarray(epoch, dtype=np.int64) & _EPOCH_MASK_INT) << _SLOT_BITS) | slot
     return (bits | tag.astype(np.uint32)).view(np.float32).astype(np.float64)
+
+
+@numba.njit(cache=True)
+def _fiedler_rows(values, cx, cy2, cn):  # pragma: no cover - compiled
+    """:meth:`PIConsensus._fiedler` of columns ``cx, cy2, cn`` of ``values``, row by row.
+    np.maximum's NaN rule kept (a NaN operand gives NaN); sqrt and division are IEEE
+    correctly rounded on both routes."""
+    out = np.empty(values.shape[0])
+    for e in range(values.shape[0]):
+        nr = values[e, cn]
+        y2 = values[e, cy2]
+        nr = nr if (nr >= 1.0 or nr != nr) else 1.0
+        y2 = y2 if (y2 >= 1e-12 or y2 != y2) else 1e-12
+        out[e] = values[e, cx] / np.sqrt(nr * y2)
+    return out
 
 
 def _decode(
@@ -615,6 +631,10 @@ class PIConsensus:
     def neighbor_fiedler(self, neighbors: NeighborValues) -> NDArray[np.float64]:
         """(E,) ``x_j / sqrt(N̂_j·y2_j)`` from each neighbour's broadcast values."""
         v = neighbors.values
+        if v.shape[0] >= COMPILE_MIN_ITEMS and v.ndim == 2 and v.dtype == np.float64:
+            # One compiled pass over the rows: the numpy route reads three strided
+            # columns and makes four temporaries (~1.5 ms a step at 10 000 robots).
+            return _fiedler_rows(v, MSG_X, MSG_Y2, MSG_N_ESTIMATE)
         return self._fiedler(v[:, MSG_X], v[:, MSG_Y2], v[:, MSG_N_ESTIMATE])
 
     @staticmethod

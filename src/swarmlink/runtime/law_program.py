@@ -658,9 +658,11 @@ class LawProgram:
         else:  # messages not from a PayloadStore: no refs to share the decoding
             first, which = np.arange(rows.size), np.arange(rows.size)
         triples = inbox.value_columns(rows[first], 3 * state.chunk_size).reshape(first.size, -1, 3)
-        valid = np.isfinite(triples[:, :, 0])
-        reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
-        if any_outside(reported[valid], state.id_span):
+        if triples.size >= COMPILE_MIN_ITEMS:
+            reported, outside = _chunk_ids(triples, state.id_span)
+        else:
+            reported, outside = _chunk_ids_reference(triples, state.id_span)
+        if outside:
             raise ValueError(f"2-hop chunks name robot ids outside [0, {state.id_span})")
         # Stored as the relay's east/north offset to the reported robot (bearing from
         # north toward east), converted once on receipt rather than every step.
@@ -910,6 +912,37 @@ def _in_range_links(in_range, receiver, sender, range_m, offset_m, dim):  # prag
                 off[o, c] = offset_m[e, c]
             o += 1
     return rec, snd, rng_m, off
+
+
+def _chunk_ids_reference(triples: NDArray[np.float64], span: int) -> tuple[NDArray[np.int64], bool]:
+    """(C, m) entry ids of decoded chunk triples (C, m, 3) (−1: empty slot, a non-finite
+    id) and whether some id lies outside ``[0, span)``. Reference of :func:`_chunk_ids`."""
+    valid = np.isfinite(triples[:, :, 0])
+    reported = np.where(valid, triples[:, :, 0], -1.0).astype(np.int64)
+    return reported, any_outside(reported[valid], span)
+
+
+@numba.njit(cache=True)
+def _chunk_ids(triples, span):  # pragma: no cover - compiled
+    """:func:`_chunk_ids_reference` in one pass. The range test is made on the float
+    (the cast truncates toward zero: ids in (−1, span) cast into [0, span)), so a value
+    the cast could not represent is flagged, never cast; the ids are only used when
+    nothing is flagged."""
+    c, m = triples.shape[0], triples.shape[1]
+    reported = np.empty((c, m), dtype=np.int64)
+    outside = False
+    top = np.float64(span)
+    for i in range(c):
+        for j in range(m):
+            v = triples[i, j, 0]
+            if not np.isfinite(v):
+                reported[i, j] = -1
+            elif v <= -1.0 or v >= top:
+                outside = True
+                reported[i, j] = -1
+            else:
+                reported[i, j] = np.int64(v)
+    return reported, outside
 
 
 def _chunk_id_error(layout: RecordLayout) -> None:
