@@ -34,6 +34,7 @@ import math
 import os
 import signal
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -59,6 +60,27 @@ __all__ = ["Autopilot", "Node", "NodeEngine", "NodeStats", "ReceivedPacket"]
 
 #: MAVLink component id of the companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
 COMPANION_COMPONENT = 191
+
+#: pymavlink's CRC-16/MCRF4XX (C, from fastcrc), or None: then every datagram takes
+#: the general path (:func:`fc.decode_datagram`).
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
+#: The telemetry a flight controller streams every loop, which :meth:`Autopilot.poll`
+#: reads without pymavlink's parser: msgid → (full payload bytes, CRC_EXTRA byte, the
+#: fields poll reads as one struct). In a 10 Hz node whose caches the engine evicts,
+#: a fresh parser and message object cost ~45 µs a datagram; this is ~3 µs.
+_FAST_TELEMETRY = {
+    msgid: (
+        mavlink.mavlink_map[msgid].unpacker.size,
+        bytes((mavlink.mavlink_map[msgid].crc_extra,)),
+        fmt,
+    )
+    for msgid, fmt in (
+        (mavlink.MAVLINK_MSG_ID_HEARTBEAT, struct.Struct("<6xB")),  # base_mode
+        (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, struct.Struct("<xB")),  # landed_state
+        # lat, lon, relative_alt
+        (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, struct.Struct("<4xii4xi")),
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -276,23 +298,57 @@ class Autopilot:
                 return
             except OSError:
                 return
-            msgs, _ = fc.decode_datagram(data)
-            for m in msgs:
-                self.last_heard_s = now_s
-                kind = m.get_type()
-                if kind == "GLOBAL_POSITION_INT":
-                    self.lat_lon_alt = (m.lat * 1e-7, m.lon * 1e-7, m.relative_alt * 1e-3)
-                elif kind == "HEARTBEAT":
-                    self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                elif kind == "EXTENDED_SYS_STATE":
-                    # A vehicle descending to land is still airborne: the fleet waits
-                    # for touchdown, not for the start of the descent.
-                    self.in_air = m.landed_state in (
-                        mavlink.MAV_LANDED_STATE_IN_AIR,
-                        mavlink.MAV_LANDED_STATE_LANDING,
-                    )
-                elif kind == "COMMAND_ACK":
-                    self.acks.append((m.command, m.result))
+            if not self._apply_telemetry(data, now_s):
+                self._apply(fc.decode_datagram(data)[0], now_s)
+
+    def _apply_telemetry(self, data: bytes, now_s: float) -> bool:
+        """:meth:`_apply` of a datagram that is one unsigned MAVLink 2 frame of
+        HEARTBEAT, EXTENDED_SYS_STATE or GLOBAL_POSITION_INT with a valid CRC, read
+        with struct (the same fields :func:`fc.decode_datagram` gives: a test binds
+        the two); False, having changed nothing, for any other datagram."""
+        n = len(data)
+        if _MCRF4XX is None or n < 13 or data[0] != 0xFD or data[2] or data[3]:
+            return False  # not MAVLink 2, or flags (signed): the general path
+        plen = data[1]
+        msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+        spec = _FAST_TELEMETRY.get(msgid)
+        if spec is None or n != 12 + plen or not 1 <= plen <= spec[0]:
+            return False
+        full, crc_extra, fields = spec
+        if _MCRF4XX(data[1 : 10 + plen] + crc_extra, 0xFFFF) != data[-2] | (data[-1] << 8):
+            return False  # the general path counts it as malformed and skips it
+        # MAVLink 2 drops a payload's trailing zeros: pad back, as pymavlink does.
+        got = fields.unpack_from(data[10 : 10 + plen].ljust(full, b"\x00"))
+        self.last_heard_s = now_s
+        if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self.lat_lon_alt = (got[0] * 1e-7, got[1] * 1e-7, got[2] * 1e-3)
+        elif msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self.armed = bool(got[0] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        else:
+            self.in_air = got[0] in (
+                mavlink.MAV_LANDED_STATE_IN_AIR,
+                mavlink.MAV_LANDED_STATE_LANDING,
+            )
+        return True
+
+    def _apply(self, msgs: list, now_s: float) -> None:
+        """Update the link's view of the vehicle from decoded messages."""
+        for m in msgs:
+            self.last_heard_s = now_s
+            kind = m.get_type()
+            if kind == "GLOBAL_POSITION_INT":
+                self.lat_lon_alt = (m.lat * 1e-7, m.lon * 1e-7, m.relative_alt * 1e-3)
+            elif kind == "HEARTBEAT":
+                self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif kind == "EXTENDED_SYS_STATE":
+                # A vehicle descending to land is still airborne: the fleet waits
+                # for touchdown, not for the start of the descent.
+                self.in_air = m.landed_state in (
+                    mavlink.MAV_LANDED_STATE_IN_AIR,
+                    mavlink.MAV_LANDED_STATE_LANDING,
+                )
+            elif kind == "COMMAND_ACK":
+                self.acks.append((m.command, m.result))
 
     def close(self) -> None:
         self.sock.close()
