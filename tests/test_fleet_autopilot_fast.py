@@ -112,3 +112,18 @@ def test_fast_path_takes_the_streamed_telemetry():
         assert not ap._apply_telemetry(ack, 1.0)
     finally:
         ap.close()
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.tuples(*[st.floats(width=32) | st.floats(-1e3, 1e3)] * 3),
+    st.integers(1, 255),
+    st.integers(0, 255),
+)
+def test_velocity_frame_matches_pymavlink(v, sysid, seq):
+    ap = Autopilot(("127.0.0.1", 9), sysid)
+    try:
+        ap.mav.seq = seq
+        assert ap._velocity_frame(*v) == ap._velocity_message(*v).pack(ap.mav)
+    finally:
+        ap.close()

@@ -81,6 +81,11 @@ _FAST_TELEMETRY = {
         (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, struct.Struct("<4xii4xi")),
     )
 }
+_SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_SETPOINT = mavlink.mavlink_map[_SETPOINT_ID].unpacker
+_SETPOINT_CRC_EXTRA = bytes((mavlink.mavlink_map[_SETPOINT_ID].crc_extra,))
+#: MAVLink 2's header: magic, length, flags, seq, sysid, compid, msgid (u16 + u8).
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
 
 
 @dataclass(frozen=True)
@@ -269,26 +274,77 @@ class Autopilot:
     def velocity(self, enu_mps: NDArray[np.float64]) -> None:
         v = np.zeros(3)
         v[: len(enu_mps)] = enu_mps
-        self.send(
-            mavlink.MAVLink_set_position_target_local_ned_message(
-                0,
-                self.sysid,
-                1,
-                mavlink.MAV_FRAME_LOCAL_NED,
-                fc.VELOCITY_ONLY_TYPE_MASK,
-                0,
-                0,
-                0,
-                float(v[1]),
-                float(v[0]),
-                float(-v[2]),
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
+        vx, vy, vz = float(v[1]), float(v[0]), float(-v[2])
+        if _MCRF4XX is None or self.mav.signing.sign_outgoing:
+            self.send(self._velocity_message(vx, vy, vz))
+            return
+        try:
+            self.sock.sendto(self._velocity_frame(vx, vy, vz), self.address)
+        except OSError:
+            pass  # the world is down: the next heartbeat tries again
+
+    def _velocity_message(self, vx: float, vy: float, vz: float):
+        """The SET_POSITION_TARGET_LOCAL_NED velocity setpoint (NED, m/s)."""
+        return mavlink.MAVLink_set_position_target_local_ned_message(
+            0,
+            self.sysid,
+            1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            fc.VELOCITY_ONLY_TYPE_MASK,
+            0,
+            0,
+            0,
+            vx,
+            vy,
+            vz,
+            0,
+            0,
+            0,
+            0,
+            0,
         )
+
+    def _velocity_frame(self, vx: float, vy: float, vz: float) -> bytes:
+        """``self._velocity_message(...).pack(self.mav)`` (unsigned), packed with struct:
+        the same bytes (a test binds the two) without pymavlink's message object, ~60 µs
+        a loop in a node whose caches the engine evicts."""
+        payload = _SETPOINT.pack(
+            0,
+            0.0,
+            0.0,
+            0.0,
+            vx,
+            vy,
+            vz,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            fc.VELOCITY_ONLY_TYPE_MASK,
+            self.sysid,
+            1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+        )
+        # MAVLink 2 drops the payload's trailing zeros (keeping one byte), as pymavlink.
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        mav = self.mav
+        header = _V2_HEADER.pack(
+            253,
+            plen,
+            0,
+            0,
+            mav.seq,
+            mav.srcSystem,
+            mav.srcComponent,
+            _SETPOINT_ID & 0xFFFF,
+            _SETPOINT_ID >> 16,
+        )
+        body = header[1:] + payload[:plen]
+        crc = _MCRF4XX(body + _SETPOINT_CRC_EXTRA, 0xFFFF)
+        return header[:1] + body + struct.pack("<H", crc)
 
     def poll(self, now_s: float) -> None:
         while True:
