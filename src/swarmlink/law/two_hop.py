@@ -204,6 +204,25 @@ def _reported_of(k, lo, span, inv_span):  # pragma: no cover
     return rep
 
 
+@numba.njit(cache=True, inline="always")
+def _slot_bases(row_start, n_recv):  # pragma: no cover
+    """(n_recv+1,) where each receiver's hash table starts in the index: a power of two
+    ≥ 2× its rows (none for a receiver without rows), so a lookup probes ~1.5 slots."""
+    slot_base = np.empty(n_recv + 1, np.int64)
+    total = 0
+    for i in range(n_recv):
+        slot_base[i] = total
+        rows = row_start[i + 1] - row_start[i]
+        size = 0
+        if rows > 0:
+            size = 2
+            while size < 2 * rows:
+                size *= 2
+        total += size
+    slot_base[n_recv] = total
+    return slot_base
+
+
 @numba.njit(cache=True)
 def _build_index(key, span):  # pragma: no cover
     """Main's index: ``row_start`` (n+1,) each receiver's first row; ``slot_base`` (n+1,)
@@ -218,18 +237,8 @@ def _build_index(key, span):  # pragma: no cover
             r += 1
         row_start[i] = r
     row_start[n_recv] = key.size
-    slot_base = np.empty(n_recv + 1, np.int64)
-    total = 0
-    for i in range(n_recv):
-        slot_base[i] = total
-        rows = row_start[i + 1] - row_start[i]
-        size = 0
-        if rows > 0:
-            size = 2
-            while size < 2 * rows:
-                size *= 2
-        total += size
-    slot_base[n_recv] = total
+    slot_base = _slot_bases(row_start, n_recv)
+    total = slot_base[n_recv]
     index = np.full(total, -1, np.int32)
     for i in range(n_recv):
         base = slot_base[i]
@@ -313,18 +322,8 @@ def _compact_indexed(key, val, arr, dkey, dval, darr, cutoff, span):  # pragma: 
     while n_recv > 0 and row_start[n_recv - 1] == m:
         n_recv -= 1
     row_start = row_start[: n_recv + 1].copy()
-    slot_base = np.empty(n_recv + 1, np.int64)
-    total = 0
-    for i in range(n_recv):
-        slot_base[i] = total
-        rows = row_start[i + 1] - row_start[i]
-        size = 0
-        if rows > 0:
-            size = 2
-            while size < 2 * rows:
-                size *= 2
-        total += size
-    slot_base[n_recv] = total
+    slot_base = _slot_bases(row_start, n_recv)
+    total = slot_base[n_recv]
     out_key = np.empty(m, np.int64)
     out_val = np.empty((m, 2))
     out_arr = np.empty(m, np.int64)
@@ -409,19 +408,7 @@ def _compaction_plan(arrived, row_start, dkey, darr, cutoff, span, drop):  # pra
     while n_recv > 0 and out[n_recv - 1] == m:
         n_recv -= 1
     out = out[: n_recv + 1].copy()
-    slot_base = np.empty(n_recv + 1, np.int64)
-    total = 0
-    for i in range(n_recv):
-        slot_base[i] = total
-        rows = out[i + 1] - out[i]
-        size = 0
-        if rows > 0:
-            size = 2
-            while size < 2 * rows:
-                size *= 2
-        total += size
-    slot_base[n_recv] = total
-    return out, slot_base, expired
+    return out, _slot_bases(out, n_recv), expired
 
 
 @numba.njit(cache=True)
