@@ -500,3 +500,38 @@ def test_threads_give_the_same_run():
     a, b = one.law_state.reports.compacted(), two.law_state.reports.compacted()
     np.testing.assert_array_equal(a.key, b.key)
     np.testing.assert_array_equal(a.values, b.values)
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_copied_store_compacts_from_its_own_rows_not_stale_buffers(how):
+    # A large store's main lives in buffers that compactions rewrite in place. A copy
+    # (pickle, deepcopy) has main and the buffers as separate arrays: merges refresh
+    # the copy's main, so its next compaction must not start from the old buffers.
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(0)
+    span, width, chunks = 300, 20, 600
+    steps = []
+    for _ in range(40):
+        receiver = np.sort(rng.integers(0, span, chunks))
+        relay = rng.integers(0, span, chunks)
+        reported = rng.integers(0, span, (chunks, width))
+        offsets = rng.normal(size=(chunks, width, 2))
+        steps.append((receiver, relay, np.arange(chunks), reported, offsets))
+
+    def run(copy_at=None):
+        store = TwoHopStore.empty(span)
+        for k, (receiver, relay, chunk, reported, offsets) in enumerate(steps, start=1):
+            store = merge_chunks(store, receiver, relay, chunk, reported, offsets, k, 15)
+            if k == copy_at:
+                store = (
+                    pickle.loads(pickle.dumps(store)) if how == "pickle" else copy.deepcopy(store)
+                )
+        return store.compacted()
+
+    plain, copied = run(), run(copy_at=21)  # just after the step-20 compaction
+    assert plain.key.size >= 2**14  # large enough for the in-place compaction
+    np.testing.assert_array_equal(copied.key, plain.key)
+    np.testing.assert_array_equal(copied.values, plain.values)
+    np.testing.assert_array_equal(copied.arrived, plain.arrived)

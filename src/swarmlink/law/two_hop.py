@@ -541,7 +541,7 @@ def _compacted_store(store: TwoHopStore, cutoff: int) -> TwoHopStore:
     row_start, slot_base, _ = plan
     rows = int(row_start[-1])
     groups = int(index[5].size) + int(store.delta_key.size) + 1  # a bound
-    bufs = store.buffers
+    bufs = store.buffers if _main_is_buffered(store) else None
     if bufs is None:  # main's arrays are not ours to overwrite: copied once
         z = np.empty(0, np.int64)
         bufs = (z, np.empty((0, 2)), z, np.empty(0, np.int32), z, np.empty(0, np.int32))
@@ -569,6 +569,20 @@ def _compacted_store(store: TwoHopStore, cutoff: int) -> TwoHopStore:
         kbuf[:rows], vbuf[:rows], abuf[:rows], span, index=new_index,
         buffers=(kbuf, vbuf, abuf, ibuf, gs_buf, gr_buf),
     )  # fmt: skip
+
+
+def _main_is_buffered(store: TwoHopStore) -> bool:
+    """Whether main's arrays are still the first rows of the store's buffers. A copy
+    (pickle, deepcopy, ``dataclasses.replace``) has main and the buffers as separate
+    arrays: merges then refresh the copy's main, not the buffers, and compacting from
+    the buffers would bring back stale values, so such a store is copied once instead."""
+    bufs = store.buffers
+    if bufs is None:
+        return False
+    for main, buf in zip((store.key, store.values, store.arrived), bufs[:3], strict=True):
+        if main.ctypes.data != buf.ctypes.data or main.shape[0] > buf.shape[0]:
+            return False
+    return True
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
