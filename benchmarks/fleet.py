@@ -14,8 +14,10 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
   It includes the radio model's own delay (the world forwards a frame at its modelled
   delivery time: airtime of the frame, ~20–60 ms here) and the world's 50 Hz physics
   step, so it is an upper bound on the transport's share;
-* CPU per node: process CPU time / wall time, mean over nodes; CPU of the world
-  process (physics and air for every vehicle) over its whole run;
+* CPU per node: process CPU time / wall time over the flight window, mean over nodes
+  (from the CPU time each node samples at every loop start; ``cpu_per_node_run`` is
+  over each node's whole run, its first steps included); CPU of the world process
+  (physics and air for every vehicle) over its whole run;
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
   in the rest (autopilot, ground link, logs): the median over nodes of each node's median;
@@ -81,6 +83,27 @@ def steal_fraction(before: list[int] | None, after: list[int] | None) -> float |
     return delta[7] / total if total > 0 else None
 
 
+def window_cpu_fraction(
+    ticks_s: list[float], cpu_s: list[float], lo: float, hi: float
+) -> float | None:
+    """A node's CPU time / wall time between its loop starts in ``[lo, hi]`` (s of the
+    monotonic clock), from the CPU time it sampled at each (``ticks_cpu_s``). Pairs of
+    loop starts that straddle a restart (CPU time going back) are left out; None
+    without two loop starts in the window."""
+    if len(ticks_s) != len(cpu_s):
+        return None
+    t = np.asarray(ticks_s, dtype=float)
+    c = np.asarray(cpu_s, dtype=float)
+    order = np.argsort(t, kind="stable")
+    t, c = t[order], c[order]
+    inside = (t >= lo) & (t <= hi)
+    pair = inside[1:] & inside[:-1]
+    dt, dc = np.diff(t)[pair], np.diff(c)[pair]
+    keep = dc >= 0
+    wall = float(dt[keep].sum())
+    return float(dc[keep].sum()) / wall if wall > 0 else None
+
+
 def measure(n: int, flight_s: float) -> dict:
     sc = scenario_for(n, flight_s)
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,7 +129,12 @@ def measure(n: int, flight_s: float) -> dict:
         ]
         lat = np.concatenate(samples) if samples else np.zeros((0, 2))
         lat = lat[(lat[:, 0] >= lo) & (lat[:, 0] <= hi), 1]
-        cpu = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
+        cpu_run = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
+        cpu = [
+            f
+            for r, ticks in result.ticks_s.items()
+            if (f := window_cpu_fraction(ticks, result.tick_cpu_s.get(r, []), lo, hi)) is not None
+        ]
         phases = {
             k: [v["loop_phase_median_ms"][k] for v in nodes if v["loop_phase_median_ms"][k]]
             for k in ("receive", "engine", "other")
@@ -124,7 +152,9 @@ def measure(n: int, flight_s: float) -> dict:
             "late_loops": late,
             "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else None,
             "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else None,
+            # Over the flight window; cpu_per_node_run over each node's whole run.
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
+            "cpu_per_node_run": float(np.mean(cpu_run)) if cpu_run else None,
             # The world process (physics + air for every vehicle), over its whole run.
             "cpu_world": world_cpu,
             # Median over nodes of each node's median loop phase (wall ms).

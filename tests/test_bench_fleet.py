@@ -28,3 +28,19 @@ def test_steal_fraction_is_none_without_the_counters_or_elapsed_time():
 def test_cpu_times_reads_eight_counters_or_none():
     times = bench_fleet.cpu_times()
     assert times is None or (len(times) == 8 and all(t >= 0 for t in times))
+
+
+def test_window_cpu_fraction_counts_only_loops_inside_the_window():
+    ticks = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+    cpu = [1.0, 1.5, 1.51, 1.52, 1.53, 2.0]  # start-up before 0.1, a burst after 0.4
+    # Inside [0.1, 0.4]: 0.03 s of CPU over 0.3 s of loops.
+    assert bench_fleet.window_cpu_fraction(ticks, cpu, 0.1, 0.4) == pytest.approx(0.1)
+    assert bench_fleet.window_cpu_fraction(ticks, cpu, 0.0, 0.5) == pytest.approx(2.0)
+
+
+def test_window_cpu_fraction_skips_a_restart_and_needs_two_loops():
+    ticks = [0.0, 0.1, 0.2, 0.3]
+    cpu = [5.0, 5.01, 0.5, 0.51]  # a new process from 0.2: its CPU time starts again
+    assert bench_fleet.window_cpu_fraction(ticks, cpu, 0.0, 0.3) == pytest.approx(0.1)
+    assert bench_fleet.window_cpu_fraction(ticks, cpu, 0.15, 0.25) is None
+    assert bench_fleet.window_cpu_fraction(ticks, cpu[:2], 0.0, 0.3) is None

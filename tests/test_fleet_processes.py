@@ -109,6 +109,12 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     for robot, node in summary["nodes"].items():
         assert node["packets_received"] > 0, robot
         assert node["last_unsendable"] is None and "unsendable" not in node["rejected"]
+    # Every loop start carries the process's CPU time (what benchmarks/fleet.py windows);
+    # within one process it never goes back (the killed node's restart starts again).
+    for robot, ticks in result.ticks_s.items():
+        cpu = result.tick_cpu_s[robot]
+        assert len(cpu) == len(ticks) > 0, robot
+        assert int(np.count_nonzero(np.diff(cpu) < 0)) <= 1, robot
     # The key never reaches the run directory (nor the processes' logs in it).
     key = events["key"]
     assert len(key) == 64

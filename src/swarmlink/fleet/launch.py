@@ -272,6 +272,9 @@ class FleetResult:
     ticks_s: dict[int, list[float]] = field(default_factory=dict)
     #: Each node's ``[monotonic receipt time, latency]`` per received packet (s).
     latency_samples: dict[int, list[list[float]]] = field(default_factory=dict)
+    #: Each node's process CPU time (s) at each of ``ticks_s`` (a restarted node's
+    #: second process starts again from ~0).
+    tick_cpu_s: dict[int, list[float]] = field(default_factory=dict)
 
 
 #: Node processes run this much nicer than the world: the world stands in for physics
@@ -619,11 +622,12 @@ def run_fleet(
         finally:
             procs.stop()
             ground.close()
-    nodes, ticks, latency = {}, {}, {}
+    nodes, ticks, latency, tick_cpu = {}, {}, {}, {}
     for robot_id in procs.ids:
         for path in node_json_paths(out / "nodes", robot_id):
             doc = json.loads(path.read_text())
             ticks.setdefault(robot_id, []).extend(doc.pop("ticks_monotonic_s", []))
+            tick_cpu.setdefault(robot_id, []).extend(doc.pop("ticks_cpu_s", []))
             latency.setdefault(robot_id, []).extend(doc.pop("latency_samples", []))
             nodes.setdefault(robot_id, doc)
     summary = {
@@ -639,7 +643,7 @@ def run_fleet(
         "ground": ground.summary(),
     }
     assemble_run_directory(out, scenario, summary)
-    return FleetResult(out, summary, nodes, ticks, latency)
+    return FleetResult(out, summary, nodes, ticks, latency, tick_cpu)
 
 
 # ------------------------------------------------------------------------- entry point

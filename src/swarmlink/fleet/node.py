@@ -419,6 +419,9 @@ class NodeStats:
     loop_periods_s: list[float] = field(default_factory=list)
     #: Monotonic clock (system-wide) at every loop start: lets a benchmark keep a window.
     ticks_s: list[float] = field(default_factory=list)
+    #: The process's CPU time (s) at every loop start, paired with ``ticks_s``: CPU
+    #: over a window of loops, without the start-up in it.
+    tick_cpu_s: list[float] = field(default_factory=list)
     late_steps: int = 0
     packets_sent: int = 0
     bytes_sent: int = 0
@@ -463,6 +466,7 @@ class NodeStats:
                 for k, v in self.phase_s.items()
             },
             "ticks_monotonic_s": [round(t, 6) for t in self.ticks_s],
+            "ticks_cpu_s": [round(t, 6) for t in self.tick_cpu_s],
             "latency_samples": [
                 [round(t, 4), round(v, 6)]
                 for t, v in zip(self.latency_at_s, self.latency_s, strict=True)
@@ -780,6 +784,7 @@ class Node:
                 if last is not None:
                     self.stats.loop_periods_s.append(tick - last)
                 self.stats.ticks_s.append(tick)
+                self.stats.tick_cpu_s.append(time.process_time())
                 last = tick
                 self.step()
                 next_tick, late = next_loop_start(next_tick, self.clock(), period, loop_phase_s)
