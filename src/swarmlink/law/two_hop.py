@@ -223,6 +223,31 @@ def _slot_bases(row_start, n_recv):  # pragma: no cover
     return slot_base
 
 
+@numba.njit(cache=True, inline="always")
+def _index_receiver(
+    key, r0, r1, lo, base, top, index, grp_start, grp_rep, g, span, inv_span
+):  # pragma: no cover
+    """One receiver's rows ``key[r0:r1]`` (keys from ``lo``) into its hash table
+    ``index[base:top]`` (empty slots −1) and its groups (one per reported robot, from
+    group ``g``); returns the next group number. As :func:`_build_index` and
+    :func:`_build_groups` do it, for the compactions that build both in one pass."""
+    mask = top - base - 1
+    end = lo
+    for r in range(r0, r1):
+        k = key[r]
+        h = _slot_hash(k - lo) & mask
+        while index[base + h] >= 0:
+            h = (h + 1) & mask
+        index[base + h] = r
+        if k >= end:
+            rep = _reported_of(k, lo, span, inv_span)
+            grp_start[g] = r
+            grp_rep[g] = rep
+            g += 1
+            end = lo + (rep + 1) * span
+    return g
+
+
 @numba.njit(cache=True)
 def _build_index(key, span):  # pragma: no cover
     """Main's index: ``row_start`` (n+1,) each receiver's first row; ``slot_base`` (n+1,)
@@ -352,22 +377,11 @@ def _compact_indexed(key, val, arr, dkey, dval, darr, cutoff, span):  # pragma: 
                 b += 1
             else:
                 break
-        base = slot_base[i]
-        mask = slot_base[i + 1] - base - 1
         grp_first[i] = g
-        end = lo
-        for r in range(row_start[i], row_start[i + 1]):
-            k = out_key[r]
-            h = _slot_hash(k - lo) & mask
-            while index[base + h] >= 0:
-                h = (h + 1) & mask
-            index[base + h] = r
-            if k >= end:
-                rep = _reported_of(k, lo, span, inv_span)
-                grp_start[g] = r
-                grp_rep[g] = rep
-                g += 1
-                end = lo + (rep + 1) * span
+        g = _index_receiver(
+            out_key, row_start[i], row_start[i + 1], lo, slot_base[i], slot_base[i + 1],
+            index, grp_start, grp_rep, g, span, inv_span,
+        )  # fmt: skip
     grp_first[n_recv] = g
     grp_start[g] = m
     return (
@@ -481,24 +495,12 @@ def _compact_in_place(
     grp_first = np.empty(n_recv + 1, np.int64)
     g = 0
     for i in range(n_recv):
-        lo = i * span2
-        base = slot_base[i]
-        mask = slot_base[i + 1] - base - 1
-        index[base : slot_base[i + 1]] = -1
+        index[slot_base[i] : slot_base[i + 1]] = -1
         grp_first[i] = g
-        end = lo
-        for r in range(row_start[i], row_start[i + 1]):
-            k = key[r]
-            h = _slot_hash(k - lo) & mask
-            while index[base + h] >= 0:
-                h = (h + 1) & mask
-            index[base + h] = r
-            if k >= end:
-                rep = _reported_of(k, lo, span, inv_span)
-                grp_start[g] = r
-                grp_rep[g] = rep
-                g += 1
-                end = lo + (rep + 1) * span
+        g = _index_receiver(
+            key, row_start[i], row_start[i + 1], i * span2, slot_base[i], slot_base[i + 1],
+            index, grp_start, grp_rep, g, span, inv_span,
+        )  # fmt: skip
     grp_first[n_recv] = g
     grp_start[g] = m
     return grp_first, g
