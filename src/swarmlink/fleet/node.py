@@ -55,15 +55,13 @@ from swarmlink.runtime.messages import MessageBatch, MessageKind
 from swarmlink.sim.build import build_engine
 from swarmlink.sim.engine import Engine
 from swarmlink.sim.scenario import Scenario
+from swarmlink.transport import mavlink as transport_mavlink
 
 __all__ = ["Autopilot", "Node", "NodeEngine", "NodeStats", "ReceivedPacket"]
 
 #: MAVLink component id of the companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
 COMPANION_COMPONENT = 191
 
-#: pymavlink's CRC-16/MCRF4XX (C, from fastcrc), or None: then every datagram takes
-#: the general path (:func:`fc.decode_datagram`).
-_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
 #: The telemetry a flight controller streams every loop, which :meth:`Autopilot.poll`
 #: reads without pymavlink's parser: msgid → (full payload bytes, CRC_EXTRA byte, the
 #: fields poll reads as one struct). In a 10 Hz node whose caches the engine evicts,
@@ -84,8 +82,13 @@ _FAST_TELEMETRY = {
 _SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _SETPOINT = mavlink.mavlink_map[_SETPOINT_ID].unpacker
 _SETPOINT_CRC_EXTRA = bytes((mavlink.mavlink_map[_SETPOINT_ID].crc_extra,))
-#: MAVLink 2's header: magic, length, flags, seq, sysid, compid, msgid (u16 + u8).
-_V2_HEADER = struct.Struct("<BBBBBBBHB")
+
+
+def _airborne(landed_state: int) -> bool:
+    """Whether EXTENDED_SYS_STATE's ``landed_state`` means airborne. A vehicle
+    descending to land still is: the fleet waits for touchdown, not for the start of
+    the descent."""
+    return landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_LANDING)
 
 
 @dataclass(frozen=True)
@@ -275,7 +278,8 @@ class Autopilot:
         v = np.zeros(3)
         v[: len(enu_mps)] = enu_mps
         vx, vy, vz = float(v[1]), float(v[0]), float(-v[2])
-        if _MCRF4XX is None or self.mav.signing.sign_outgoing:
+        # Without fastcrc's C checksum the struct path would not pay: pymavlink's own.
+        if not transport_mavlink.FAST_CRC or self.mav.signing.sign_outgoing:
             self.send(self._velocity_message(vx, vy, vz))
             return
         try:
@@ -326,25 +330,10 @@ class Autopilot:
             1,
             mavlink.MAV_FRAME_LOCAL_NED,
         )
-        # MAVLink 2 drops the payload's trailing zeros (keeping one byte), as pymavlink.
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:
-            plen -= 1
         mav = self.mav
-        header = _V2_HEADER.pack(
-            253,
-            plen,
-            0,
-            0,
-            mav.seq,
-            mav.srcSystem,
-            mav.srcComponent,
-            _SETPOINT_ID & 0xFFFF,
-            _SETPOINT_ID >> 16,
+        return transport_mavlink.v2_frame(
+            payload, mav.seq, mav.srcSystem, mav.srcComponent, _SETPOINT_ID, _SETPOINT_CRC_EXTRA
         )
-        body = header[1:] + payload[:plen]
-        crc = _MCRF4XX(body + _SETPOINT_CRC_EXTRA, 0xFFFF)
-        return header[:1] + body + struct.pack("<H", crc)
 
     def poll(self, now_s: float) -> None:
         while True:
@@ -363,7 +352,7 @@ class Autopilot:
         with struct (the same fields :func:`fc.decode_datagram` gives: a test binds
         the two); False, having changed nothing, for any other datagram."""
         n = len(data)
-        if _MCRF4XX is None or n < 13 or data[0] != 0xFD or data[2] or data[3]:
+        if not transport_mavlink.FAST_CRC or n < 13 or data[0] != 0xFD or data[2] or data[3]:
             return False  # not MAVLink 2, or flags (signed): the general path
         plen = data[1]
         msgid = data[7] | (data[8] << 8) | (data[9] << 16)
@@ -371,7 +360,8 @@ class Autopilot:
         if spec is None or n != 12 + plen or not 1 <= plen <= spec[0]:
             return False
         full, crc_extra, fields = spec
-        if _MCRF4XX(data[1 : 10 + plen] + crc_extra, 0xFFFF) != data[-2] | (data[-1] << 8):
+        crc = transport_mavlink.frame_crc(data[1 : 10 + plen], crc_extra)
+        if crc != data[-2] | (data[-1] << 8):
             return False  # the general path counts it as malformed and skips it
         # MAVLink 2 drops a payload's trailing zeros: pad back, as pymavlink does.
         got = fields.unpack_from(data[10 : 10 + plen].ljust(full, b"\x00"))
@@ -381,10 +371,7 @@ class Autopilot:
         elif msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             self.armed = bool(got[0] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         else:
-            self.in_air = got[0] in (
-                mavlink.MAV_LANDED_STATE_IN_AIR,
-                mavlink.MAV_LANDED_STATE_LANDING,
-            )
+            self.in_air = _airborne(got[0])
         return True
 
     def _apply(self, msgs: list, now_s: float) -> None:
@@ -397,12 +384,7 @@ class Autopilot:
             elif kind == "HEARTBEAT":
                 self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             elif kind == "EXTENDED_SYS_STATE":
-                # A vehicle descending to land is still airborne: the fleet waits
-                # for touchdown, not for the start of the descent.
-                self.in_air = m.landed_state in (
-                    mavlink.MAV_LANDED_STATE_IN_AIR,
-                    mavlink.MAV_LANDED_STATE_LANDING,
-                )
+                self.in_air = _airborne(m.landed_state)
             elif kind == "COMMAND_ACK":
                 self.acks.append((m.command, m.result))
 

@@ -118,7 +118,6 @@ _LOCAL_TYPE = 0x8000  # message_type bit 15: MAVLink's range for local experimen
 #: 24-bit message id as 16 + 8 bits), the V2_EXTENSION fields before its payload, the
 #: checksum, and link id + 48-bit timestamp (the first 7 bytes of "<BQ").
 _FRAME_HEAD = struct.Struct("<BBBBBBBHB")
-_MSG_ID_LOW, _MSG_ID_HIGH = MSG_ID & 0xFFFF, MSG_ID >> 16
 _EXT_FIELDS = struct.Struct("<HBBB")
 _CRC16 = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
@@ -426,20 +425,8 @@ class Framer:
             message_type = _LOCAL_TYPE | ((count - 1) << 12) | (index << 8) | len(part)
             # message_type's high byte is ≥ 0x80, so the stripped payload keeps ≥ 2 bytes
             # (MAVLink 2 strips trailing zeros down to one byte at most).
-            payload = (_EXT_FIELDS.pack(message_type, 0, 0, 0) + part).rstrip(b"\x00")
-            head = _FRAME_HEAD.pack(
-                _MAGIC,
-                len(payload),
-                _IFLAG_SIGNED,
-                0,
-                seq,
-                sysid,
-                compid,
-                _MSG_ID_LOW,
-                _MSG_ID_HIGH,
-            )
-            signed = head + payload
-            signed += _CRC16.pack(_crc(signed[1:]))
+            payload = _EXT_FIELDS.pack(message_type, 0, 0, 0) + part
+            signed = v2_frame(payload, seq, sysid, compid, MSG_ID, _CRC_EXTRA_BYTE, _IFLAG_SIGNED)
             signed += _SIGN_HEAD.pack(link_id, timestamp)[:7]
             out += signed
             out += hashlib.sha256(self._secret + signed).digest()[:6]
@@ -554,14 +541,46 @@ class _Refused(Exception):
 #: The CRC-16/MCRF4XX function pymavlink's x25crc runs when fastcrc is installed (None
 #: otherwise): called directly, without x25crc's object and type checks (~1.5 µs).
 _MCRF4XX = getattr(_mavlink, "mcrf4xx", None)
+#: Whether :func:`frame_crc` runs fastcrc's C checksum (else pymavlink's Python one).
+FAST_CRC = _MCRF4XX is not None
 _CRC_EXTRA_BYTE = bytes((_CRC_EXTRA,))
+
+
+def frame_crc(data: bytes, crc_extra: bytes) -> int:
+    """MAVLink's checksum of ``data`` (header[1:] + payload) with the message's
+    CRC_EXTRA byte."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(data + crc_extra, 0xFFFF)
+    return _mavlink.x25crc(data + crc_extra).crc
 
 
 def _crc(data: bytes) -> int:
     """MAVLink's checksum of ``data`` (header[1:] + payload) with V2_EXTENSION's CRC_EXTRA."""
-    if _MCRF4XX is not None:
-        return _MCRF4XX(data + _CRC_EXTRA_BYTE, 0xFFFF)
-    return _mavlink.x25crc(data + _CRC_EXTRA_BYTE).crc
+    return frame_crc(data, _CRC_EXTRA_BYTE)
+
+
+def v2_frame(
+    payload: bytes,
+    seq: int,
+    sysid: int,
+    compid: int,
+    msgid: int,
+    crc_extra: bytes,
+    incompat_flags: int = 0,
+) -> bytes:
+    """One MAVLink 2 frame up to its checksum, as pymavlink's ``pack`` writes it: header,
+    the payload less its trailing zeros (one byte kept at least), and the checksum. A
+    signed frame (``incompat_flags`` 1) still needs its signature block appended."""
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    frame = (
+        _FRAME_HEAD.pack(
+            _MAGIC, plen, incompat_flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16
+        )
+        + payload[:plen]
+    )
+    return frame + _CRC16.pack(frame_crc(frame[1:], crc_extra))
 
 
 class Verifier:
