@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmlink.fleet.launch import run_fleet
+from swarmlink.fleet.launch import NODE_STARTS, run_fleet
 from swarmlink.sim.scenario import load_scenario
 
 GHEDINI_AREA_PER_ROBOT_M2 = 50.0 * 50.0 / 20
@@ -104,12 +104,18 @@ def window_cpu_fraction(
     return float(dc[keep].sum()) / wall if wall > 0 else None
 
 
-def measure(n: int, flight_s: float) -> dict:
+def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
     sc = scenario_for(n, flight_s)
     with tempfile.TemporaryDirectory() as tmp:
         cpu_before = cpu_times()
         start = time.monotonic()
-        result = run_fleet(sc, Path(tmp) / "fleet", duration_s=flight_s, takeoff_timeout_s=300.0)
+        result = run_fleet(
+            sc,
+            Path(tmp) / "fleet",
+            duration_s=flight_s,
+            takeoff_timeout_s=300.0,
+            node_start=node_start,
+        )
         wall = time.monotonic() - start
         steal = steal_fraction(cpu_before, cpu_times())
         lo, hi = result.summary["flight_window_monotonic_s"]
@@ -145,6 +151,7 @@ def measure(n: int, flight_s: float) -> dict:
         world_cpu = world["cpu_s"] / world["wall_s"] if world.get("wall_s") else None
         return {
             "nodes": n,
+            "node_start": node_start,
             "flight_s": flight_s,
             "loops_measured": int(dev.size),
             "loop_deviation_median": float(np.median(dev)) if dev.size else None,
@@ -172,27 +179,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 50])
     parser.add_argument("--flight", type=float, default=20.0, help="flight window, s")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument(
+        "--node-start",
+        nargs="+",
+        choices=NODE_STARTS,
+        default=["auto"],
+        help="how the fleet starts its nodes; several: each size with each, in turn",
+    )
     args = parser.parse_args(argv)
     rows = []
     for n in args.sizes:
-        try:
-            rows.append(measure(n, args.flight))
-        except Exception as exc:  # e.g. the vehicles never all airborne: report it
-            rows.append({"nodes": n, "flight_s": args.flight, "error": str(exc)})
+        for start in args.node_start:
+            try:
+                rows.append(measure(n, args.flight, start))
+            except Exception as exc:  # e.g. the vehicles never all airborne: report it
+                rows.append(
+                    {"nodes": n, "node_start": start, "flight_s": args.flight, "error": str(exc)}
+                )
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     print(
-        f"{'nodes':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
+        f"{'nodes':>5} {'start':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
         f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'start s':>7}  "
         "loop ms: receive/engine/other"
     )
     for r in rows:
         if "error" in r:
-            print(f"{r['nodes']:>5} failed: {r['error']}")
+            print(f"{r['nodes']:>5} {r['node_start']:>5} failed: {r['error']}")
             continue
         print(
-            f"{r['nodes']:>5} {r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
+            f"{r['nodes']:>5} {r['node_start']:>5} "
+            f"{r['loop_deviation_median']:>8.2%} {r['loop_deviation_p99']:>8.2%} "
             f"{r['late_loops']:>5} {r['latency_median_ms']:>6.1f}ms {r['latency_p99_ms']:>6.1f}ms "
             f"{r['cpu_per_node']:>8.1%} "
             + (f"{r['cpu_world']:>7.1%}" if r["cpu_world"] is not None else f"{'-':>7}")

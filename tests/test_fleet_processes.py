@@ -4,7 +4,8 @@ One fleet run does the user's whole story: every vehicle takes off and flies the
 mid-flight a node is SIGKILLed (the rest keep flying and stay connected) and restarted
 (it rejoins); a forged packet and a replay are sent at a node (rejected, counted); the
 ground station stops the law and lands every vehicle; the run directory is analysed.
-A second run restarts the world under the nodes (over Zenoh too: marked slow). A third
+A second run restarts the world under the nodes (nodes forked from a zygote and
+spawned as fresh interpreters; over Zenoh too: marked slow). A third
 flies over a Zenoh air.
 """
 
@@ -126,8 +127,15 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
     assert len(report.table1) == 3
 
 
-@pytest.mark.parametrize("transport", ["udp", pytest.param("zenoh", marks=pytest.mark.slow)])
-def test_a_world_restart_does_not_crash_the_nodes(tmp_path, transport):
+@pytest.mark.parametrize(
+    ("transport", "node_start"),
+    [
+        ("udp", "auto"),  # nodes forked from a zygote (Linux)
+        ("udp", "spawn"),  # each node a fresh interpreter, as off Linux
+        pytest.param("zenoh", "auto", marks=pytest.mark.slow),
+    ],
+)
+def test_a_world_restart_does_not_crash_the_nodes(tmp_path, transport, node_start):
     if transport == "zenoh":
         pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
     sc = load_scenario("ghedini-2017", FLEET)
@@ -149,7 +157,12 @@ def test_a_world_restart_does_not_crash_the_nodes(tmp_path, transport):
         events["alive"] = [p.poll() is None for p in procs.nodes.values()]
 
     result = run_fleet(
-        sc, tmp_path / "fleet", duration_s=2.0, on_airborne=restart_world, transport=transport
+        sc,
+        tmp_path / "fleet",
+        duration_s=2.0,
+        on_airborne=restart_world,
+        transport=transport,
+        node_start=node_start,
     )
     assert events["back"] and all(events["alive"])
     assert np.isfinite(result.summary["wall_s"])

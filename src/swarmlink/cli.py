@@ -462,6 +462,14 @@ def fleet(
     live: Annotated[bool, typer.Option("--live", help="Show the ground station's view")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an earlier run there")] = False,
     transport: Annotated[str, typer.Option("--transport", help=_TRANSPORT_HELP)] = "udp",
+    node_start: Annotated[
+        str,
+        typer.Option(
+            "--node-start",
+            help="fork: nodes forked from one process that loaded the robot program once "
+            "(Linux); spawn: a fresh interpreter each; auto: fork where available",
+        ),
+    ] = "auto",
 ) -> None:
     """Fly a scenario as a fleet: a world process, one node process per robot, a ground station.
 
@@ -469,10 +477,11 @@ def fleet(
     from the nodes): ``swarmlink analyze`` reads it unchanged.
     """
     from swarmlink.fleet.air import check_air_kind
-    from swarmlink.fleet.launch import run_fleet
+    from swarmlink.fleet.launch import check_node_start, run_fleet
     from swarmlink.logs.rundir import run_directory
 
     check_air_kind(transport)
+    check_node_start(node_start)
     sc = _load(scenario, set_, None)
     out_dir = out if out is not None else _default_run_dir(f"{sc.name}-fleet")
     console.print(
@@ -480,7 +489,9 @@ def fleet(
         f"over {transport}"
     )
     with run_directory(out_dir, force=force) as stage:
-        result = run_fleet(sc, stage, duration_s=duration, live=live, transport=transport)
+        result = run_fleet(
+            sc, stage, duration_s=duration, live=live, transport=transport, node_start=node_start
+        )
     nodes = result.summary["nodes"]
     table = Table(title=f"{sc.name}: nodes", title_justify="left")
     for col in ("robot", "steps", "loop dev. median", "p99", "sent", "received", "rejected", "CPU"):

@@ -7,7 +7,9 @@
   :class:`~swarmlink.fleet.node.Node`; or, with a real radio (``radio=``), broadcasts
   through it to its neighbours and flies the flight controller at ``autopilot=``.
 * :func:`run_fleet` — world + one node process per robot + the ground station (in this
-  process), for the scenario's duration once every vehicle is airborne; then it lands
+  process), for the scenario's duration once every vehicle is airborne (on Linux the
+  nodes fork from one process that loaded the robot program once,
+  :mod:`swarmlink.fleet.zygote`; ``node_start="spawn"``: a fresh interpreter each); then it lands
   them, stops the processes and assembles a run directory in the simulator's format
   (truth from the world, field logs and radio rows from the nodes), so
   ``swarmlink analyze`` reads it unchanged.
@@ -50,6 +52,8 @@ from swarmlink.fleet.air import (
     node_air_transport,
     radio_transport,
 )
+from swarmlink.fleet.zygote import ForkedProcess, NodeZygote
+from swarmlink.fleet.zygote import available as zygote_available
 from swarmlink.sim.scenario import Scenario, load_scenario, scenario_to_toml
 
 if TYPE_CHECKING:
@@ -277,6 +281,23 @@ class FleetResult:
     tick_cpu_s: dict[int, list[float]] = field(default_factory=dict)
 
 
+#: How a fleet starts its node processes: ``"fork"`` from one zygote that loaded the
+#: robot program once (:mod:`swarmlink.fleet.zygote`, Linux), ``"spawn"`` a fresh
+#: interpreter each, ``"auto"`` fork where it is available.
+NODE_STARTS = ("auto", "fork", "spawn")
+
+
+def check_node_start(node_start: str) -> str:
+    """``"fork"`` or ``"spawn"`` for a ``node_start`` of :data:`NODE_STARTS`."""
+    if node_start not in NODE_STARTS:
+        raise SwarmlinkError(f"node start {node_start!r}: one of {', '.join(NODE_STARTS)}")
+    if node_start == "auto":
+        return "fork" if zygote_available() else "spawn"
+    if node_start == "fork" and not zygote_available():
+        raise SwarmlinkError("node start 'fork' needs Linux (os.fork); use 'spawn'")
+    return node_start
+
+
 #: Node processes run this much nicer than the world: the world stands in for physics
 #: and the air, which no robot's load slows down on a real field.
 NODE_NICENESS = 10
@@ -323,8 +344,10 @@ class FleetProcesses:
         ground_port: int,
         autostart: bool = True,
         transport: str = "udp",
+        node_start: str = "auto",
     ) -> None:
         self.scenario_path = scenario_path
+        self.node_start = check_node_start(node_start)
         self.scenario = scenario
         self.out = out
         self.env = env
@@ -343,8 +366,9 @@ class FleetProcesses:
         self.ground_port = ground_port
         self.autostart = autostart
         self.world: subprocess.Popen | None = None
-        self.nodes: dict[int, subprocess.Popen] = {}
+        self.nodes: dict[int, subprocess.Popen | ForkedProcess] = {}
         self.restarts: dict[int, int] = {}
+        self.zygote: NodeZygote | None = None
 
     def start_world(self) -> None:
         self.world = _spawn(
@@ -393,9 +417,13 @@ class FleetProcesses:
         ]
         if not self.autostart:
             args.append("--no-autostart")
-        self.nodes[robot_id] = _spawn(
-            args, self.env, self.out / "logs" / f"node-{robot_id}{suffix}.log", NODE_NICENESS
-        )
+        log = self.out / "logs" / f"node-{robot_id}{suffix}.log"
+        if self.node_start == "spawn" or self.env.get("SWARMLINK_PROFILE_DIR"):
+            self.nodes[robot_id] = _spawn(args, self.env, log, NODE_NICENESS)
+            return
+        if self.zygote is None:
+            self.zygote = NodeZygote(self.scenario_path, self.env, self.out / "logs" / "zygote.log")
+        self.nodes[robot_id] = self.zygote.fork([*args, "--nice", str(NODE_NICENESS)], log)
 
     def kill_node(self, robot_id: int) -> None:
         """SIGKILL: the process dies without writing anything more."""
@@ -413,6 +441,8 @@ class FleetProcesses:
         named = {f"node {rid}": p for rid, p in self.nodes.items()}
         if self.world is not None:
             named["world"] = self.world
+        if self.zygote is not None and not self.zygote.alive():
+            raise SwarmlinkError(f"fleet: the node zygote exited; see {self.zygote.log}")
         for name, proc in named.items():
             code = proc.poll()
             if code is not None and code != 0:
@@ -435,6 +465,8 @@ class FleetProcesses:
         if self.world is not None and self.world.poll() is None:
             self.world.send_signal(signal.SIGTERM)
             _wait_all([self.world], grace_s)
+        if self.zygote is not None:
+            self.zygote.close(grace_s)
 
 
 def ephemeral_port_range() -> tuple[int, int]:
@@ -486,7 +518,7 @@ def reserve_port_block(count: int, *, tcp_first: bool = False, host: str = "127.
     raise SwarmlinkError(f"no block of {count} free UDP ports on {host}")
 
 
-def _wait_all(procs: list[subprocess.Popen], timeout_s: float) -> None:
+def _wait_all(procs: list[subprocess.Popen | ForkedProcess], timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     for p in procs:
         try:
@@ -577,9 +609,12 @@ def run_fleet(
     live: bool = False,
     on_airborne=None,
     transport: str = "udp",
+    node_start: str = "auto",
 ) -> FleetResult:
     """World + nodes + ground for ``duration_s`` (default the scenario's) of flight;
-    ``transport``: the air between nodes and world, ``"udp"`` or ``"zenoh"``."""
+    ``transport``: the air between nodes and world, ``"udp"`` or ``"zenoh"``;
+    ``node_start``: how node processes start (:data:`NODE_STARTS`; on Linux they fork
+    from one zygote by default, :mod:`swarmlink.fleet.zygote`)."""
     from swarmlink.fleet.ground import GroundStation
 
     check_air_kind(transport)
@@ -593,7 +628,15 @@ def run_fleet(
     with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
         env = fleet_key_env(Path(tmp))
         ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
-        procs = FleetProcesses(scenario_path, scenario, out, env, ground.port, transport=transport)
+        procs = FleetProcesses(
+            scenario_path,
+            scenario,
+            out,
+            env,
+            ground.port,
+            transport=transport,
+            node_start=node_start,
+        )
         ground.set_nodes(procs.control_ports)
         try:
             procs.start_world()
@@ -675,7 +718,13 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--loop-phase", type=float, help="loop phase on the host's clock (s)")
     for sub_parser in (w, n):
         sub_parser.add_argument("--nice", type=int, default=0, help="lower the priority this much")
+    z = sub.add_parser("zygote")  # forks the nodes of a fleet (swarmlink.fleet.zygote)
+    z.add_argument("scenario")
     args = parser.parse_args(argv)
+    if args.what == "zygote":
+        from swarmlink.fleet.zygote import zygote_main
+
+        return zygote_main(args.scenario)
     if args.nice:
         os.nice(args.nice)
     sc = load_scenario(args.scenario)

@@ -1,0 +1,106 @@
+"""Node processes forked from a zygote: what a fleet relies on of a process handle."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from swarmlink.errors import SwarmlinkError
+from swarmlink.fleet import zygote
+from swarmlink.fleet.launch import check_node_start, fleet_key_env
+from swarmlink.sim.scenario import load_scenario, scenario_to_toml
+
+SMALL = ["robots.count=3", "robots.init='uniform'", "robots.arena_m=[10.0, 10.0]"]
+
+pytestmark = pytest.mark.skipif(not zygote.available(), reason="needs os.fork on Linux")
+
+
+@pytest.fixture(scope="module")
+def forks(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("zygote")
+    path = tmp / "scenario.toml"
+    path.write_text(scenario_to_toml(load_scenario("ghedini-2017", SMALL)))
+    z = zygote.NodeZygote(path, fleet_key_env(tmp), tmp / "zygote.log")
+    yield z, path, tmp
+    z.close()
+
+
+def _node_argv(path, robot_id: int, *extra: str) -> list[str]:
+    # An air endpoint nobody serves: the node waits to register (30 s) until signalled.
+    return ["node", str(path), "--id", str(robot_id), "--air", "127.0.0.1:9", *extra]
+
+
+def _wait_for(predicate, timeout_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_failing_node_reports_its_exit_code_and_its_error_in_its_log(forks):
+    z, path, tmp = forks
+    log = tmp / "bad.log"
+    proc = z.fork(_node_argv(path, 9999), log)
+    assert proc.wait(20.0) == 1
+    assert proc.poll() == 1 and proc.returncode == 1
+    assert "robot id 9999 is not in the scenario" in log.read_text()
+
+
+def test_a_forked_node_is_its_own_process_group_in_the_launchers_session(forks):
+    z, path, tmp = forks
+    proc = z.fork(_node_argv(path, 0, "--nice", "7"), tmp / "n0.log")
+    try:
+        assert proc.pid not in (os.getpid(), z.proc.pid)
+        assert _wait_for(lambda: os.getpriority(os.PRIO_PROCESS, proc.pid) == 7)
+        assert os.getpgid(proc.pid) == proc.pid
+        assert os.getsid(proc.pid) == os.getsid(0)  # one scheduler autogroup with the world
+        assert proc.poll() is None
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(0.3)
+    finally:
+        proc.kill()
+    assert proc.wait(10.0) == -signal.SIGKILL
+    proc.kill()  # once it is gone, signals go nowhere (not to a pid reused since)
+
+
+def test_sigterm_reaches_a_forked_node(forks):
+    z, path, tmp = forks
+    proc = z.fork(_node_argv(path, 1), tmp / "n1.log")
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(10.0) == -signal.SIGTERM
+
+
+def test_closing_the_zygote_stops_the_nodes_it_forked_and_the_zygote(tmp_path):
+    path = tmp_path / "scenario.toml"
+    path.write_text(scenario_to_toml(load_scenario("ghedini-2017", SMALL)))
+    z = zygote.NodeZygote(path, fleet_key_env(tmp_path), tmp_path / "zygote.log")
+    done = z.fork(_node_argv(path, 2), tmp_path / "n2.log")
+    done.terminate()
+    assert done.wait(10.0) == -signal.SIGTERM
+    running = z.fork(_node_argv(path, 1), tmp_path / "n1.log")
+    time.sleep(0.3)
+    z.close(10.0)  # as when the launcher dies: its end of the pipe closes
+    assert z.proc.returncode == 0 and not z.alive()
+    assert running.poll() == -signal.SIGTERM and not _exists(running.pid)
+
+
+def _exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_node_start_names_are_checked():
+    assert check_node_start("spawn") == "spawn"
+    assert check_node_start("auto") in ("fork", "spawn")
+    with pytest.raises(SwarmlinkError, match="one of auto, fork, spawn"):
+        check_node_start("thread")
