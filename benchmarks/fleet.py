@@ -21,6 +21,8 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
   in the rest (autopilot, ground link, logs): the median over nodes of each node's median;
+* node memory: the proportional set size of all node processes together once every
+  vehicle is airborne (a page shared by k processes counts 1/k to each);
 * host steal: the share of this VM's CPU time that the hypervisor gave to others over
   the run (``steal`` in ``/proc/stat``; None off Linux). On a shared host it swings
   from ~0 to 30 % between hours, and loop timings mean nothing without it.
@@ -104,8 +106,27 @@ def window_cpu_fraction(
     return float(dc[keep].sum()) / wall if wall > 0 else None
 
 
+def pss_mb(pid: int) -> float | None:
+    """Proportional set size of a process (MB: pages it shares count 1/sharers each),
+    from ``/proc/PID/smaps_rollup``; None where unavailable."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
     sc = scenario_for(n, flight_s)
+    memory: dict[str, float | None] = {}
+
+    def at_take_off(procs, ground) -> None:
+        pss = [pss_mb(p.pid) for p in procs.nodes.values()]
+        memory["nodes_pss_mb"] = sum(pss) if None not in pss else None
+
     with tempfile.TemporaryDirectory() as tmp:
         cpu_before = cpu_times()
         start = time.monotonic()
@@ -115,6 +136,7 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
             duration_s=flight_s,
             takeoff_timeout_s=300.0,
             node_start=node_start,
+            on_airborne=at_take_off,
         )
         wall = time.monotonic() - start
         steal = steal_fraction(cpu_before, cpu_times())
@@ -168,6 +190,8 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
             "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},
             "packets_received": received,
             "startup_s": wall - flight_s,
+            # All node processes together once airborne (shared pages split between them).
+            "nodes_memory_mb": memory.get("nodes_pss_mb"),
             "wall_s": wall,
             "cores": os.cpu_count(),
             "host_steal": steal,
@@ -201,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{'nodes':>5} {'start':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
-        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'start s':>7}  "
+        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'start s':>7} "
+        f"{'mem MB':>6}  "
         "loop ms: receive/engine/other"
     )
     for r in rows:
@@ -215,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['cpu_per_node']:>8.1%} "
             + (f"{r['cpu_world']:>7.1%}" if r["cpu_world"] is not None else f"{'-':>7}")
             + (f" {r['host_steal']:>6.1%}" if r["host_steal"] is not None else f" {'-':>6}")
-            + f" {r['startup_s']:>7.1f}  "
+            + f" {r['startup_s']:>7.1f} "
+            + (f"{r['nodes_memory_mb']:>6.0f}  " if r["nodes_memory_mb"] else f"{'-':>6}  ")
             + "/".join(f"{v:.2f}" if v else "-" for v in r["loop_phase_ms"].values())
         )
     return 0
