@@ -421,9 +421,14 @@ class FleetProcesses:
         if self.node_start == "spawn" or self.env.get("SWARMLINK_PROFILE_DIR"):
             self.nodes[robot_id] = _spawn(args, self.env, log, NODE_NICENESS)
             return
-        if self.zygote is None:
-            self.zygote = NodeZygote(self.scenario_path, self.env, self.out / "logs" / "zygote.log")
-        self.nodes[robot_id] = self.zygote.fork([*args, "--nice", str(NODE_NICENESS)], log)
+        try:
+            if self.zygote is None:
+                self.zygote = NodeZygote(
+                    self.scenario_path, self.env, self.out / "logs" / "zygote.log"
+                )
+            self.nodes[robot_id] = self.zygote.fork([*args, "--nice", str(NODE_NICENESS)], log)
+        except (OSError, RuntimeError) as exc:  # TimeoutError is an OSError
+            raise SwarmlinkError(f"fleet: node {robot_id}: {exc}") from None
 
     def kill_node(self, robot_id: int) -> None:
         """SIGKILL: the process dies without writing anything more."""

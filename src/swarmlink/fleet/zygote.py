@@ -89,8 +89,8 @@ def _child(request: dict[str, Any], protocol_fd: int) -> int:
     os.close(null)
     try:
         return int(launch.main(list(request["argv"])) or 0)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 1
+    except SystemExit as exc:  # argparse's errors, sys.exit(): the code a process exits with
+        return 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
     except BaseException:
         traceback.print_exc()
         return 1
@@ -106,8 +106,16 @@ def _reap(out: IO[str], children: set[int]) -> bool:
         if pid == 0:
             return True
         children.discard(pid)
-        out.write(json.dumps({"exit": pid, "code": os.waitstatus_to_exitcode(status)}) + "\n")
+        _send(out, {"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+
+
+def _send(out: IO[str], message: dict[str, Any]) -> None:
+    """One protocol line; a launcher that died (its pipe closed) is seen at stdin's end."""
+    try:
+        out.write(json.dumps(message) + "\n")
         out.flush()
+    except OSError:
+        pass
 
 
 def zygote_main(scenario_path: str) -> int:
@@ -118,8 +126,7 @@ def zygote_main(scenario_path: str) -> int:
     sys.stdout.flush()
     os.dup2(2, 1)
     _preload(scenario_path)
-    out.write(json.dumps({"ready": os.getpid()}) + "\n")
-    out.flush()
+    _send(out, {"ready": os.getpid()})
     stdin = sys.stdin.buffer
     pending = b""
     open_input = True
@@ -145,7 +152,11 @@ def zygote_main(scenario_path: str) -> int:
                     request = json.loads(line)
                     sys.stdout.flush()
                     sys.stderr.flush()
-                    pid = os.fork()
+                    try:
+                        pid = os.fork()
+                    except OSError as exc:  # e.g. out of memory or processes
+                        _send(out, {"pid": -1, "error": str(exc)})
+                        continue
                     if pid == 0:
                         code = 1
                         try:
@@ -157,8 +168,7 @@ def zygote_main(scenario_path: str) -> int:
                             finally:
                                 os._exit(code & 0xFF if code >= 0 else 1)
                     children.add(pid)
-                    out.write(json.dumps({"pid": pid}) + "\n")
-                    out.flush()
+                    _send(out, {"pid": pid})
         else:
             time.sleep(REAP_EVERY_S)
         if not _reap(out, children) and not open_input:
@@ -187,6 +197,7 @@ class NodeZygote:
         self.log = log
         self.exits: dict[int, int] = {}
         self._pids: list[int] = []
+        self._errors: list[str | None] = []  # why a fork failed (pid -1), per request
         self._cond = threading.Condition()
         self._ended = False
         self._reader = threading.Thread(target=self._read, name="zygote-reader", daemon=True)
@@ -209,6 +220,7 @@ class NodeZygote:
                     self._ready = True
                 elif "pid" in msg:
                     self._pids.append(int(msg["pid"]))
+                    self._errors.append(msg.get("error"))
                 elif "exit" in msg:
                     self.exits[int(msg["exit"])] = int(msg["code"])
                 self._cond.notify_all()
@@ -231,6 +243,8 @@ class NodeZygote:
                 raise TimeoutError(f"the node zygote did not fork in {timeout_s:g} s")
             if len(self._pids) == before:
                 raise RuntimeError(f"the node zygote exited; see {self.log}")
+            if self._pids[before] < 0:
+                raise OSError(f"the node zygote could not fork: {self._errors[before]}")
             return ForkedProcess(self, self._pids[before], argv)
 
     def close(self, timeout_s: float = 15.0) -> None:
