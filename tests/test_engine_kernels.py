@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from swarmlink.sim.engine import arrival_order, arrival_order_reference
 
@@ -148,3 +151,56 @@ def test_stable_order_is_the_stable_argsort(seed, n, max_receiver, max_sender):
     np.testing.assert_array_equal(
         _stable_order(receiver, sender, key), np.argsort(key, kind="stable")
     )
+
+
+def _same_bits(got: np.ndarray, want: np.ndarray) -> None:
+    assert got.dtype == want.dtype and got.shape == want.shape
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("n", [0, 1, 7, 1023, 1024, 5000])  # both sides of the threshold
+@pytest.mark.parametrize("scale", [1e-300, 1e-3, 40.0, 1e150])
+def test_planar_geometry_matches_reference(seed, n, scale):
+    from swarmlink._kernels import COMPILE_MIN_ITEMS
+    from swarmlink.runtime.neighbors import _relative_geometry_reference, relative_geometry
+
+    rng = np.random.default_rng(seed)
+    off = rng.normal(size=(n, 3)) * scale
+    if n > 8:
+        # Axis-aligned, zero, signed-zero, non-finite and subnormal offsets.
+        off[:8] = [
+            [0.0, 0.0, 1.0], [-0.0, 0.0, 0.0], [0.0, -0.0, 2.0], [np.nan, 1.0, 0.0],
+            [np.inf, -np.inf, 0.0], [-np.inf, 3.0, np.nan], [5e-324, -5e-324, 0.0],
+            [-7.0, 0.0, 0.0],
+        ]  # fmt: skip
+    want = _relative_geometry_reference(off, True)
+    _same_bits(relative_geometry(off, True), want)
+    # A strided (non-contiguous) input, as the engine never passes but callers may.
+    wide = np.zeros((n, 6))
+    wide[:, ::2] = off
+    _same_bits(relative_geometry(wide[:, ::2], True), want)
+    if n >= COMPILE_MIN_ITEMS:
+        from swarmlink.runtime.neighbors import _planar_geometry
+
+        east, north = np.empty(n), np.empty(n)
+        table = _planar_geometry(np.ascontiguousarray(off), east, north)
+        _same_bits(table[:, [0, 2, 3, 4, 5]], want[:, [0, 2, 3, 4, 5]])
+        _same_bits(east, off[:, 0].copy())
+        _same_bits(north, off[:, 1].copy())
+    # The 3-D table has no kernel: the reference whatever the size.
+    _same_bits(relative_geometry(off, False), _relative_geometry_reference(off, False))
+
+
+@given(
+    hnp.arrays(
+        np.float64,
+        st.tuples(st.integers(1020, 1100), st.just(3)),
+        elements=st.floats(allow_nan=True, allow_infinity=True, width=64),
+    )
+)
+@settings(max_examples=40, deadline=None)
+def test_planar_geometry_hypothesis(off):
+    from swarmlink.runtime.neighbors import _relative_geometry_reference, relative_geometry
+
+    _same_bits(relative_geometry(off, True), _relative_geometry_reference(off, True))

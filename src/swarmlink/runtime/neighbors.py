@@ -15,12 +15,15 @@ The table is a :class:`~swarmlink.runtime.cache.NeighborCache` whose values are
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmlink._kernels import COMPILE_MIN_ITEMS
 from swarmlink.runtime.cache import NeighborCache
 
 __all__ = ["TABLE_WIDTH", "NeighborEntries", "NeighborTable", "relative_geometry"]
@@ -32,7 +35,26 @@ def relative_geometry(offsets_m: NDArray[np.float64], planar: bool) -> NDArray[n
     """(D, 6) ``range, azimuth, elevation, east, north, up`` of (D, 3) ENU offsets.
 
     ``planar``: range from the east/north offsets only and elevation 0 (ROSBuzz).
+    From :data:`~swarmlink._kernels.COMPILE_MIN_ITEMS` planar offsets on, one compiled
+    pass (:func:`_planar_geometry`) fills the table; :func:`_relative_geometry_reference`
+    otherwise (a test binds the two bit for bit).
     """
+    off = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+    if not planar or off.shape[0] < COMPILE_MIN_ITEMS:
+        return _relative_geometry_reference(off, planar)
+    east = np.empty(off.shape[0])
+    north = np.empty(off.shape[0])
+    out = _planar_geometry(np.ascontiguousarray(off), east, north)
+    # The azimuth stays numpy's arctan2 (its SIMD loop is not libm's: same bits only
+    # from the same loop), on contiguous columns (3x faster than on strided views).
+    np.arctan2(east, north, out=out[:, 1])
+    return out
+
+
+def _relative_geometry_reference(
+    offsets_m: NDArray[np.float64], planar: bool
+) -> NDArray[np.float64]:
+    """:func:`relative_geometry` in numpy (the reference of :func:`_planar_geometry`)."""
     off = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
     # Filled column by column (column_stack of six arrays costs as much as the trig).
     out = np.empty((off.shape[0], TABLE_WIDTH))
@@ -47,6 +69,28 @@ def relative_geometry(offsets_m: NDArray[np.float64], planar: bool) -> NDArray[n
         out[:, 0] = np.linalg.norm(off, axis=1)
         out[:, 2] = np.arctan2(off[:, 2], horizontal)
         out[:, 5] = off[:, 2]
+    return out
+
+
+@numba.njit(cache=True)
+def _planar_geometry(off, east, north):  # pragma: no cover - compiled
+    """The planar table of (D, 3) C-contiguous offsets ``off`` but its azimuth column
+    (left unset), in one pass; ``east``/``north`` (D,) get the offsets' first two
+    columns, contiguous, for the caller's arctan2. ``math.hypot`` is libm's hypot, the
+    function numpy's ``np.hypot`` calls (no SIMD loop), so the ranges are the same bits;
+    the reference's hypot on strided views was half the table's cost."""
+    n = off.shape[0]
+    out = np.empty((n, TABLE_WIDTH))
+    for i in range(n):
+        e = off[i, 0]
+        u = off[i, 1]
+        out[i, 0] = math.hypot(e, u)
+        out[i, 2] = 0.0
+        out[i, 3] = e
+        out[i, 4] = u
+        out[i, 5] = 0.0
+        east[i] = e
+        north[i] = u
     return out
 
 
