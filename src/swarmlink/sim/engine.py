@@ -688,7 +688,12 @@ class Engine:
         else:
             # The parts' payloads as one batch (only those with a delivered message: the
             # inbox is as wide as the widest of them), each packet's first message in it.
-            per_part = np.bincount(part, weights=counts, minlength=len(parts)) > 0
+            # (per part, before the reordering: whether any of its delivered packets
+            # carries a message; a float bincount of the counts costs 4x as much)
+            per_part = np.array(
+                [np.count_nonzero(tr.result.n_messages.take(tr.link_sender[d])) > 0
+                 for tr, d in parts]
+            )  # fmt: skip
             base = np.zeros(len(parts), dtype=np.int64)
             used = [tr.payload for (tr, _), u in zip(parts, per_part, strict=True) if u]
             base[per_part] = np.cumsum([0] + [b.count for b in used])[:-1]
