@@ -21,8 +21,9 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
   in the rest (autopilot, ground link, logs): the median over nodes of each node's median;
-* node memory: the proportional set size of all node processes together once every
-  vehicle is airborne (a page shared by k processes counts 1/k to each);
+* node memory: the proportional set size of all node processes together (and of the
+  zygote they forked from) once every vehicle is airborne (a page shared by k processes
+  counts 1/k to each);
 * host steal: the share of this VM's CPU time that the hypervisor gave to others over
   the run (``steal`` in ``/proc/stat``; None off Linux). On a shared host it swings
   from ~0 to 30 % between hours, and loop timings mean nothing without it.
@@ -124,7 +125,10 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
     memory: dict[str, float | None] = {}
 
     def at_take_off(procs, ground) -> None:
-        pss = [pss_mb(p.pid) for p in procs.nodes.values()]
+        pids = [p.pid for p in procs.nodes.values()]
+        if procs.zygote is not None:  # forked nodes: the zygote's share is theirs too
+            pids.append(procs.zygote.proc.pid)
+        pss = [pss_mb(pid) for pid in pids]
         memory["nodes_pss_mb"] = sum(pss) if None not in pss else None
 
     with tempfile.TemporaryDirectory() as tmp:

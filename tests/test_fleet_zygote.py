@@ -55,9 +55,10 @@ def test_a_failing_node_reports_its_exit_code_and_its_error_in_its_log(forks):
 def test_a_forked_node_is_its_own_process_group_in_the_launchers_session(forks):
     z, path, tmp = forks
     proc = z.fork(_node_argv(path, 0, "--nice", "7"), tmp / "n0.log")
+    base = os.getpriority(os.PRIO_PROCESS, 0)  # os.nice is relative (pytest may run nice)
     try:
         assert proc.pid not in (os.getpid(), z.proc.pid)
-        assert _wait_for(lambda: os.getpriority(os.PRIO_PROCESS, proc.pid) == 7)
+        assert _wait_for(lambda: os.getpriority(os.PRIO_PROCESS, proc.pid) == min(base + 7, 19))
         assert os.getpgid(proc.pid) == proc.pid
         assert os.getsid(proc.pid) == os.getsid(0)  # one scheduler autogroup with the world
         assert proc.poll() is None
@@ -66,7 +67,34 @@ def test_a_forked_node_is_its_own_process_group_in_the_launchers_session(forks):
     finally:
         proc.kill()
     assert proc.wait(10.0) == -signal.SIGKILL
-    proc.kill()  # once it is gone, signals go nowhere (not to a pid reused since)
+
+
+def test_sigint_ends_a_forked_node_as_it_ends_a_spawned_one(forks):
+    z, path, tmp = forks
+    proc = z.fork(_node_argv(path, 1), tmp / "int.log")
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)  # KeyboardInterrupt in the node, then death by SIGINT
+    assert proc.wait(10.0) == -signal.SIGINT
+    assert "KeyboardInterrupt" in (tmp / "int.log").read_text()
+
+
+def test_a_reused_pid_does_not_inherit_an_earlier_childs_exit():
+    # The launcher's reader on a scripted protocol stream: child 123 exits, a new child
+    # gets pid 123 again; a stray non-JSON line is skipped; the end of the stream ends it.
+    import io
+    import threading
+    from types import SimpleNamespace
+
+    z = object.__new__(zygote.NodeZygote)
+    z.exits, z._answers, z._ended = {}, {}, False
+    z._cond = threading.Condition()
+    lines = [b'{"seq": 0, "pid": 123}\n', b'{"exit": 123, "code": 3}\n', b"noise\n"]
+    lines.append(b'{"seq": 1, "pid": 123}\n')
+    z.proc = SimpleNamespace(stdout=io.BytesIO(b"".join(lines)))
+    z._read()
+    assert z._answers == {0: (123, None), 1: (123, None)}
+    assert 123 not in z.exits and z._ended
+    assert zygote.ForkedProcess(z, 123, []).poll() != 3  # not the earlier child's code
 
 
 def test_sigterm_reaches_a_forked_node(forks):

@@ -38,6 +38,9 @@ from typing import IO, Any
 
 #: How often (s) the zygote looks for children that ended while no request came in.
 REAP_EVERY_S = 0.1
+#: After its input ends, the zygote SIGKILLs children still running this long (s) after
+#: their SIGTERM.
+KILL_AFTER_S = 20.0
 
 
 def available() -> bool:
@@ -76,9 +79,13 @@ def _child(request: dict[str, Any], protocol_fd: int) -> int:
     from swarmlink.fleet import launch
 
     os.close(protocol_fd)
+    zygote = os.getppid()
     os.setpgid(0, 0)  # a process group of its own, in the launcher's session (as spawned)
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
+    # As a fresh interpreter: Ctrl-C's KeyboardInterrupt (the node closes its logs).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    for sig in (signal.SIGTERM, signal.SIGCHLD):
         signal.signal(sig, signal.SIG_DFL)
+    _term_with_parent(zygote)
     log = os.open(request["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     null = os.open(os.devnull, os.O_RDONLY)
     # Over the zygote's pipes: the launcher must see the zygote's stdout end when it does.
@@ -89,11 +96,31 @@ def _child(request: dict[str, Any], protocol_fd: int) -> int:
     os.close(null)
     try:
         return int(launch.main(list(request["argv"])) or 0)
+    except KeyboardInterrupt:
+        traceback.print_exc()  # as the interpreter reports an uncaught one
+        sys.stderr.flush()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)  # exit as a spawned node would: by SIGINT
+        return 1
     except SystemExit as exc:  # argparse's errors, sys.exit(): the code a process exits with
         return 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
     except BaseException:
         traceback.print_exc()
         return 1
+
+
+def _term_with_parent(zygote: int) -> None:
+    """SIGTERM this process when the zygote dies (Linux ``PR_SET_PDEATHSIG``): a zygote
+    killed outright (OOM, SIGKILL) leaves no node running on."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != zygote:  # it died before the call
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _reap(out: IO[str], children: set[int]) -> bool:
@@ -131,6 +158,7 @@ def zygote_main(scenario_path: str) -> int:
     pending = b""
     open_input = True
     children: set[int] = set()
+    kill_at: float | None = None
     while True:
         if open_input:
             ready, _, _ = select.select([stdin.fileno()], [], [], REAP_EVERY_S)
@@ -139,6 +167,7 @@ def zygote_main(scenario_path: str) -> int:
                 if not chunk:
                     # The launcher closed it, or died: no node outlives its fleet.
                     open_input = False
+                    kill_at = time.monotonic() + KILL_AFTER_S
                     for child in children:
                         try:
                             os.kill(child, signal.SIGTERM)
@@ -155,7 +184,7 @@ def zygote_main(scenario_path: str) -> int:
                     try:
                         pid = os.fork()
                     except OSError as exc:  # e.g. out of memory or processes
-                        _send(out, {"pid": -1, "error": str(exc)})
+                        _send(out, {"seq": request["seq"], "pid": -1, "error": str(exc)})
                         continue
                     if pid == 0:
                         code = 1
@@ -168,9 +197,16 @@ def zygote_main(scenario_path: str) -> int:
                             finally:
                                 os._exit(code & 0xFF if code >= 0 else 1)
                     children.add(pid)
-                    _send(out, {"pid": pid})
+                    _send(out, {"seq": request["seq"], "pid": pid})
         else:
             time.sleep(REAP_EVERY_S)
+            if kill_at is not None and time.monotonic() > kill_at:
+                kill_at = None  # a node stuck past its grace period
+                for child in children:
+                    try:
+                        os.kill(child, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
         if not _reap(out, children) and not open_input:
             return 0
 
@@ -196,8 +232,10 @@ class NodeZygote:
             )
         self.log = log
         self.exits: dict[int, int] = {}
-        self._pids: list[int] = []
-        self._errors: list[str | None] = []  # why a fork failed (pid -1), per request
+        #: Request number → (pid, why a fork failed): answers matched to their requests,
+        #: so a late answer is never taken for the next one's.
+        self._answers: dict[int, tuple[int, str | None]] = {}
+        self._requests = 0
         self._cond = threading.Condition()
         self._ended = False
         self._reader = threading.Thread(target=self._read, name="zygote-reader", daemon=True)
@@ -207,26 +245,34 @@ class NodeZygote:
                 self.close()
                 raise TimeoutError(f"the node zygote did not start in {timeout_s:g} s")
         if not self._ready:
+            self.close()
             raise RuntimeError(f"the node zygote exited at start-up; see {log}")
 
     _ready = False
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            msg = json.loads(line)
+        try:
+            for line in self.proc.stdout:
+                try:
+                    msg = json.loads(line)
+                except ValueError:
+                    continue  # not the protocol's: the zygote writes only JSON lines
+                with self._cond:
+                    if "ready" in msg:
+                        self._ready = True
+                    elif "pid" in msg:
+                        pid = int(msg["pid"])
+                        # A new child may have a pid an earlier one had: not its exit.
+                        self.exits.pop(pid, None)
+                        self._answers[int(msg["seq"])] = (pid, msg.get("error"))
+                    elif "exit" in msg:
+                        self.exits[int(msg["exit"])] = int(msg["code"])
+                    self._cond.notify_all()
+        finally:
             with self._cond:
-                if "ready" in msg:
-                    self._ready = True
-                elif "pid" in msg:
-                    self._pids.append(int(msg["pid"]))
-                    self._errors.append(msg.get("error"))
-                elif "exit" in msg:
-                    self.exits[int(msg["exit"])] = int(msg["code"])
+                self._ended = True
                 self._cond.notify_all()
-        with self._cond:
-            self._ended = True
-            self._cond.notify_all()
 
     def alive(self) -> bool:
         return self.proc.poll() is None and not self._ended
@@ -236,16 +282,22 @@ class NodeZygote:
         log.parent.mkdir(parents=True, exist_ok=True)
         assert self.proc.stdin is not None
         with self._cond:
-            before = len(self._pids)
-            self.proc.stdin.write((json.dumps({"argv": argv, "log": str(log)}) + "\n").encode())
-            self.proc.stdin.flush()
-            if not self._cond.wait_for(lambda: len(self._pids) > before or self._ended, timeout_s):
+            seq = self._requests
+            self._requests += 1
+            request = {"seq": seq, "argv": argv, "log": str(log)}
+            try:
+                self.proc.stdin.write((json.dumps(request) + "\n").encode())
+                self.proc.stdin.flush()
+            except OSError:
+                raise RuntimeError(f"the node zygote exited; see {self.log}") from None
+            if not self._cond.wait_for(lambda: seq in self._answers or self._ended, timeout_s):
                 raise TimeoutError(f"the node zygote did not fork in {timeout_s:g} s")
-            if len(self._pids) == before:
+            if seq not in self._answers:
                 raise RuntimeError(f"the node zygote exited; see {self.log}")
-            if self._pids[before] < 0:
-                raise OSError(f"the node zygote could not fork: {self._errors[before]}")
-            return ForkedProcess(self, self._pids[before], argv)
+            pid, error = self._answers.pop(seq)
+            if pid < 0:
+                raise OSError(f"the node zygote could not fork: {error}")
+            return ForkedProcess(self, pid, argv)
 
     def close(self, timeout_s: float = 15.0) -> None:
         """End of input: the zygote exits once its children have (killed after ``timeout_s``)."""
@@ -307,10 +359,16 @@ class ForkedProcess:
 
 
 def _exists(pid: int) -> bool:
+    """Whether ``pid`` still runs (a zombie nobody reaps has ended: it counts as gone)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state not in (b"Z", b"X")
