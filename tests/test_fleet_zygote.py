@@ -132,3 +132,44 @@ def test_node_start_names_are_checked():
     assert check_node_start("auto") in ("fork", "spawn")
     with pytest.raises(SwarmlinkError, match="one of auto, fork, spawn"):
         check_node_start("thread")
+
+
+_LAUNCHER = """
+import sys, time
+from pathlib import Path
+from swarmlink.fleet.launch import _spawn, fleet_key_env, reserve_port_block
+from swarmlink.fleet.zygote import NodeZygote
+tmp, scenario = Path(sys.argv[1]), sys.argv[2]
+env = fleet_key_env(tmp)
+base = reserve_port_block(8)
+world = _spawn(["world", scenario, "--air-port", str(base), "--mavlink-base-port",
+                str(base + 1)], env, tmp / "world.log")
+z = NodeZygote(Path(scenario), env, tmp / "zygote.log")
+node = z.fork(["node", scenario, "--id", "0", "--air", "127.0.0.1:9"], tmp / "node.log")
+print(world.pid, z.proc.pid, node.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_no_fleet_process_outlives_a_launcher_killed_outright(tmp_path):
+    import sys
+
+    path = tmp_path / "scenario.toml"
+    path.write_text(scenario_to_toml(load_scenario("ghedini-2017", SMALL)))
+    launcher = subprocess.Popen(
+        [sys.executable, "-c", _LAUNCHER, str(tmp_path), str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        pids = [int(p) for p in launcher.stdout.readline().split()]
+        assert len(pids) == 3 and all(_exists(p) for p in pids)
+        time.sleep(0.5)
+        launcher.kill()  # no cleanup runs: SIGKILL
+        launcher.wait()
+        # The world by PR_SET_PDEATHSIG; the zygote at its stdin's end, and its node with it.
+        assert _wait_for(lambda: not any(_exists(p) for p in pids), 20.0), [
+            p for p in pids if _exists(p)
+        ]
+    finally:
+        launcher.kill()

@@ -323,8 +323,10 @@ def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -
             out = Path(env["SWARMLINK_PROFILE_DIR"]) / f"{log.stem}.prof"
             profile = ["-m", "cProfile", "-o", str(out)]
         nice = ["--nice", str(niceness)] if niceness else []
+        # The child ends with this process (SIGTERM when it dies, even by SIGKILL).
+        parent = ["--with-parent", str(os.getpid())]
         return subprocess.Popen(
-            [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args, *nice],
+            [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args, *nice, *parent],
             env=env,
             stdout=handle,
             stderr=subprocess.STDOUT,
@@ -723,6 +725,9 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--loop-phase", type=float, help="loop phase on the host's clock (s)")
     for sub_parser in (w, n):
         sub_parser.add_argument("--nice", type=int, default=0, help="lower the priority this much")
+        sub_parser.add_argument(
+            "--with-parent", type=int, help="SIGTERM this process when that pid (its parent) dies"
+        )
     z = sub.add_parser("zygote")  # forks the nodes of a fleet (swarmlink.fleet.zygote)
     z.add_argument("scenario")
     args = parser.parse_args(argv)
@@ -730,6 +735,10 @@ def main(argv: list[str] | None = None) -> int:
         from swarmlink.fleet.zygote import zygote_main
 
         return zygote_main(args.scenario)
+    if args.with_parent:
+        from swarmlink.fleet.zygote import term_with_parent
+
+        term_with_parent(args.with_parent)
     if args.nice:
         os.nice(args.nice)
     sc = load_scenario(args.scenario)

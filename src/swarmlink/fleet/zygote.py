@@ -85,7 +85,7 @@ def _child(request: dict[str, Any], protocol_fd: int) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     for sig in (signal.SIGTERM, signal.SIGCHLD):
         signal.signal(sig, signal.SIG_DFL)
-    _term_with_parent(zygote)
+    term_with_parent(zygote)
     log = os.open(request["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     null = os.open(os.devnull, os.O_RDONLY)
     # Over the zygote's pipes: the launcher must see the zygote's stdout end when it does.
@@ -109,9 +109,13 @@ def _child(request: dict[str, Any], protocol_fd: int) -> int:
         return 1
 
 
-def _term_with_parent(zygote: int) -> None:
-    """SIGTERM this process when the zygote dies (Linux ``PR_SET_PDEATHSIG``): a zygote
-    killed outright (OOM, SIGKILL) leaves no node running on."""
+def term_with_parent(parent: int) -> None:
+    """SIGTERM this process when its parent ``parent`` (pid) dies (Linux
+    ``PR_SET_PDEATHSIG``; nothing elsewhere): a zygote or launcher killed outright
+    (OOM, SIGKILL) leaves no node or world running on. A SIGTERMed node or world
+    writes what it holds and exits."""
+    if not sys.platform.startswith("linux"):
+        return
     try:
         import ctypes
 
@@ -119,7 +123,7 @@ def _term_with_parent(zygote: int) -> None:
         libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         return
-    if os.getppid() != zygote:  # it died before the call
+    if os.getppid() != parent:  # it died before the call
         os.kill(os.getpid(), signal.SIGTERM)
 
 
