@@ -323,7 +323,8 @@ def _spawn(args: list[str], env: dict[str, str], log: Path, niceness: int = 0) -
             out = Path(env["SWARMLINK_PROFILE_DIR"]) / f"{log.stem}.prof"
             profile = ["-m", "cProfile", "-o", str(out)]
         nice = ["--nice", str(niceness)] if niceness else []
-        # The child ends with this process (SIGTERM when it dies, even by SIGKILL).
+        # The child ends with this process (SIGTERM when it dies, even by SIGKILL; in
+        # fact when the thread that spawned it ends: a fleet spawns from its main thread).
         parent = ["--with-parent", str(os.getpid())]
         return subprocess.Popen(
             [sys.executable, *profile, "-m", "swarmlink.fleet.launch", *args, *nice, *parent],
