@@ -507,11 +507,16 @@ def _compact_in_place(
 
 
 def _grown(buffer: NDArray, rows: int, keep: int) -> NDArray:
-    """``buffer`` if it holds ``rows``, else a larger one (1/8 spare, so a growing
-    table reallocates rarely) with its first ``keep`` rows copied."""
+    """``buffer`` if it holds ``rows``, else one twice as large with its first
+    ``keep`` rows copied. A store grows until its rows reach the age limit (at 10 000
+    robots from 1.8 M rows to ~3 M over its first 30 steps): with 1/8 spare it
+    reallocated at every other compaction, and a fresh buffer's copy and page faults
+    cost 10–200 ms a time (host-dependent) against ~33 ms for the compaction itself.
+    Rows never written are never faulted in, so the spare costs address space, not
+    resident memory."""
     if buffer.shape[0] >= rows:
         return buffer
-    out = np.empty((rows + rows // 8 + 1024, *buffer.shape[1:]), buffer.dtype)
+    out = np.empty((2 * rows + 1024, *buffer.shape[1:]), buffer.dtype)
     out[:keep] = buffer[:keep]
     return out
 
