@@ -15,10 +15,11 @@ walks the receivers in order (:func:`_advance_receivers`); per receiver it
 * then, on the steps that compute u_r, walks the receiver's *groups* (its rows of one
   reported robot, listed in main's index) merged with its delta rows: a group of the
   receiver itself or of a 1-hop neighbour is skipped unread, the others' relays are
-  counted from keys and ages alone, and positions are read only for a group of at most
-  β relays, relays ascending, main and delta merged: exactly the order in which the
-  reference kernel :func:`swarmlink.law.robustness.robustness_control` adds them, so
-  the two agree bit for bit (``tests/test_two_hop.py`` runs whole engines both ways
+  counted from keys and ages alone (up to β + 1: the rest of the group is not read),
+  and positions are read only for a group of at most β relays, relays ascending, main
+  and delta merged: exactly the order in which the reference kernel
+  :func:`swarmlink.law.robustness.robustness_control` adds them, so the two agree bit
+  for bit (``tests/test_two_hop.py`` runs whole engines both ways
   with loss, failures, stale reports, stochastic thresholds and the single-neighbour
   rule).
 
@@ -672,6 +673,7 @@ def _advance_receivers(
     slots = reported.shape[1]
     inv_span = 1.0 / span
     n_index = row_start.size - 1
+    cap = max(beta, 0)  # a group's relay count is needed up to cap + 1 (see u_r)
     dq = np.searchsorted(dkey, i0 * span2)
     r = np.searchsorted(msg_rec, i0)
     t = np.searchsorted(tab_rec, i0)
@@ -830,11 +832,18 @@ def _advance_receivers(
             if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
                 continue
             first = lo + rep * span  # key of (i, rep, relay 0)
+            # Only c == 0 and c > β decide (below): the count stops past ``cap``, and
+            # a group of many relays (most of them) is read only up to its cap+1-th.
             c = 0
             for pp in range(a, b):
                 c += (arrived[pp] >= cutoff) & (mark[key[pp] - first] > 0)
-            for pp in range(d0, d1):
-                c += (out_arr[pp] >= cutoff) & (mark[out_key[pp] - first] > 0)
+                if c > cap:
+                    break
+            if c <= cap:
+                for pp in range(d0, d1):
+                    c += (out_arr[pp] >= cutoff) & (mark[out_key[pp] - first] > 0)
+                    if c > cap:
+                        break
             if c == 0:
                 continue
             n_two += 1
