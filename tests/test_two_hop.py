@@ -13,6 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from swarmlink.law import robustness_control
 from swarmlink.law.two_hop import (
@@ -20,6 +22,7 @@ from swarmlink.law.two_hop import (
     _build_groups,
     _build_index,
     _compacted_store,
+    _first_at_least,
     _main_index,
     _slot_hash,
     merge_chunks,
@@ -298,6 +301,22 @@ def test_main_index_finds_every_row_of_its_receiver():
             assert index[base + h] >= 0
             h = (h + 1) & mask
     assert np.sort(index[index >= 0]).tolist() == list(range(key.size))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.integers(-5, 5), max_size=12),
+    st.integers(-7, 7),
+    st.integers(0, 13),
+    st.integers(0, 13),
+)
+def test_first_at_least_is_searchsorted_of_the_slice(values, x, lo, hi):
+    """The delta lookup's bisection: ``lo + searchsorted(a[lo:hi], x)`` (left side),
+    ties, empty and out-of-range slices included."""
+    a = np.sort(np.array(values, dtype=np.int64))
+    lo, hi = min(lo, a.size), min(hi, a.size)
+    hi = max(hi, lo)
+    assert _first_at_least(a, lo, hi, np.int64(x)) == lo + np.searchsorted(a[lo:hi], x)
 
 
 def _reference_groups(key, span, n_recv):

@@ -193,6 +193,21 @@ def _prefetch(typingctx, arr, idx):  # pragma: no cover
 
 
 @numba.njit(cache=True, inline="always")
+def _first_at_least(a, lo, hi, x):  # pragma: no cover
+    """``lo + np.searchsorted(a[lo:hi], x)`` (the first row of sorted ``a[lo:hi]`` that
+    is ≥ x, else ``hi``) without making the slice: an arrival whose key main lacks is
+    looked up in the receiver's delta rows this way (−2.5 ms of the 10 000-robot
+    kernel while the delta holds ~120 000 rows)."""
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if a[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(cache=True, inline="always")
 def _reported_of(k, lo, span, inv_span):  # pragma: no cover
     """``(k − lo) // span`` without a 64-bit division (tens of cycles): a float
     estimate, corrected by one step (exact: the offset is far below 2**53)."""
@@ -731,7 +746,7 @@ def _advance_receivers(
                         arrived[g] = step
                         continue
                 if d_end > d_beg:
-                    g = d_beg + np.searchsorted(dkey[d_beg:d_end], target)
+                    g = _first_at_least(dkey, d_beg, d_end, target)
                     if g < d_end and dkey[g] == target:
                         dval[g, 0] = v0
                         dval[g, 1] = v1
