@@ -425,9 +425,14 @@ def _compaction_plan(arrived, row_start, dkey, darr, cutoff, span, drop):  # pra
     for i in range(n_recv):
         out[i] = m
         if i < n_old:
+            # Counted over a view: its indices are provably ≥ 0, so numba adds no
+            # negative-index wraparound and LLVM vectorizes the loop (over
+            # ``arrived[r]`` for r from ``row_start[i]`` it did not: 4.4 → 0.5 ms for the
+            # 2.9 M rows of a 10 000-robot store).
+            rows = arrived[row_start[i] : row_start[i + 1]]
             gone = 0
-            for r in range(row_start[i], row_start[i + 1]):
-                gone += arrived[r] < cutoff
+            for r in range(rows.size):
+                gone += rows[r] < cutoff
             expired += gone
             m += row_start[i + 1] - row_start[i] - (gone if drop else 0)
         hi = (i + 1) * span2
