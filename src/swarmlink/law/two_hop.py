@@ -193,6 +193,14 @@ def _prefetch(typingctx, arr, idx):  # pragma: no cover
 
 
 @numba.njit(cache=True, inline="always")
+def _ix(i):  # pragma: no cover
+    """An index known to be ≥ 0, as unsigned: numba then reads ``a[_ix(i)]`` without
+    its negative-index wraparound (a compare and a select per read, and no
+    vectorizing): −10 % of :func:`_advance_receivers` at 10 000 robots."""
+    return np.uint64(i)
+
+
+@numba.njit(cache=True, inline="always")
 def _first_at_least(a, lo, hi, x):  # pragma: no cover
     """``lo + np.searchsorted(a[lo:hi], x)`` (the first row of sorted ``a[lo:hi]`` that
     is ≥ x, else ``hi``) without making the slice: an arrival whose key main lacks is
@@ -732,23 +740,25 @@ def _advance_receivers(
         while r < n_msg and msg_rec[r] == i:
             c = msg_chunk[r]
             head = lo + msg_relay[r]
+            cu = _ix(c)
             for j in range(slots):
-                k = reported[c, j]
+                k = reported[cu, j]
                 if k < 0:
                     continue
                 target = head + k * span
-                v0 = offsets[c, j, 0]
-                v1 = offsets[c, j, 1]
+                v0 = offsets[cu, j, 0]
+                v1 = offsets[cu, j, 1]
                 if mask >= 0:
                     h = _slot_hash(target - lo) & mask
-                    g = index[base + h]
-                    while g >= 0 and key[g] != target:
+                    g = index[_ix(base + h)]
+                    while g >= 0 and key[_ix(g)] != target:
                         h = (h + 1) & mask
-                        g = index[base + h]
+                        g = index[_ix(base + h)]
                     if g >= 0:
-                        val[g, 0] = v0
-                        val[g, 1] = v1
-                        arrived[g] = step
+                        u = _ix(g)
+                        val[u, 0] = v0
+                        val[u, 1] = v1
+                        arrived[u] = step
                         continue
                 if d_end > d_beg:
                     g = _first_at_least(dkey, d_beg, d_end, target)
@@ -832,11 +842,11 @@ def _advance_receivers(
         pd = o_beg
         rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
         while gm < g_end or rep_d != big:
-            rep_m = grp_rep[gm] if gm < g_end else big
+            rep_m = grp_rep[_ix(gm)] if gm < g_end else big
             if rep_m <= rep_d:
                 rep = rep_m
-                a = grp_start[gm]
-                b = grp_start[gm + 1]
+                a = grp_start[_ix(gm)]
+                b = grp_start[_ix(gm + 1)]
                 gm += 1
             else:
                 rep = rep_d
@@ -849,19 +859,19 @@ def _advance_receivers(
                     pd += 1
                 rep_d = _reported_of(out_key[pd], lo, span, inv_span) if pd < o else big
             d1 = pd
-            if rep == me or mark[rep] > 0:  # itself or a 1-hop neighbour: not 2-hop
+            if rep == me or mark[_ix(rep)] > 0:  # itself or a 1-hop neighbour: not 2-hop
                 continue
             first = lo + rep * span  # key of (i, rep, relay 0)
             # Only c == 0 and c > β decide (below): the count stops past ``cap``, and
             # a group of many relays (most of them) is read only up to its cap+1-th.
             c = 0
-            for pp in range(a, b):
-                c += (arrived[pp] >= cutoff) & (mark[key[pp] - first] > 0)
+            for pp in range(_ix(a), _ix(b)):
+                c += (arrived[pp] >= cutoff) & (mark[_ix(key[pp] - first)] > 0)
                 if c > cap:
                     break
             if c <= cap:
-                for pp in range(d0, d1):
-                    c += (out_arr[pp] >= cutoff) & (mark[out_key[pp] - first] > 0)
+                for pp in range(_ix(d0), _ix(d1)):
+                    c += (out_arr[pp] >= cutoff) & (mark[_ix(out_key[pp] - first)] > 0)
                     if c > cap:
                         break
             if c == 0:
