@@ -258,11 +258,11 @@ def _index_receiver(
     mask = top - base - 1
     end = lo
     for r in range(r0, r1):
-        k = key[r]
+        k = key[_ix(r)]
         h = _slot_hash(k - lo) & mask
-        while index[base + h] >= 0:
+        while index[_ix(base + h)] >= 0:
             h = (h + 1) & mask
-        index[base + h] = r
+        index[_ix(base + h)] = r
         if k >= end:
             rep = _reported_of(k, lo, span, inv_span)
             grp_start[g] = r
@@ -508,17 +508,20 @@ def _compact_in_place(
             b -= 1
             continue
         w -= 1
-        if a > 0 and key[a - 1] > dkey[b]:
+        uw = _ix(w)
+        if a > 0 and key[_ix(a - 1)] > dkey[_ix(b)]:
             a -= 1
-            key[w] = key[a]
-            val[w, 0] = val[a, 0]
-            val[w, 1] = val[a, 1]
-            arr[w] = arr[a]
+            ua = _ix(a)
+            key[uw] = key[ua]
+            val[uw, 0] = val[ua, 0]
+            val[uw, 1] = val[ua, 1]
+            arr[uw] = arr[ua]
         else:
-            key[w] = dkey[b]
-            val[w, 0] = dval[b, 0]
-            val[w, 1] = dval[b, 1]
-            arr[w] = darr[b]
+            ub = _ix(b)
+            key[uw] = dkey[ub]
+            val[uw, 0] = dval[ub, 0]
+            val[uw, 1] = dval[ub, 1]
+            arr[uw] = darr[ub]
             b -= 1
     # Each receiver's hash table and groups, as _build_index and _build_groups.
     grp_first = np.empty(n_recv + 1, np.int64)
