@@ -49,6 +49,8 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
+from swarmlink._kernels import ix as _ix
+
 __all__ = ["TwoHopStore", "merge_chunks", "merge_chunks_and_robustness", "robustness_from_store"]
 
 #: Fold the delta into main every this many steps (or when it passes 1/16 of main).
@@ -190,14 +192,6 @@ def _prefetch(typingctx, arr, idx):  # pragma: no cover
         return context.get_dummy_value()
 
     return sig, codegen
-
-
-@numba.njit(cache=True, inline="always")
-def _ix(i):  # pragma: no cover
-    """An index known to be ≥ 0, as unsigned: numba then reads ``a[_ix(i)]`` without
-    its negative-index wraparound (a compare and a select per read, and no
-    vectorizing): −10 % of :func:`_advance_receivers` at 10 000 robots."""
-    return np.uint64(i)
 
 
 @numba.njit(cache=True, inline="always")

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from swarmlink._kernels import COMPILE_MIN_ITEMS
+from swarmlink._kernels import COMPILE_MIN_ITEMS, ix
 from swarmlink.estimation.base import MissingPolicy, NeighborValues, any_outside
 from swarmlink.graph import EdgeList
 
@@ -105,13 +105,14 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
     m, d, w = key.size, order.size, values.shape[1]
     n_new = 0
     i = 0
+    # (reads through ix(): every index here is >= 0, so no wraparound per read)
     for j in range(d):
-        kj = new_key[order[j]]
-        if j + 1 < d and new_key[order[j + 1]] == kj:
+        kj = new_key[ix(order[j])]
+        if j + 1 < d and new_key[ix(order[j + 1])] == kj:
             continue  # a later delivery on this link wins
-        while i < m and key[i] < kj:
+        while i < m and key[ix(i)] < kj:
             i += 1
-        if i >= m or key[i] != kj:
+        if i >= m or key[ix(i)] != kj:
             n_new += 1
     size = m + n_new
     out_key = np.empty(size, dtype=np.int64)
@@ -121,17 +122,18 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
     j = 0
     for o in range(size):
         # j: the last delivery of its key (the one that wins).
-        while j + 1 < d and new_key[order[j + 1]] == new_key[order[j]]:
+        while j + 1 < d and new_key[ix(order[j + 1])] == new_key[ix(order[j])]:
             j += 1
-        if j >= d or (i < m and key[i] < new_key[order[j]]):
-            out_key[o] = key[i]
+        if j >= d or (i < m and key[ix(i)] < new_key[ix(order[j])]):
+            ui = ix(i)
+            out_key[o] = key[ui]
             for c in range(w):
-                out_vals[o, c] = values[i, c]
-            out_arr[o] = arrived[i]
+                out_vals[o, c] = values[ui, c]
+            out_arr[o] = arrived[ui]
             i += 1
         else:
-            src = order[j]
-            if i < m and key[i] == new_key[src]:
+            src = ix(order[j])
+            if i < m and key[ix(i)] == new_key[src]:
                 i += 1  # replaced by the delivery
             out_key[o] = new_key[src]
             for c in range(w):
