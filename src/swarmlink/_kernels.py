@@ -18,6 +18,7 @@ COMPILE_MIN_ITEMS = 1024
 def ix(i):  # pragma: no cover - compiled
     """An index known to be ≥ 0, as unsigned, for compiled kernels: numba then reads
     ``a[ix(i)]`` without its negative-index wraparound (a compare and a select per
-    read, and a loop over such reads is not vectorized). −10 % of the 2-hop kernel and
-    of its compaction, −20 % of the neighbour cache's merge at 10 000 robots."""
+    read, and a loop over such reads is not vectorized). About −10 % of the 2-hop
+    kernel and of its compaction, −10 to −20 % of the neighbour cache's merge at
+    10 000 robots (measured alone on captured inputs)."""
     return np.uint64(i)
