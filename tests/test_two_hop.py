@@ -554,3 +554,36 @@ def test_a_copied_store_compacts_from_its_own_rows_not_stale_buffers(how):
     np.testing.assert_array_equal(copied.key, plain.key)
     np.testing.assert_array_equal(copied.values, plain.values)
     np.testing.assert_array_equal(copied.arrived, plain.arrived)
+
+
+@pytest.mark.parametrize("bad", [-1, 5])
+def test_a_chunk_number_outside_the_chunk_rows_is_an_error_not_a_stray_read(bad):
+    # The kernel reads chunk rows without bounds checks: the caller's numbers are checked.
+    reported = np.zeros((5, 3), dtype=np.int64)
+    offsets = np.zeros((5, 3, 2))
+    args = (np.array([0]), np.array([1]), np.array([bad]), reported, offsets)
+    with pytest.raises(ValueError, match=r"message_chunk must lie in \[0, 5\)"):
+        merge_chunks(TwoHopStore.empty(8), *args, 0, 3)
+
+
+@pytest.mark.parametrize("beta", [1, 2])
+def test_a_group_with_one_relay_in_main_and_one_in_the_delta_counts_both(beta):
+    # Robot 5 is reported by relay 1 at step 0 (step 0 compacts: main) and by relay 2 at
+    # step 1 (a new key: the delta). Relays 1 and 2 are the receiver's in-range
+    # neighbours, so robot 5 has c = 2 relays: a path for β = 2, none for β = 1.
+    span = 10
+    reported = np.array([[5]])
+    offsets = np.array([[[1.0, 0.0]]])
+    store = TwoHopStore.empty(span)
+    for step, relay in [(0, 1), (1, 2)]:
+        store = merge_chunks(
+            store, np.array([0]), np.array([relay]), np.array([0]), reported, offsets, step, 5
+        )
+    assert store.key.size == 1 and store.delta_key.size == 1  # one relay in each
+    table = (np.array([0, 0]), np.array([1, 2]), np.array([[3.0, 0.0, 0.0], [0.0, 3.0, 0.0]]))
+    _, nu = robustness_from_store(
+        store, 1, 5, *table, np.array([True, True]), np.array([0]),
+        beta=beta, thresholds=np.array([2.0]),
+    )  # fmt: skip
+    # ν = paths / (1-hop neighbours + 2-hop robots) = (c <= β) / (2 + 1)
+    assert nu[0] == pytest.approx((1.0 if 2 <= beta else 0.0) / 3.0)

@@ -20,5 +20,9 @@ def ix(i):  # pragma: no cover - compiled
     ``a[ix(i)]`` without its negative-index wraparound (a compare and a select per
     read, and a loop over such reads is not vectorized). About −10 % of the 2-hop
     kernel and of its compaction, −10 to −20 % of the neighbour cache's merge at
-    10 000 robots (measured alone on captured inputs)."""
+    10 000 robots (measured alone on captured inputs).
+
+    Inlined into ``cache=True`` kernels of other modules: numba checks a cached
+    kernel against its own file only, so after editing this function clear the
+    caches (``__pycache__/*.nbi``, ``*.nbc``) or those kernels keep the old code."""
     return np.uint64(i)

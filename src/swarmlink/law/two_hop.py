@@ -539,10 +539,12 @@ def _grown(buffer: NDArray, rows: int, keep: int) -> NDArray:
     reallocated at every other compaction, and a fresh buffer's copy and page faults
     cost 10–200 ms a time (host-dependent) against ~33 ms for the compaction itself.
     Rows never written are never faulted in, so the spare costs address space, not
-    resident memory."""
+    resident memory; it is capped at 2**23 rows (a 30 M-row store at 100 000 robots
+    reserves +27 %, not +100 %: allocated bytes count in tracemalloc's peak and against
+    ``ulimit -v``)."""
     if buffer.shape[0] >= rows:
         return buffer
-    out = np.empty((2 * rows + 1024, *buffer.shape[1:]), buffer.dtype)
+    out = np.empty((rows + min(rows, 1 << 23) + 1024, *buffer.shape[1:]), buffer.dtype)
     out[:keep] = buffer[:keep]
     return out
 
@@ -1081,11 +1083,20 @@ def _advance(
 
 
 def _messages(message_receiver, message_relay, message_chunk, reported, offsets_m) -> tuple:
+    chunk = np.ascontiguousarray(message_chunk, dtype=np.int64)
+    rows = np.ascontiguousarray(reported, dtype=np.int64)
+    # The kernel reads chunk rows unchecked (unsigned): a bad chunk number must not
+    # read memory beside them.
+    if chunk.size and (chunk.min() < 0 or chunk.max() >= rows.shape[0]):
+        raise ValueError(
+            f"message_chunk must lie in [0, {rows.shape[0]}) (the rows of reported), "
+            f"got [{chunk.min()}, {chunk.max()}]"
+        )
     return (
         np.ascontiguousarray(message_receiver, dtype=np.int64),
         np.ascontiguousarray(message_relay, dtype=np.int64),
-        np.ascontiguousarray(message_chunk, dtype=np.int64),
-        np.ascontiguousarray(reported, dtype=np.int64),
+        chunk,
+        rows,
         np.ascontiguousarray(offsets_m, dtype=np.float64),
     )
 
