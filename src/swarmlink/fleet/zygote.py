@@ -13,11 +13,13 @@ session, its own niceness, log file and run directory, killed and restarted one 
 The children also share the pages the zygote loaded (until one of them writes to a
 page): the interpreter's and the libraries' data that every node reads in its loop.
 
-Protocol, one JSON object per line: the launcher writes ``{"argv": [...], "log":
-path}`` to the zygote's stdin; the zygote answers ``{"pid": n}`` on its stdout, and
-``{"exit": pid, "code": c}`` when a child ends (``c`` as :attr:`subprocess.Popen.returncode`:
-negative for a signal). End of stdin (the fleet is done, or its launcher died): the
-zygote sends SIGTERM to the children still running, reaps them and exits.
+Protocol, one JSON object per line: the zygote says ``{"ready": pid}`` once loaded; the
+launcher writes ``{"seq": k, "argv": [...], "log": path}`` to the zygote's stdin; the
+zygote answers ``{"seq": k, "pid": n}`` on its stdout (``"pid": -1`` and an ``"error"``
+when the fork failed), and ``{"exit": pid, "code": c}`` when a child ends (``c`` as
+:attr:`subprocess.Popen.returncode`: negative for a signal). End of stdin (the fleet is
+done, or its launcher died): the zygote sends SIGTERM to the children still running,
+reaps them and exits.
 
 Linux (and POSIX with ``os.fork``) only; :func:`available` says whether it applies.
 """
@@ -241,6 +243,7 @@ class NodeZygote:
         self._answers: dict[int, tuple[int, str | None]] = {}
         self._requests = 0
         self._cond = threading.Condition()
+        self._ready = False
         self._ended = False
         self._reader = threading.Thread(target=self._read, name="zygote-reader", daemon=True)
         self._reader.start()
@@ -251,8 +254,6 @@ class NodeZygote:
         if not self._ready:
             self.close()
             raise RuntimeError(f"the node zygote exited at start-up; see {log}")
-
-    _ready = False
 
     def _read(self) -> None:
         assert self.proc.stdout is not None

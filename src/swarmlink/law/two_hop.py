@@ -533,13 +533,13 @@ def _compact_in_place(
 
 
 def _grown(buffer: NDArray, rows: int, keep: int) -> NDArray:
-    """``buffer`` if it holds ``rows``, else one twice as large with its first
-    ``keep`` rows copied. A store grows until its rows reach the age limit (at 10 000
-    robots from 1.8 M rows to ~3 M over its first 30 steps): with 1/8 spare it
-    reallocated at every other compaction, and a fresh buffer's copy and page faults
-    cost 10–200 ms a time (host-dependent) against ~33 ms for the compaction itself.
-    Rows never written are never faulted in, so the spare costs address space, not
-    resident memory; it is capped at 2**23 rows (a 30 M-row store at 100 000 robots
+    """``buffer`` if it holds ``rows``, else a larger one (twice ``rows``, the spare capped
+    below) with its first ``keep`` rows copied. A store grows until its rows reach the
+    age limit (at 10 000 robots from 1.8 M rows to ~3 M over its first 30 steps): with
+    1/8 spare it reallocated at every other compaction, and a fresh buffer's copy and
+    page faults cost 10–200 ms a time (host-dependent) against ~33 ms for the compaction
+    itself. Rows never written are never faulted in, so the spare costs address space,
+    not resident memory; it is capped at 2**23 rows (a 30 M-row store at 100 000 robots
     reserves +27 %, not +100 %: allocated bytes count in tracemalloc's peak and against
     ``ulimit -v``)."""
     if buffer.shape[0] >= rows:
