@@ -252,12 +252,14 @@ def test_merge_and_robustness_in_one_pass_equal_the_two_calls(seed, threads):
 
 @pytest.mark.parametrize("ahead", [1, 2, 5])
 def test_prefetching_rows_ahead_changes_nothing(monkeypatch, ahead):
-    """Prefetching (on for large stores only) is a hint: the same stores, u_r and ν."""
+    """Prefetching rows and chunks (on for large stores and chunk tables only) is a
+    hint: the same stores, u_r and ν."""
     from swarmlink.law import two_hop
 
     runs = []
     for on in (False, True):
         monkeypatch.setattr(two_hop, "_PREFETCH_MIN_ROWS", 0 if on else 1 << 62)
+        monkeypatch.setattr(two_hop, "_PREFETCH_CHUNKS_MIN_BYTES", 0 if on else 1 << 62)
         monkeypatch.setattr(two_hop, "_PREFETCH_AHEAD", ahead)
         rng = np.random.default_rng(77)
         n, span, max_age = 30, 50, 3

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from swarmlink._kernels import COMPILE_MIN_ITEMS, ix
+from swarmlink._kernels import COMPILE_MIN_ITEMS, ix, prefetch
 from swarmlink.estimation.base import MissingPolicy, NeighborValues, any_outside
 from swarmlink.graph import EdgeList
 
@@ -30,6 +30,8 @@ __all__ = ["MAX_ROBOT_ID", "NeighborCache"]
 MAX_ROBOT_ID = 2**31 - 1
 
 _SHIFT = np.int64(32)
+#: How many deliveries ahead the compiled merge prefetches the rows it will read.
+_AHEAD = 32
 
 
 def _encode(receiver: NDArray[np.int64], sender: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -105,8 +107,13 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
     m, d, w = key.size, order.size, values.shape[1]
     n_new = 0
     i = 0
+    # The deliveries are read through ``order``: scattered over tables that outgrow the
+    # caches from ~10 000 robots, so the rows _AHEAD reads on are prefetched.
+    flat_vals = new_vals.reshape(new_vals.size)
     # (reads through ix(): every index here is >= 0, so no wraparound per read)
     for j in range(d):
+        if j + _AHEAD < d:
+            prefetch(new_key, ix(order[j + _AHEAD]))
         kj = new_key[ix(order[j])]
         if j + 1 < d and new_key[ix(order[j + 1])] == kj:
             continue  # a later delivery on this link wins
@@ -124,6 +131,11 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
         # j: the last delivery of its key (the one that wins).
         while j + 1 < d and new_key[ix(order[j + 1])] == new_key[ix(order[j])]:
             j += 1
+        if j + _AHEAD < d:
+            ahead = ix(order[j + _AHEAD])
+            prefetch(new_key, ahead)
+            prefetch(flat_vals, ahead * w)
+            prefetch(flat_vals, ahead * w + w - 1)
         if j >= d or (i < m and key[ix(i)] < new_key[ix(order[j])]):
             ui = ix(i)
             out_key[o] = key[ui]
@@ -338,7 +350,7 @@ class NeighborCache:
             np.ascontiguousarray(self.values, dtype=np.float64),
             self.arrived,
             new_key,
-            vals,
+            np.ascontiguousarray(vals),
             order,
             int(step),
         )
