@@ -11,6 +11,10 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py --sizes 10 100
     python benchmarks/sim.py --profile  # also: share of a step per phase
     python benchmarks/sim.py --threads 2  # the 2-hop kernels on two threads (off by default)
+    python benchmarks/sim.py --warmup 3   # measure from step 4 (stores still filling)
+
+Steps are measured after a warm-up of ``WARMUP`` steps (the 2-hop stores fill); the
+warm-up's own time is in the row (``warmup_s``, build excluded).
 
 The floor (issue 9): on the same positions as the measured steps, the least any engine
 must do per step — cKDTree neighbour pairs within the radio range, one channel draw per
@@ -32,13 +36,22 @@ import time
 
 import numpy as np
 
-STEPS = {10: 400, 100: 200, 1000: 60, 10000: 12, 100000: 3}
-WARMUP = 3
+STEPS = {10: 400, 100: 200, 1000: 60, 10000: 15, 100000: 10}
+#: Steps run before the measured ones: the law's ``report_max_age_steps`` (30), so the
+#: robots' 2-hop stores have filled (they grow until their first reports expire; at
+#: 100 000 robots the first steps cost 2-4x a later one in fresh memory). What those
+#: steps cost is reported apart, as ``warmup_s``.
+WARMUP = 30
 DENSITY_PER_M2 = 1000 / 220.0**2
 
 
 def measure(
-    n: int, steps: int, robustness_every: int = 1, profile: bool = False, threads: int = 1
+    n: int,
+    steps: int,
+    robustness_every: int = 1,
+    profile: bool = False,
+    threads: int = 1,
+    warmup: int = WARMUP,
 ) -> dict:
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.scenario import load_scenario
@@ -56,8 +69,9 @@ def measure(
     t0 = time.perf_counter()
     engine = build_engine(sc, threads=threads)
     build_s = time.perf_counter() - t0
-    for _ in range(WARMUP):
+    for _ in range(warmup):
         engine.step()
+    warmup_s = time.perf_counter() - t0 - build_s
     t0 = time.perf_counter()
     edges = 0
     positions = []
@@ -82,6 +96,8 @@ def measure(
         "ms_per_step": 1000 * wall / steps,
         "mean_table_entries_per_robot": edges / steps / n,
         "build_s": build_s,
+        "warmup_steps": warmup,
+        "warmup_s": warmup_s,
         "peak_rss_mb": peak_kb / 1024,
         "floor_ms_per_step": 1000 * floor_s / steps,
         "ratio_to_floor": wall / floor_s,
@@ -177,12 +193,19 @@ def main() -> None:
     parser.add_argument(
         "--threads", type=int, default=1, help="threads for the law's 2-hop kernels (default 1)"
     )
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=WARMUP,
+        help=f"steps run before the measured ones (default {WARMUP}: the 2-hop stores fill)",
+    )
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--child-every", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         steps = STEPS.get(args.child, 20)
-        print(json.dumps(measure(args.child, steps, args.child_every, args.profile, args.threads)))
+        row = measure(args.child, steps, args.child_every, args.profile, args.threads, args.warmup)
+        print(json.dumps(row))
         return
     rows = []
     for n in args.sizes:
@@ -198,6 +221,8 @@ def main() -> None:
                     *(["--profile"] if args.profile else []),
                     "--threads",
                     str(args.threads),
+                    "--warmup",
+                    str(args.warmup),
                 ],
                 check=True,
                 capture_output=True,
@@ -214,13 +239,13 @@ def main() -> None:
         f"2-hop kernels on {args.threads} thread(s)"
     )
     head = f"{'robots':>7} {'u_r every':>9} {'steps/s':>9} {'ms/step':>9} {'nbrs/robot':>11}"
-    print(head + f" {'peak RSS MB':>12} {'floor ms':>9} {'× floor':>8}")
+    print(head + f" {'peak RSS MB':>12} {'floor ms':>9} {'× floor':>8} {'warm-up s':>10}")
     for r in rows:
         print(
             f"{r['robots']:>7} {r['robustness_every_steps']:>9} {r['steps_per_s']:>9.1f} "
             f"{r['ms_per_step']:>9.1f} {r['mean_table_entries_per_robot']:>11.1f} "
             f"{r['peak_rss_mb']:>12.0f} {r['floor_ms_per_step']:>9.2f} "
-            f"{r['ratio_to_floor']:>8.1f}"
+            f"{r['ratio_to_floor']:>8.1f} {r['warmup_s']:>10.1f}"
         )
     if args.profile:
         print("\nshare of a step per phase (cProfile, cumulative):")

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from swarmlink import graph
+from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
 from swarmlink.datasets import ghedini_obstacles
 from swarmlink.errors import describe_exception
 from swarmlink.estimation import (
@@ -272,9 +273,16 @@ def build_engine(
     ``engine_cls``: an :class:`Engine` subclass to build (a robot process's
     :class:`swarmlink.fleet.node.NodeEngine`, which swaps the simulated air for a
     network transport).
+
+    From :data:`swarmlink._memory.KEEP_FREED_MIN_ROBOTS` robots (20 000) it asks glibc
+    to keep freed memory for the next step (:func:`swarmlink._memory.keep_freed_memory`:
+    process-wide, no result changes; 100 000 robots −9 to −20 % a step, peak RSS +17 %;
+    ``SWARMLINK_MALLOC=default`` turns it off).
     """
     robots = scenario.robots
     n = robots.count
+    if n >= KEEP_FREED_MIN_ROBOTS:
+        keep_freed_memory()
     dim = robots.dimension
     period = 1.0 / scenario.loop_rate_hz
     ids = scenario.robot_ids

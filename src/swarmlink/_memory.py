@@ -1,0 +1,65 @@
+"""Keep freed memory for reuse (glibc): what a large swarm's engine asks of malloc.
+
+A step of a 100 000-robot swarm allocates and frees ~0.6–1 GB of arrays of 38–260 MB
+each (per-link values, gathered message columns, the 2-hop kernel's output rows).
+glibc serves any block above 32 MB (the most its mmap threshold can be set to) with a
+fresh ``mmap`` and returns it with ``munmap`` when freed, so every step faults those
+pages in again and the kernel zeroes them: 0.16–0.29 s of system time per step, ~15 %
+of the step. :func:`keep_freed_memory` sets ``M_MMAP_MAX = 0`` (blocks come from the
+heap) and a trim threshold of 2 GiB, the most ``mallopt`` takes (the heap is not shrunk
+after each step: a step frees less than that at its top), so the next step reuses the
+same pages: system time 0.05 s per step, the step −9 to −20 %
+(same minutes, ``benchmarks/sim.py`` at 100 000 robots), peak RSS +17 % (the heap's
+fragmentation; freed memory stays with the process until it exits).
+
+It is process-wide and changes no result. :func:`swarmlink.sim.build.build_engine`
+calls it from :data:`KEEP_FREED_MIN_ROBOTS` robots on (below, blocks stay under the
+32 MB threshold and glibc already reuses them: 1 000 and 10 000 robots gain nothing).
+``SWARMLINK_MALLOC=default`` in the environment leaves malloc as it is. Elsewhere than
+glibc (macOS, musl) it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import platform
+
+__all__ = ["KEEP_FREED_MIN_ROBOTS", "MALLOC_ENV", "keep_freed_memory"]
+
+#: Swarms of at least this many robots get :func:`keep_freed_memory` from build_engine.
+KEEP_FREED_MIN_ROBOTS = 20_000
+#: ``default`` here: leave malloc's settings alone.
+MALLOC_ENV = "SWARMLINK_MALLOC"
+
+# glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+_TRIM_THRESHOLD_BYTES = 2**31 - 1  # mallopt takes an int
+
+_applied = False
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc to serve large blocks from the heap and keep freed ones (see the module
+    docstring). Returns whether the setting is in force (idempotent: once set, later
+    calls return True without calling malloc again)."""
+    global _applied
+    if _applied:
+        return True
+    if os.environ.get(MALLOC_ENV, "").strip().lower() == "default":
+        return False
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    # Trim threshold first: with it set, glibc also stops adapting the mmap threshold.
+    ok = mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) == 1 and mallopt(_M_MMAP_MAX, 0) == 1
+    _applied = bool(ok)
+    return _applied
