@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from swarmlink import graph
-from swarmlink._kernels import COMPILE_MIN_ITEMS
+from swarmlink._kernels import COMPILE_MIN_ITEMS, ix, prefetch
 from swarmlink.law import saturate
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import stack as radio_stack
@@ -107,6 +107,8 @@ def arrival_order(
 #: Arrival bins of :func:`_bucket_order`'s first pass (buckets hold ~16 links at the
 #: large-swarm density: two links of one receiver rarely share a bin).
 _ARRIVAL_BINS = 256
+#: How many links ahead :func:`_bucket_order` prefetches the receiver it will read.
+_BUCKET_AHEAD = 16
 
 
 @numba.njit(cache=True)
@@ -139,12 +141,20 @@ def _bucket_order(receiver, key, n_robots):  # pragma: no cover - compiled
         bound[r + 1] += bound[r]
     fill = bound[:-1].copy()
     order = np.empty(n, dtype=np.int64)
+    # The links are read through ``binned`` and their keys through ``order``: scattered
+    # reads over arrays that outgrow the caches from ~10 000 robots, prefetched
+    # _BUCKET_AHEAD links (or two receivers) ahead.
     for t in range(n):
+        if t + _BUCKET_AHEAD < n:
+            prefetch(receiver, ix(binned[t + _BUCKET_AHEAD]))
         i = binned[t]
         r = receiver[i]
         order[fill[r]] = i
         fill[r] += 1
     for r in range(n_robots):
+        if r + 2 < n_robots:
+            for j in range(bound[r + 2], bound[r + 3]):
+                prefetch(key, ix(order[j]))
         lo, hi = bound[r], bound[r + 1]
         if hi - lo > 32:
             # Big buckets (dense swarms): a stable merge sort instead of insertion.
