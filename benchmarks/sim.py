@@ -14,7 +14,9 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py --warmup 3   # measure from step 4 (stores still filling)
 
 Steps are measured after a warm-up of ``WARMUP`` steps (the 2-hop stores fill); the
-warm-up's own time is in the row (``warmup_s``, build excluded).
+warm-up's own time is in the row (``warmup_s``, build excluded). From 20 000 robots the
+process keeps freed memory as ``swarmlink run`` does (``malloc_keeps_freed``; see
+``swarmlink._memory``; ``SWARMLINK_MALLOC=default`` for the allocator's defaults).
 
 The floor (issue 9): on the same positions as the measured steps, the least any engine
 must do per step — cKDTree neighbour pairs within the radio range, one channel draw per
@@ -53,9 +55,12 @@ def measure(
     threads: int = 1,
     warmup: int = WARMUP,
 ) -> dict:
+    from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.scenario import load_scenario
 
+    # As `swarmlink run` does: a large swarm's process keeps freed memory (glibc).
+    keep_freed = keep_freed_memory() if n >= KEEP_FREED_MIN_ROBOTS else False
     side = math.sqrt(n / DENSITY_PER_M2)
     sc = load_scenario(
         "large-swarm",
@@ -98,6 +103,7 @@ def measure(
         "build_s": build_s,
         "warmup_steps": warmup,
         "warmup_s": warmup_s,
+        "malloc_keeps_freed": keep_freed,
         "peak_rss_mb": peak_kb / 1024,
         "floor_ms_per_step": 1000 * floor_s / steps,
         "ratio_to_floor": wall / floor_s,
@@ -202,6 +208,8 @@ def main() -> None:
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--child-every", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.warmup < 0:
+        parser.error(f"--warmup must be >= 0, got {args.warmup}")
     if args.child:
         steps = STEPS.get(args.child, 20)
         row = measure(args.child, steps, args.child_every, args.profile, args.threads, args.warmup)

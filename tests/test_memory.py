@@ -32,7 +32,14 @@ print(applied, held - rss_mb())
 
 
 def _probe(env_extra: dict[str, str]) -> tuple[bool, float]:
-    env = {**os.environ, **env_extra}
+    # The runner's own malloc settings must not decide the outcome.
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in (_memory.MALLOC_ENV, "GLIBC_TUNABLES", "LD_PRELOAD")
+        and not k.startswith("MALLOC_")
+    }
+    env.update(env_extra)
     out = subprocess.run(
         [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
     )
@@ -54,17 +61,23 @@ def test_the_environment_can_leave_malloc_alone():
     assert freed_mb > 150  # munmap'ed at once, as glibc does by default
 
 
-def test_build_engine_asks_from_the_threshold_on(monkeypatch):
+def test_swarmlink_run_asks_from_the_threshold_on(monkeypatch, tmp_path):
+    """``swarmlink run`` keeps freed memory for a large swarm only; the library alone
+    never changes malloc."""
+    from typer.testing import CliRunner
+
+    from swarmlink import cli
     from swarmlink.sim import build
-    from swarmlink.sim.scenario import load_scenario
 
     calls = []
-    monkeypatch.setattr(build, "keep_freed_memory", lambda: calls.append(1) or True)
-    sc = load_scenario("large-swarm", ["robots.count=30", "robots.arena_m=[40, 40]",
-                                       "robots.require_connected=false"])  # fmt: skip
-    monkeypatch.setattr(build, "KEEP_FREED_MIN_ROBOTS", 31)
-    build.build_engine(sc)
+    monkeypatch.setattr(_memory, "keep_freed_memory", lambda: calls.append(1) or True)
+    args = ["run", "large-swarm", "--quiet", "--set", "robots.count=30", "--set",
+            "robots.arena_m=[40, 40]", "--set", "robots.require_connected=false",
+            "--set", "duration_s=0.2"]  # fmt: skip
+    monkeypatch.setattr(_memory, "KEEP_FREED_MIN_ROBOTS", 31)
+    assert CliRunner().invoke(cli.app, [*args, "--out", str(tmp_path / "a")]).exit_code == 0
     assert calls == []
-    monkeypatch.setattr(build, "KEEP_FREED_MIN_ROBOTS", 30)
-    build.build_engine(sc)
+    monkeypatch.setattr(_memory, "KEEP_FREED_MIN_ROBOTS", 30)
+    assert CliRunner().invoke(cli.app, [*args, "--out", str(tmp_path / "b")]).exit_code == 0
     assert calls == [1]
+    assert not hasattr(build, "keep_freed_memory")

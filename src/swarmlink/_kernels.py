@@ -37,7 +37,11 @@ def prefetch(typingctx, arr, idx):  # pragma: no cover - compiled
     """Hint that ``arr[idx]`` (1-D ``arr``) will be read soon (LLVM's prefetch: read,
     keep in all cache levels); it changes no value, only when the line arrives. For
     reads whose addresses are known ahead but scattered over a table larger than the
-    caches (gathers through a permutation, a receiver's senders' chunks)."""
+    caches (gathers through a permutation, a receiver's senders' chunks). Only loads
+    with a dependent chain gain (a hash probe, a merge's comparisons): numpy's ``take``
+    of independent rows is faster than a compiled gather with prefetches. Like
+    :func:`ix`, it is compiled into other modules' cached kernels: after editing it,
+    clear their numba caches."""
     sig = types.void(arr, idx)
 
     def codegen(context, builder, signature, args):

@@ -1,34 +1,36 @@
-"""Keep freed memory for reuse (glibc): what a large swarm's engine asks of malloc.
+"""Keep freed memory for reuse (glibc): what a large swarm's process asks of malloc.
 
 A step of a 100 000-robot swarm allocates and frees ~0.6–1 GB of arrays of 38–260 MB
 each (per-link values, gathered message columns, the 2-hop kernel's output rows).
 glibc serves any block above 32 MB (the most its mmap threshold can be set to) with a
 fresh ``mmap`` and returns it with ``munmap`` when freed, so every step faults those
-pages in again and the kernel zeroes them: 0.16–0.29 s of system time per step, ~15 %
+pages in again and the kernel zeroes them: 0.22–0.32 s of system time per step, 15–20 %
 of the step. :func:`keep_freed_memory` sets ``M_MMAP_MAX = 0`` (blocks come from the
 heap) and a trim threshold of 2 GiB, the most ``mallopt`` takes (the heap is not shrunk
 after each step: a step frees less than that at its top), so the next step reuses the
-same pages: system time 0.05 s per step, the step −9 to −20 %
-(same minutes, ``benchmarks/sim.py`` at 100 000 robots), peak RSS +17 % (the heap's
-fragmentation; freed memory stays with the process until it exits).
+same pages. Measured at 100 000 robots, same minutes: system time 0.006 s a step, the
+step −13 to −28 %, peak RSS +13 % (heap fragmentation). At 1 000 and 10 000 robots the
+blocks stay under the threshold and glibc already reuses them: no gain.
 
-It is process-wide and changes no result. :func:`swarmlink.sim.build.build_engine`
-calls it from :data:`KEEP_FREED_MIN_ROBOTS` robots on (below, blocks stay under the
-32 MB threshold and glibc already reuses them: 1 000 and 10 000 robots gain nothing).
-``SWARMLINK_MALLOC=default`` in the environment leaves malloc as it is. Elsewhere than
-glibc (macOS, musl) it does nothing.
+The setting is process-wide, cannot be undone and changes no result. The process keeps
+its freed memory until it exits, and a pattern of large frees with small survivors in
+between can pin far more than the live data (a reviewer's probe: 1.3 GB resident
+against 32 MB), so the library never sets it on its own: ``swarmlink run`` (one
+simulation per process) and ``benchmarks/sim.py`` call it from
+:data:`KEEP_FREED_MIN_ROBOTS` robots; sweep and Dask workers do not.
+``SWARMLINK_MALLOC=default`` in the environment makes it a no-op. Elsewhere than glibc
+(macOS, musl) it does nothing.
 """
 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import platform
 
 __all__ = ["KEEP_FREED_MIN_ROBOTS", "MALLOC_ENV", "keep_freed_memory"]
 
-#: Swarms of at least this many robots get :func:`keep_freed_memory` from build_engine.
+#: Swarms from this many robots get :func:`keep_freed_memory` (``swarmlink run``).
 KEEP_FREED_MIN_ROBOTS = 20_000
 #: ``default`` here: leave malloc's settings alone.
 MALLOC_ENV = "SWARMLINK_MALLOC"
@@ -53,13 +55,12 @@ def keep_freed_memory() -> bool:
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
-    mallopt.restype = ctypes.c_int
-    # Trim threshold first: with it set, glibc also stops adapting the mmap threshold.
-    ok = mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) == 1 and mallopt(_M_MMAP_MAX, 0) == 1
+    mallopt.restype = ctypes.c_int  # 1 on success
+    # Heap blocks first: should the second call fail, the first alone is harmless.
+    ok = mallopt(_M_MMAP_MAX, 0) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) == 1
     _applied = bool(ok)
     return _applied

@@ -233,10 +233,15 @@ def run(
     ] = 1,
 ) -> None:
     """Simulate a scenario and write its run directory (truth, radio, field logs, summary)."""
+    from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
     from swarmlink.sim.build import scenario_warnings
     from swarmlink.sim.run import run_scenario
 
     sc = _load(scenario, set_, seed)
+    if sc.robots.count >= KEEP_FREED_MIN_ROBOTS:
+        # This process runs one simulation: keeping freed memory for the next step
+        # (glibc) makes a large swarm's steps faster (swarmlink._memory).
+        keep_freed_memory()
     for line in scenario_warnings(sc):
         err.print(f"[yellow]warning:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
     out_dir = out if out is not None else _default_run_dir(sc.name)

@@ -690,9 +690,6 @@ def _advance_receivers(
     t = np.searchsorted(tab_rec, i0)
     o = 0
     q = np.zeros(3)
-    # Flat views of the chunk rows, for prefetching (rows are C-contiguous).
-    rep_flat = reported.reshape(reported.size)
-    off_flat = offsets.reshape(offsets.size)
     ra = r  # first message of the receiver ``ahead`` of the current one
     for i in range(i0, i1):
         lo = i * span2
@@ -716,10 +713,12 @@ def _advance_receivers(
             rb = ra
             while rb < n_msg and msg_rec[rb] == nx:
                 cb = _ix(msg_chunk[rb])
-                for g in range(cb * slots, (cb + 1) * slots, 8):
-                    _prefetch(rep_flat, g)
-                for g in range(2 * cb * slots, 2 * (cb + 1) * slots, 8):
-                    _prefetch(off_flat, g)
+                rep_row = reported[cb]  # views: any layout
+                off_row = offsets[cb, :, 0]
+                for g in range(0, slots, 8):
+                    _prefetch(rep_row, g)
+                for g in range(0, slots, 4):
+                    _prefetch(off_row, g)
                 rb += 1
         # -- the receiver's rows: main from the index, delta by a walk (it is small).
         if i < n_index:

@@ -109,7 +109,6 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
     i = 0
     # The deliveries are read through ``order``: scattered over tables that outgrow the
     # caches from ~10 000 robots, so the rows _AHEAD reads on are prefetched.
-    flat_vals = new_vals.reshape(new_vals.size)
     # (reads through ix(): every index here is >= 0, so no wraparound per read)
     for j in range(d):
         if j + _AHEAD < d:
@@ -134,8 +133,10 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
         if j + _AHEAD < d:
             ahead = ix(order[j + _AHEAD])
             prefetch(new_key, ahead)
-            prefetch(flat_vals, ahead * w)
-            prefetch(flat_vals, ahead * w + w - 1)
+            if w > 0:
+                row = new_vals[ahead]  # a view: any layout
+                prefetch(row, 0)
+                prefetch(row, w - 1)
         if j >= d or (i < m and key[ix(i)] < new_key[ix(order[j])]):
             ui = ix(i)
             out_key[o] = key[ui]
@@ -350,7 +351,7 @@ class NeighborCache:
             np.ascontiguousarray(self.values, dtype=np.float64),
             self.arrived,
             new_key,
-            np.ascontiguousarray(vals),
+            vals,
             order,
             int(step),
         )

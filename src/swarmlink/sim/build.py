@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 
 from swarmlink import graph
-from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
 from swarmlink.datasets import ghedini_obstacles
 from swarmlink.errors import describe_exception
 from swarmlink.estimation import (
@@ -274,15 +273,12 @@ def build_engine(
     :class:`swarmlink.fleet.node.NodeEngine`, which swaps the simulated air for a
     network transport).
 
-    From :data:`swarmlink._memory.KEEP_FREED_MIN_ROBOTS` robots (20 000) it asks glibc
-    to keep freed memory for the next step (:func:`swarmlink._memory.keep_freed_memory`:
-    process-wide, no result changes; 100 000 robots −9 to −20 % a step, peak RSS +17 %;
-    ``SWARMLINK_MALLOC=default`` turns it off).
+    Large swarms run faster in a process that keeps freed memory for the next step
+    (:func:`swarmlink._memory.keep_freed_memory`; ``swarmlink run`` does it from 20 000
+    robots): a process-wide malloc setting, so it is the caller's to make.
     """
     robots = scenario.robots
     n = robots.count
-    if n >= KEEP_FREED_MIN_ROBOTS:
-        keep_freed_memory()
     dim = robots.dimension
     period = 1.0 / scenario.loop_rate_hz
     ids = scenario.robot_ids
