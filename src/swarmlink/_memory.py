@@ -9,7 +9,7 @@ of the step. :func:`keep_freed_memory` sets ``M_MMAP_MAX = 0`` (blocks come from
 heap) and a trim threshold of 2 GiB, the most ``mallopt`` takes (the heap is not shrunk
 after each step: a step frees less than that at its top), so the next step reuses the
 same pages. Measured at 100 000 robots, same minutes: system time 0.006 s a step, the
-step −13 to −28 %, peak RSS +13 % (heap fragmentation). At 1 000 and 10 000 robots the
+step −13 to −28 %, peak RSS +13–19 % (heap fragmentation). At 1 000 and 10 000 robots the
 blocks stay under the threshold and glibc already reuses them: no gain.
 
 The setting is process-wide, cannot be undone and changes no result. The process keeps
