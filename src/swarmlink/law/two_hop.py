@@ -695,16 +695,15 @@ def _advance_receivers(
         lo = i * span2
         hi = lo + span2
         nx = i + ahead
-        if ahead > 0 and nx < i1:
-            if nx < n_index:
-                # The rows (and hash table) of a receiver a little ahead: in cache by then.
-                for g in range(row_start[nx], row_start[nx + 1], 8):
-                    _prefetch(key, g)
-                    _prefetch(arrived, g)
-                for g in range(row_start[nx], row_start[nx + 1], 4):
-                    _prefetch(val, g)
-                for g in range(slot_base[nx], slot_base[nx + 1], 16):
-                    _prefetch(index, g)
+        if ahead > 0 and nx < i1 and nx < n_index:
+            # The rows (and hash table) of a receiver a little ahead: in cache by then.
+            for g in range(row_start[nx], row_start[nx + 1], 8):
+                _prefetch(key, g)
+                _prefetch(arrived, g)
+            for g in range(row_start[nx], row_start[nx + 1], 4):
+                _prefetch(val, g)
+            for g in range(slot_base[nx], slot_base[nx + 1], 16):
+                _prefetch(index, g)
         if chunks_ahead and nx < i1:
             # ... and the chunks its messages carry: a receiver's senders' chunks lie
             # anywhere in a chunk table that outgrew the caches.

@@ -130,13 +130,6 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
         # j: the last delivery of its key (the one that wins).
         while j + 1 < d and new_key[ix(order[j + 1])] == new_key[ix(order[j])]:
             j += 1
-        if j + _AHEAD < d:
-            ahead = ix(order[j + _AHEAD])
-            prefetch(new_key, ahead)
-            if w > 0:
-                row = new_vals[ahead]  # a view: any layout
-                prefetch(row, 0)
-                prefetch(row, w - 1)
         if j >= d or (i < m and key[ix(i)] < new_key[ix(order[j])]):
             ui = ix(i)
             out_key[o] = key[ui]
@@ -145,6 +138,14 @@ def _merge_sorted(key, values, arrived, new_key, new_vals, order, step):  # prag
             out_arr[o] = arrived[ui]
             i += 1
         else:
+            if j + _AHEAD < d:
+                # (once per delivery taken, not per output row)
+                ahead = ix(order[j + _AHEAD])
+                prefetch(new_key, ahead)
+                if w > 0:
+                    row = new_vals[ahead]  # a view: any layout
+                    prefetch(row, 0)
+                    prefetch(row, w - 1)
             src = ix(order[j])
             if i < m and key[ix(i)] == new_key[src]:
                 i += 1  # replaced by the delivery
