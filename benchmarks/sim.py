@@ -10,7 +10,7 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py --json     # one JSON object per size
     python benchmarks/sim.py --sizes 10 100
     python benchmarks/sim.py --profile  # also: share of a step per phase
-    python benchmarks/sim.py --threads 2  # the 2-hop kernels on two threads (off by default)
+    python benchmarks/sim.py --threads 2  # 2-hop kernels on 2 threads, pairs ahead (off by default)
     python benchmarks/sim.py --warmup 3   # measure from step 4 (stores still filling)
 
 Steps are measured after a warm-up of ``WARMUP`` steps (the 2-hop stores fill); the
@@ -197,7 +197,10 @@ def main() -> None:
     )
     parser.add_argument("--profile", action="store_true", help="share of a step per phase")
     parser.add_argument(
-        "--threads", type=int, default=1, help="threads for the law's 2-hop kernels (default 1)"
+        "--threads",
+        type=int,
+        default=1,
+        help="threads for the law's 2-hop kernels; from 2 also a pairs thread (default 1)",
     )
     parser.add_argument(
         "--warmup",
@@ -245,6 +248,7 @@ def main() -> None:
     print(
         f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
         f"2-hop kernels on {args.threads} thread(s)"
+        + (", neighbour pairs on a thread" if args.threads >= 2 else "")
     )
     head = f"{'robots':>7} {'u_r every':>9} {'steps/s':>9} {'ms/step':>9} {'nbrs/robot':>11}"
     print(head + f" {'peak RSS MB':>12} {'floor ms':>9} {'× floor':>8} {'warm-up s':>10}")

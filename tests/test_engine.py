@@ -258,3 +258,69 @@ def test_targeted_failure_hits_the_most_central_robot_at_its_time():
     assert central[victim] > 0
     expected = [i != victim for i in range(8)]
     assert all(r.alive.tolist() == expected for r in after)
+
+
+def _large_swarm(n: int, *extra: str):
+    import math
+
+    from swarmlink.sim.scenario import load_scenario
+
+    side = math.sqrt(n / (1000 / 220.0**2))
+    return load_scenario(
+        "large-swarm",
+        [f"robots.count={n}", f"robots.arena_m=[{side:.3f}, {side:.3f}]",
+         "robots.require_connected=false", *extra],
+    )  # fmt: skip
+
+
+def test_pairs_found_ahead_on_a_second_thread_give_the_same_run():
+    """Neighbour pairs found on a thread while the programs run (``threads >= 2``):
+    the same links, draws and deliveries, step by step, with loss and failures."""
+    from swarmlink.sim.build import build_engine
+
+    scenario = _large_swarm(
+        300, "radio.channel.loss_prob=0.1", "failures.kind=\"exponential\"",
+        "failures.target_fraction=0.3", "duration_s=3.0",
+    )  # fmt: skip
+    plain, ahead = build_engine(scenario), build_engine(scenario)
+    ahead.pairs_ahead = True
+    used = 0
+    for _ in range(25):
+        a, b = plain.step(), ahead.step()
+        used += ahead._pairs_job is None  # taken by the channel, not left over
+        np.testing.assert_array_equal(a.positions_m, b.positions_m)
+        np.testing.assert_array_equal(a.alive, b.alive)
+        np.testing.assert_array_equal(a.attempts_sender, b.attempts_sender)
+        np.testing.assert_array_equal(a.attempts_receiver, b.attempts_receiver)
+        np.testing.assert_array_equal(a.attempts_delivered, b.attempts_delivered)
+        np.testing.assert_array_equal(a.packets_receiver, b.packets_receiver)
+    assert used == 25
+    assert 0 < np.count_nonzero(~b.alive) < b.alive.size  # some robots failed
+    np.testing.assert_array_equal(plain.positions, ahead.positions)
+
+
+def test_pairs_of_other_positions_are_not_used():
+    """A pairs job started on positions that were replaced since is recomputed."""
+    from concurrent.futures import Future
+
+    from swarmlink.sim.build import build_engine
+
+    engine = build_engine(_large_swarm(100))
+    stale = Future()
+    stale.set_result(np.zeros((0, 2), dtype=np.int64))  # no pairs at all
+    engine._pairs_job = (engine.positions.copy(), stale)  # another array
+    pairs = engine._pairs()
+    assert pairs.shape[0] > 0 and engine._pairs_job is None
+    engine._pairs_job = (engine.positions, stale)  # these very positions: used as is
+    assert engine._pairs().shape[0] == 0
+
+
+def test_threads_start_the_pairs_thread_only_for_large_swarms():
+    from swarmlink.sim.build import build_engine
+    from swarmlink.sim.engine import PAIRS_AHEAD_MIN_ROBOTS
+
+    small = _large_swarm(PAIRS_AHEAD_MIN_ROBOTS - 1)
+    large = _large_swarm(PAIRS_AHEAD_MIN_ROBOTS)
+    assert not build_engine(large).pairs_ahead
+    assert not build_engine(small, threads=2).pairs_ahead
+    assert build_engine(large, threads=2).pairs_ahead

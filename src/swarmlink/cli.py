@@ -228,7 +228,10 @@ def run(
             "--threads",
             min=1,
             max=256,
-            help="Threads for the law's 2-hop kernels (same results; pays from ~10 000 robots)",
+            help=(
+                "Threads for the law's 2-hop kernels, and from 2 a thread finding the "
+                "channel's neighbour pairs (same results; pays from ~10 000 robots)"
+            ),
         ),
     ] = 1,
 ) -> None:

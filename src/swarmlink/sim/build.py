@@ -33,7 +33,7 @@ from swarmlink.runtime.buzz import ScriptProgram, load_script
 from swarmlink.runtime.field_traffic import FieldTraffic, FieldTrafficParams
 from swarmlink.runtime.law_program import LawParams, LawProgram
 from swarmlink.runtime.neighbors import NeighborTable
-from swarmlink.sim.engine import Engine
+from swarmlink.sim.engine import PAIRS_AHEAD_MIN_ROBOTS, Engine
 from swarmlink.sim.failures import failure_times_from_scenario
 from swarmlink.sim.scenario import (
     Scenario,
@@ -267,8 +267,10 @@ def build_engine(
 ) -> Engine:
     """Everything the scenario describes, wired into an engine at step 0.
 
-    ``threads``: threads for the law program's compiled 2-hop kernels (an execution
-    setting, not part of the scenario: results are the same for any count).
+    ``threads``: threads for the law program's compiled 2-hop kernels, and from 2 (and
+    :data:`~swarmlink.sim.engine.PAIRS_AHEAD_MIN_ROBOTS` robots) a thread that finds
+    the channel's neighbour pairs while the programs run (an execution setting, not
+    part of the scenario: results are the same for any count).
     ``engine_cls``: an :class:`Engine` subclass to build (a robot process's
     :class:`swarmlink.fleet.node.NodeEngine`, which swaps the simulated air for a
     network transport).
@@ -352,7 +354,7 @@ def build_engine(
     # The engine initialises every program (script init included: its errors are
     # ScriptErrors); what it still rejects is a combination of the scenario's values.
     with _scenario_error("scenario"):
-        return engine_cls(
+        engine = engine_cls(
             ids=ids,
             positions_m=positions,
             period_s=period,
@@ -375,6 +377,8 @@ def build_engine(
             dimension=dim,
             rng=engine_rng,
         )
+    engine.pairs_ahead = threads >= 2 and n >= PAIRS_AHEAD_MIN_ROBOTS
+    return engine
 
 
 def _field_traffic(t) -> FieldTraffic:

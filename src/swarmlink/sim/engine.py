@@ -23,6 +23,7 @@ estimators are the library's kernels.
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numba
@@ -107,6 +108,11 @@ def arrival_order(
 #: Arrival bins of :func:`_bucket_order`'s first pass (buckets hold ~16 links at the
 #: large-swarm density: two links of one receiver rarely share a bin).
 _ARRIVAL_BINS = 256
+#: From this many robots an engine given a second thread (:attr:`Engine.pairs_ahead`)
+#: finds the step's neighbour pairs (cKDTree, which releases the GIL) on it while the
+#: robots' programs run; below, the hand-off costs about what it saves.
+PAIRS_AHEAD_MIN_ROBOTS = 1000
+_PAIRS_POOL: list[ThreadPoolExecutor] = []
 #: How many links ahead :func:`_bucket_order` prefetches the receiver it will read.
 _BUCKET_AHEAD = 16
 
@@ -241,6 +247,11 @@ def _directed_links(a, b, can_send, alive, positions_m):  # pragma: no cover - c
             dist[g] = d
             g += 1
     return tx, rx, dist
+
+
+def _pairs(positions_m: NDArray[np.float64], range_m: float) -> NDArray[np.int64]:
+    """(P, 2) index pairs ``i < j`` within ``range_m`` (cKDTree's order)."""
+    return cKDTree(positions_m).query_pairs(range_m, output_type="ndarray")
 
 
 def _inbox_rows_reference(
@@ -414,6 +425,11 @@ class Engine:
         self.law_state = law.init(self.ids, int(self.ids.max()) + 1, rng) if law else None
         self.script_state = script.init(self.ids) if script else None
         self.last_law_output = None
+        #: Find each step's neighbour pairs on a second thread while the programs run
+        #: (``build_engine(..., threads >= 2)`` sets it from PAIRS_AHEAD_MIN_ROBOTS
+        #: robots); the same pairs in the same order either way.
+        self.pairs_ahead = False
+        self._pairs_job: tuple[NDArray[np.float64], Future] | None = None
         self.counters = {
             "channel_attempts": 0,
             "channel_delivered": 0,
@@ -442,6 +458,13 @@ class Engine:
             self.targeted_failures = None
         self.alive &= self.failure_time_s > t
         alive = self.alive
+        if self.pairs_ahead and self.n >= 2:
+            # Positions stay until step 5 (the move): the channel's pairs can be found now.
+            if not _PAIRS_POOL:
+                _PAIRS_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="pairs"))
+            # (A copy for the thread: nothing may write into the array it reads.)
+            job = _PAIRS_POOL[0].submit(_pairs, self.positions.copy(), self.candidate_range_m)
+            self._pairs_job = (self.positions, job)
 
         # 1. deliveries due now.
         (
@@ -731,9 +754,7 @@ class Engine:
         z = np.zeros(0, dtype=np.int64)
         if senders.size == 0 or self.n < 2:
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
-        max_range = self.candidate_range_m
-        tree = cKDTree(self.positions)
-        pairs = tree.query_pairs(max_range, output_type="ndarray")
+        pairs = self._pairs()
         if pairs.size == 0:
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
         a = pairs[:, 0].astype(np.int64, copy=False)
@@ -745,6 +766,17 @@ class Engine:
             self.channel_state, self.ids[tx], self.ids[rx], dist, k, packed.n_frames[tx]
         )
         return tx, rx, dist, np.asarray(delivered, dtype=bool)
+
+    def _pairs(self) -> NDArray[np.int64]:
+        """(P, 2) robot pairs within the candidate range, at the current positions: the
+        second thread's result when it was started on these positions, else now."""
+        job, self._pairs_job = self._pairs_job, None
+        if job is not None:
+            pos, future = job
+            pairs = future.result()
+            if pos is self.positions:
+                return pairs
+        return _pairs(self.positions, self.candidate_range_m)
 
     def _move(self, k: int, velocity, alive: NDArray[np.bool_]) -> None:
         if self.trajectory is not None:
