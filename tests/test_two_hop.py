@@ -504,13 +504,23 @@ def test_ids_beyond_16_bits_run_with_32_bit_ids_on_the_wire():
     assert e_wide.law_state.reports.size > 0
 
 
-def test_threads_give_the_same_run():
-    """The 2-hop kernels split over threads (receivers, arrival blocks) change nothing."""
+@pytest.mark.parametrize(
+    "extra",
+    [
+        (),
+        # u_r every 3rd step, a fixed threshold, robots failing: other draw orders.
+        ("law.robustness_every_steps=3", "law.threshold=0.4", 'failures.kind="exponential"',
+         "failures.target_fraction=0.3", "duration_s=3.0"),
+    ],
+)  # fmt: skip
+def test_threads_give_the_same_run(extra):
+    """The 2-hop kernels split over threads (receivers, arrival blocks), and the step's
+    2-hop pass beside the estimator, change nothing."""
     side = math.sqrt(300 / (1000 / 220.0**2))
     scenario = load_scenario(
         "large-swarm",
         ["robots.count=300", f"robots.arena_m=[{side:.3f}, {side:.3f}]",
-         "robots.require_connected=false", "radio.channel.loss_prob=0.1"],
+         "robots.require_connected=false", "radio.channel.loss_prob=0.1", *extra],
     )  # fmt: skip
     one, two = build_engine(scenario), build_engine(scenario, threads=2)
     assert two.law.threads == 2
@@ -518,6 +528,9 @@ def test_threads_give_the_same_run():
         one.step(), two.step()
         np.testing.assert_array_equal(one.positions, two.positions)
         np.testing.assert_array_equal(one.law_state.last_u_r, two.law_state.last_u_r)
+        np.testing.assert_array_equal(
+            one.last_law_output.vulnerability, two.last_law_output.vulnerability
+        )
     a, b = one.law_state.reports.compacted(), two.law_state.reports.compacted()
     np.testing.assert_array_equal(a.key, b.key)
     np.testing.assert_array_equal(a.values, b.values)
@@ -589,3 +602,39 @@ def test_a_group_with_one_relay_in_main_and_one_in_the_delta_counts_both(beta):
     )  # fmt: skip
     # ν = paths / (1-hop neighbours + 2-hop robots) = (c <= β) / (2 + 1)
     assert nu[0] == pytest.approx((1.0 if 2 <= beta else 0.0) / 3.0)
+
+
+def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
+    """With threads, the 2-hop pass runs beside the estimator; if the estimator's side
+    fails, the step waits for the pass (which rewrites the store's buffers) before it
+    raises: nothing is left running on the state the caller still holds."""
+    import time
+
+    from swarmlink.runtime.law_program import LawProgram
+
+    side = math.sqrt(300 / (1000 / 220.0**2))
+    scenario = load_scenario(
+        "large-swarm",
+        ["robots.count=300", f"robots.arena_m=[{side:.3f}, {side:.3f}]",
+         "robots.require_connected=false"],
+    )  # fmt: skip
+    engine = build_engine(scenario, threads=2)
+    for _ in range(3):
+        engine.step()  # chunks are flowing: the pass goes to the thread
+    ended = []
+    store = LawProgram._store_reports
+
+    def slow_store(self, *args):
+        time.sleep(0.3)
+        out = store(self, *args)
+        ended.append(True)
+        return out
+
+    def failing(self, *args):
+        raise RuntimeError("estimator failed")
+
+    monkeypatch.setattr(LawProgram, "_store_reports", slow_store)
+    monkeypatch.setattr(LawProgram, "_estimate_and_terms", failing)
+    with pytest.raises(RuntimeError, match="estimator failed"):
+        engine.step()
+    assert ended == [True]

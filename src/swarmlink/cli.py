@@ -229,7 +229,7 @@ def run(
             min=1,
             max=256,
             help=(
-                "Threads for the law's 2-hop kernels, and from 2 a thread finding the "
+                "Threads for the law's 2-hop pass (beside the estimator from 2) and the "
                 "channel's neighbour pairs (same results; pays from ~10 000 robots)"
             ),
         ),

@@ -19,6 +19,8 @@ Everything it reads is its own state or something it received.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass
 
 import numba
@@ -190,7 +192,9 @@ class LawProgram:
         obstacles_m: (K, dimension) static obstacle points the robots know (a map), for
             collision avoidance, or None.
         threads: threads for the compiled 2-hop kernels (receivers split; the same
-            numbers whatever the count). 1: no thread pool.
+            numbers whatever the count). 1: no thread pool. From 2 the step's 2-hop
+            pass (decode, store, u_r) also runs beside the estimator and the other
+            terms, which do not read it.
 
     Raises:
         ValueError: when the estimator's per-step traffic cannot fit the packet budget.
@@ -420,12 +424,35 @@ class LawProgram:
             records = _with_position_records(records, state.ids, step_index, own_pos, table)
         robustness_now = p.psi > 0 and step_index % p.robustness_every_steps == 0
         # With the compiled store, u_r comes out of the same pass that stores this step's
-        # reports (its thresholds are drawn there: nothing else draws from rng between).
-        reports, terms = self._store_reports(
+        # reports (its thresholds are drawn first: nothing else draws from rng between).
+        # With threads, that pass runs beside steps 2-3 below, which do not read it.
+        store_job = self._store_reports_job(
             state, step_index, inbox_receiver, inbox, inbox_sender_id,
             (table, in_range, rng) if robustness_now else None,
         )  # fmt: skip
+        try:
+            out = self._estimate_and_terms(
+                state, step_index, estimates, records, table, in_range, n, dim,
+                tab_rec, tab_snd, tab_range, tab_off, width,
+            )  # fmt: skip
+        except BaseException:
+            store_job.wait()  # it rewrites the store's buffers: never left running
+            raise
+        reports, terms = store_job.result()
+        est_state, lambda2, fiedler, valid, u_lj, u_c = out
+        return self._finish_step(
+            state, step_index, table, in_range, rng, alive, own_pos, n, estimates,
+            reports, terms, robustness_now, est_state, lambda2, fiedler, valid, u_lj, u_c,
+            tab_rec, tab_off, width,
+        )  # fmt: skip
 
+    def _estimate_and_terms(
+        self, state, step_index, estimates, records, table, in_range, n, dim,
+        tab_rec, tab_snd, tab_range, tab_off, width,
+    ):  # fmt: skip
+        """Steps 2-3 of :meth:`step` but u_r: the estimator, u_LJ and u_c."""
+        p = self.params
+        est = self.estimator
         # 2. estimator over the neighbour table (believed links, own range measurements).
         if width:
             neighbors = estimates.view(
@@ -496,6 +523,15 @@ class LawProgram:
             dead_zone=p.dead_zone,
             cap_above_epsilon=p.cap_above_epsilon,
         )
+        return est_state, lambda2, fiedler, valid, u_lj, u_c
+
+    def _finish_step(
+        self, state, step_index, table, in_range, rng, alive, own_pos, n, estimates,
+        reports, terms, robustness_now, est_state, lambda2, fiedler, valid, u_lj, u_c,
+        tab_rec, tab_off, width,
+    ):  # fmt: skip
+        """Step 3's u_r and the combined command, then step 4 (see :meth:`step`)."""
+        p = self.params
         if robustness_now:
             if terms is None:
                 terms = self._robustness(state, reports, step_index, table, in_range, rng)
@@ -574,13 +610,34 @@ class LawProgram:
             values=packed[:, 2:],
         )
 
-    def _store_reports(
+    def _store_reports_job(
         self, state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness=None
-    ):
-        """This step's 2-hop reports stored: (reports, u_r terms or None). With the
-        compiled store and ``robustness = (table, in_range, rng)``, u_r and ν come from
-        the same kernel pass (:func:`merge_chunks_and_robustness`)."""
+    ) -> _Pending:
+        """:meth:`_store_reports` (``robustness = (table, in_range, rng)``), run now, or
+        with ``threads`` ≥ 2 and the compiled store on the 2-hop thread. The thresholds
+        are drawn here, in the step's order of draws: the thread never touches rng."""
         rows = (inbox.kind == _NEIGHBORS).nonzero()[0]
+        compiled = isinstance(state.reports, TwoHopStore)
+        if robustness is not None and compiled and rows.size:
+            table, in_range, rng = robustness
+            robustness = (table, in_range, self._thresholds(state.ids.size, rng))
+        elif robustness is not None:
+            robustness = (*robustness[:2], None)
+        args = (state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness, rows)
+        if self.threads < 2 or not compiled or rows.size == 0:
+            return _Pending(value=self._store_reports(*args))
+        if not _TWO_HOP_JOBS:
+            _TWO_HOP_JOBS.append(ThreadPoolExecutor(1, thread_name_prefix="two-hop-step"))
+        return _Pending(future=_TWO_HOP_JOBS[0].submit(self._store_reports, *args))
+
+    def _store_reports(
+        self, state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness, rows
+    ):
+        """This step's 2-hop reports stored: (reports, u_r terms or None). ``rows``: the
+        inbox's 2-hop chunks. With the compiled store and ``robustness = (table,
+        in_range, thresholds)``, u_r and ν come from the same kernel pass
+        (:func:`merge_chunks_and_robustness`); it reads only its arguments (it may run on
+        the 2-hop thread)."""
         reports = state.reports
         compiled = isinstance(reports, TwoHopStore)
         if not compiled and step_index % _PURGE_EVERY_STEPS == 0:
@@ -597,7 +654,7 @@ class LawProgram:
             )  # fmt: skip
             if robustness is None:
                 return merge_chunks(*chunks, threads=self.threads), None
-            table, in_range, rng = robustness
+            table, in_range, thresholds = robustness
             p = self.params
             new, u_r, nu = merge_chunks_and_robustness(
                 *chunks,
@@ -608,7 +665,7 @@ class LawProgram:
                 state.ids,
                 dim=p.dimension,
                 beta=p.beta,
-                thresholds=self._thresholds(state.ids.size, rng),
+                thresholds=thresholds,
                 single_neighbor_vulnerable=p.single_neighbor_vulnerable,
                 threads=self.threads,
             )
@@ -861,6 +918,28 @@ class LawProgram:
             3 * take,
             np.asarray(size, dtype=np.int64),
         )
+
+
+#: The 2-hop thread (``threads`` ≥ 2): one step's 2-hop pass beside the estimator.
+_TWO_HOP_JOBS: list[ThreadPoolExecutor] = []
+
+
+class _Pending:
+    """A 2-hop pass's (reports, terms): computed already, or on the 2-hop thread."""
+
+    __slots__ = ("_future", "_value")
+
+    def __init__(self, *, value=None, future: Future | None = None) -> None:
+        self._value = value
+        self._future = future
+
+    def result(self):
+        return self._value if self._future is None else self._future.result()
+
+    def wait(self) -> None:
+        """Until the pass has ended (its outcome, or error, is dropped)."""
+        if self._future is not None:
+            futures_wait([self._future])
 
 
 def in_range_links(

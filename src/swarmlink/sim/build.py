@@ -267,10 +267,11 @@ def build_engine(
 ) -> Engine:
     """Everything the scenario describes, wired into an engine at step 0.
 
-    ``threads``: threads for the law program's compiled 2-hop kernels, and from 2 (and
-    :data:`~swarmlink.sim.engine.PAIRS_AHEAD_MIN_ROBOTS` robots) a thread that finds
-    the channel's neighbour pairs while the programs run (an execution setting, not
-    part of the scenario: results are the same for any count).
+    ``threads``: threads for the law program's compiled 2-hop kernels; from 2 the
+    step's 2-hop pass also runs beside the estimator, and (from
+    :data:`~swarmlink.sim.engine.PAIRS_AHEAD_MIN_ROBOTS` robots) a thread finds the
+    channel's neighbour pairs while the programs run (an execution setting, not part of
+    the scenario: results are the same for any count).
     ``engine_cls``: an :class:`Engine` subclass to build (a robot process's
     :class:`swarmlink.fleet.node.NodeEngine`, which swaps the simulated air for a
     network transport).
