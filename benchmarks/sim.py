@@ -9,7 +9,7 @@ off (``run`` with an output directory adds the Parquet writers' cost).
     python benchmarks/sim.py            # table
     python benchmarks/sim.py --json     # one JSON object per size
     python benchmarks/sim.py --sizes 10 100
-    python benchmarks/sim.py --profile  # also: share of a step per phase
+    python benchmarks/sim.py --profile  # also: share of a step per phase (main thread's)
     python benchmarks/sim.py --threads 2  # 2-hop kernels on 2 threads, pairs ahead (off by default)
     python benchmarks/sim.py --warmup 3   # measure from step 4 (stores still filling)
 
@@ -143,7 +143,9 @@ PHASES = {
 
 
 def phase_shares(engine, steps: int) -> dict[str, float]:
-    """Share of a step's time per phase (cProfile cumulative times; overlaps avoided)."""
+    """Share of a step's time per phase (cProfile cumulative times; overlaps avoided).
+    cProfile sees the main thread only: with ``--threads`` ≥ 2 the 2-hop pass and the
+    neighbour pairs run on other threads and their phases show the main thread's wait."""
     import cProfile
     import pstats
 

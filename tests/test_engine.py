@@ -273,9 +273,12 @@ def _large_swarm(n: int, *extra: str):
     )  # fmt: skip
 
 
-def test_pairs_found_ahead_on_a_second_thread_give_the_same_run():
+def test_pairs_found_ahead_on_a_second_thread_give_the_same_run(monkeypatch):
     """Neighbour pairs found on a thread while the programs run (``threads >= 2``):
     the same links, draws and deliveries, step by step, with loss and failures."""
+    import threading
+
+    import swarmlink.sim.engine as engine_module
     from swarmlink.sim.build import build_engine
 
     scenario = _large_swarm(
@@ -284,6 +287,14 @@ def test_pairs_found_ahead_on_a_second_thread_give_the_same_run():
     )  # fmt: skip
     plain, ahead = build_engine(scenario), build_engine(scenario)
     ahead.pairs_ahead = True
+    where = []
+    pairs = engine_module._pairs
+
+    def recorded(*args):
+        where.append(threading.current_thread().name)
+        return pairs(*args)
+
+    monkeypatch.setattr(engine_module, "_pairs", recorded)
     used = 0
     for _ in range(25):
         a, b = plain.step(), ahead.step()
@@ -295,6 +306,9 @@ def test_pairs_found_ahead_on_a_second_thread_give_the_same_run():
         np.testing.assert_array_equal(a.attempts_delivered, b.attempts_delivered)
         np.testing.assert_array_equal(a.packets_receiver, b.packets_receiver)
     assert used == 25
+    # The plain engine's 25 on the main thread, the other's 25 on the pairs thread.
+    assert sorted(set(where)) == ["MainThread", where[-1]] and where[-1] != "MainThread"
+    assert where.count("MainThread") == 25 and len(where) == 50
     assert 0 < np.count_nonzero(~b.alive) < b.alive.size  # some robots failed
     np.testing.assert_array_equal(plain.positions, ahead.positions)
 
@@ -316,6 +330,7 @@ def test_pairs_of_other_positions_are_not_used():
 
 
 def test_threads_start_the_pairs_thread_only_for_large_swarms():
+    from swarmlink.fleet.node import NodeEngine
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.engine import PAIRS_AHEAD_MIN_ROBOTS
 
@@ -324,3 +339,54 @@ def test_threads_start_the_pairs_thread_only_for_large_swarms():
     assert not build_engine(large).pairs_ahead
     assert not build_engine(small, threads=2).pairs_ahead
     assert build_engine(large, threads=2).pairs_ahead
+    # A robot process's engine sends over a network: it never draws the channel.
+    assert not build_engine(large, threads=2, engine_cls=NodeEngine).pairs_ahead
+
+
+def test_a_step_without_senders_leaves_no_pairs_job():
+    from swarmlink.sim.build import build_engine
+
+    engine = build_engine(_large_swarm(100))
+    engine.pairs_ahead = True
+    engine.failure_time_s[:] = 0.0  # every robot down: nobody transmits
+    engine.step()
+    assert engine._pairs_job is None
+
+
+def test_a_forked_child_runs_the_threaded_step_with_threads_of_its_own():
+    """The thread pools (pairs, 2-hop pass, 2-hop kernel halves) are process state: a
+    child forked after they ran gets fresh ones instead of waiting on its parent's."""
+    import os
+    import signal
+    import time
+
+    from swarmlink.sim.build import build_engine
+
+    if not hasattr(os, "fork"):
+        pytest.skip("no fork here")
+    scenario = _large_swarm(300)
+    engine = build_engine(scenario, threads=2)
+    engine.pairs_ahead = True
+    for _ in range(3):
+        engine.step()  # the pools now exist, with threads, in this process
+    pid = os.fork()
+    if pid == 0:  # the child: same steps on its own threads, or killed by the alarm
+        signal.alarm(60)
+        try:
+            for _ in range(3):
+                engine.step()
+            code = 0
+        except BaseException:
+            code = 1
+        os._exit(code)
+    deadline = time.monotonic() + 90
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child hung on its thread pools")
+        time.sleep(0.05)
+    assert os.waitstatus_to_exitcode(status) == 0

@@ -513,7 +513,7 @@ def test_ids_beyond_16_bits_run_with_32_bit_ids_on_the_wire():
          "failures.target_fraction=0.3", "duration_s=3.0"),
     ],
 )  # fmt: skip
-def test_threads_give_the_same_run(extra):
+def test_threads_give_the_same_run(extra, monkeypatch):
     """The 2-hop kernels split over threads (receivers, arrival blocks), and the step's
     2-hop pass beside the estimator, change nothing."""
     side = math.sqrt(300 / (1000 / 220.0**2))
@@ -522,8 +522,20 @@ def test_threads_give_the_same_run(extra):
         ["robots.count=300", f"robots.arena_m=[{side:.3f}, {side:.3f}]",
          "robots.require_connected=false", "radio.channel.loss_prob=0.1", *extra],
     )  # fmt: skip
+    import threading
+
+    from swarmlink.runtime.law_program import LawProgram
+
     one, two = build_engine(scenario), build_engine(scenario, threads=2)
     assert two.law.threads == 2
+    where = []
+    store = LawProgram._store_reports
+
+    def recorded(self, *args):
+        where.append((self.threads, threading.current_thread().name))
+        return store(self, *args)
+
+    monkeypatch.setattr(LawProgram, "_store_reports", recorded)
     for _ in range(25):
         one.step(), two.step()
         np.testing.assert_array_equal(one.positions, two.positions)
@@ -531,6 +543,10 @@ def test_threads_give_the_same_run(extra):
         np.testing.assert_array_equal(
             one.last_law_output.vulnerability, two.last_law_output.vulnerability
         )
+    # Once chunks flow (from step 2), the threaded program's pass runs on its thread.
+    beside = [name for threads, name in where if threads == 2 and name != "MainThread"]
+    assert len(beside) >= 23 and all(name.startswith("two-hop-step") for name in beside)
+    assert all(name == "MainThread" for threads, name in where if threads == 1)
     a, b = one.law_state.reports.compacted(), two.law_state.reports.compacted()
     np.testing.assert_array_equal(a.key, b.key)
     np.testing.assert_array_equal(a.values, b.values)
@@ -608,6 +624,7 @@ def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
     """With threads, the 2-hop pass runs beside the estimator; if the estimator's side
     fails, the step waits for the pass (which rewrites the store's buffers) before it
     raises: nothing is left running on the state the caller still holds."""
+    import threading
     import time
 
     from swarmlink.runtime.law_program import LawProgram
@@ -627,7 +644,7 @@ def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
     def slow_store(self, *args):
         time.sleep(0.3)
         out = store(self, *args)
-        ended.append(True)
+        ended.append(threading.current_thread().name)
         return out
 
     def failing(self, *args):
@@ -637,4 +654,4 @@ def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
     monkeypatch.setattr(LawProgram, "_estimate_and_terms", failing)
     with pytest.raises(RuntimeError, match="estimator failed"):
         engine.step()
-    assert ended == [True]
+    assert len(ended) == 1 and ended[0].startswith("two-hop-step")  # it ran beside

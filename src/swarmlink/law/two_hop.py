@@ -39,6 +39,7 @@ compiles it: a few seconds).
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -604,6 +605,9 @@ def _main_is_buffered(store: TwoHopStore) -> bool:
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
+# A forked child inherits the pools but not their threads: it would wait forever on its
+# first task (the fleet forks nodes from a zygote). It starts its own pools instead.
+os.register_at_fork(after_in_child=_POOLS.clear)
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:

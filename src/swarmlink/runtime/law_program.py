@@ -19,6 +19,7 @@ Everything it reads is its own state or something it received.
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass
@@ -615,7 +616,9 @@ class LawProgram:
     ) -> _Pending:
         """:meth:`_store_reports` (``robustness = (table, in_range, rng)``), run now, or
         with ``threads`` ≥ 2 and the compiled store on the 2-hop thread. The thresholds
-        are drawn here, in the step's order of draws: the thread never touches rng."""
+        are drawn here, in the step's order of draws: the thread never touches rng.
+        While it runs, the main thread must not read what it reads (the inbox, above all
+        ``inbox.values``, which gathers and rewrites the batch's rows on first read)."""
         rows = (inbox.kind == _NEIGHBORS).nonzero()[0]
         compiled = isinstance(state.reports, TwoHopStore)
         if robustness is not None and compiled and rows.size:
@@ -922,6 +925,7 @@ class LawProgram:
 
 #: The 2-hop thread (``threads`` ≥ 2): one step's 2-hop pass beside the estimator.
 _TWO_HOP_JOBS: list[ThreadPoolExecutor] = []
+os.register_at_fork(after_in_child=_TWO_HOP_JOBS.clear)  # (see two_hop._POOLS)
 
 
 class _Pending:

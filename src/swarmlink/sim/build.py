@@ -378,7 +378,10 @@ def build_engine(
             dimension=dim,
             rng=engine_rng,
         )
-    engine.pairs_ahead = threads >= 2 and n >= PAIRS_AHEAD_MIN_ROBOTS
+    # (Not for an engine whose air is elsewhere: a robot process's never draws the channel.)
+    engine.pairs_ahead = (
+        threads >= 2 and n >= PAIRS_AHEAD_MIN_ROBOTS and engine_cls._transmit is Engine._transmit
+    )
     return engine
 
 

@@ -22,6 +22,7 @@ estimators are the library's kernels.
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -113,6 +114,7 @@ _ARRIVAL_BINS = 256
 #: robots' programs run; below, the hand-off costs about what it saves.
 PAIRS_AHEAD_MIN_ROBOTS = 1000
 _PAIRS_POOL: list[ThreadPoolExecutor] = []
+os.register_at_fork(after_in_child=_PAIRS_POOL.clear)  # a forked child starts its own
 #: How many links ahead :func:`_bucket_order` prefetches the receiver it will read.
 _BUCKET_AHEAD = 16
 
@@ -753,6 +755,7 @@ class Engine:
         senders = np.flatnonzero(packed.transmitted & alive)
         z = np.zeros(0, dtype=np.int64)
         if senders.size == 0 or self.n < 2:
+            self._pairs_job = None  # not needed (it ends on its own)
             return z, z, np.zeros(0), np.zeros(0, dtype=bool)
         pairs = self._pairs()
         if pairs.size == 0:
