@@ -55,22 +55,10 @@ def measure(
     threads: int = 1,
     warmup: int = WARMUP,
 ) -> dict:
-    from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
     from swarmlink.sim.build import build_engine
-    from swarmlink.sim.scenario import load_scenario
 
-    # As `swarmlink run` does: a large swarm's process keeps freed memory (glibc).
-    keep_freed = keep_freed_memory() if n >= KEEP_FREED_MIN_ROBOTS else False
-    side = math.sqrt(n / DENSITY_PER_M2)
-    sc = load_scenario(
-        "large-swarm",
-        [
-            f"robots.count={n}",
-            f"robots.arena_m=[{side:.3f}, {side:.3f}]",
-            "robots.require_connected=false",
-            f"law.robustness_every_steps={robustness_every}",
-        ],
-    )
+    keep_freed = keep_memory_as_run_does(n)
+    sc = large_swarm(n, robustness_every)
     t0 = time.perf_counter()
     engine = build_engine(sc, threads=threads)
     build_s = time.perf_counter() - t0
@@ -109,6 +97,29 @@ def measure(
         "ratio_to_floor": wall / floor_s,
         **({"phases": row_profile} if row_profile is not None else {}),
     }
+
+
+def large_swarm(n: int, robustness_every: int = 1):
+    """The ``large-swarm`` preset with ``n`` robots at its density (the arena grown)."""
+    from swarmlink.sim.scenario import load_scenario
+
+    side = math.sqrt(n / DENSITY_PER_M2)
+    return load_scenario(
+        "large-swarm",
+        [
+            f"robots.count={n}",
+            f"robots.arena_m=[{side:.3f}, {side:.3f}]",
+            "robots.require_connected=false",
+            f"law.robustness_every_steps={robustness_every}",
+        ],
+    )
+
+
+def keep_memory_as_run_does(n: int) -> bool:
+    """As `swarmlink run` does: a large swarm's process keeps freed memory (glibc)."""
+    from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
+
+    return keep_freed_memory() if n >= KEEP_FREED_MIN_ROBOTS else False
 
 
 def floor_seconds(positions, range_m: float, loss_prob: float, packet_bytes: int) -> float:

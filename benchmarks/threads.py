@@ -22,39 +22,30 @@ engine computes. Rows report the median ms per step of each configuration.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
-import math
 import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+# benchmarks/sim.py: the same swarm, warm-up and memory setting.
+_spec = importlib.util.spec_from_file_location("bench_sim", Path(__file__).with_name("sim.py"))
+bench_sim = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench_sim)
 
 #: Measured steps per size (a multiple of the three configurations).
 STEPS = {1000: 300, 10000: 90, 100000: 36}
-WARMUP = 30
-DENSITY_PER_M2 = 1000 / 220.0**2
 CONFIGS = ("one", "two", "two_no_pairs")
 
 
-def measure(n: int, steps: int, warmup: int = WARMUP) -> dict:
-    from swarmlink._memory import KEEP_FREED_MIN_ROBOTS, keep_freed_memory
+def measure(n: int, steps: int, warmup: int = bench_sim.WARMUP) -> dict:
     from swarmlink.sim.build import build_engine
     from swarmlink.sim.engine import PAIRS_AHEAD_MIN_ROBOTS
-    from swarmlink.sim.scenario import load_scenario
 
-    if n >= KEEP_FREED_MIN_ROBOTS:  # as `swarmlink run` and benchmarks/sim.py do
-        keep_freed_memory()
-    side = math.sqrt(n / DENSITY_PER_M2)
-    sc = load_scenario(
-        "large-swarm",
-        [
-            f"robots.count={n}",
-            f"robots.arena_m=[{side:.3f}, {side:.3f}]",
-            "robots.require_connected=false",
-            "law.robustness_every_steps=1",
-        ],
-    )
-    engine = build_engine(sc, threads=2)
+    bench_sim.keep_memory_as_run_does(n)
+    engine = build_engine(bench_sim.large_swarm(n), threads=2)
     pairs_thread = n >= PAIRS_AHEAD_MIN_ROBOTS
     for _ in range(warmup):
         engine.step()

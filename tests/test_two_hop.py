@@ -627,6 +627,7 @@ def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
     import threading
     import time
 
+    from swarmlink.runtime import law_program
     from swarmlink.runtime.law_program import LawProgram
 
     side = math.sqrt(300 / (1000 / 220.0**2))
@@ -647,11 +648,11 @@ def test_an_error_beside_the_threaded_2_hop_pass_waits_for_it(monkeypatch):
         ended.append(threading.current_thread().name)
         return out
 
-    def failing(self, *args):
+    def failing(*args, **kwargs):  # a term of the estimator's side (u_LJ) fails
         raise RuntimeError("estimator failed")
 
     monkeypatch.setattr(LawProgram, "_store_reports", slow_store)
-    monkeypatch.setattr(LawProgram, "_estimate_and_terms", failing)
+    monkeypatch.setattr(law_program, "coverage_control", failing)
     with pytest.raises(RuntimeError, match="estimator failed"):
         engine.step()
     assert len(ended) == 1 and ended[0].startswith("two-hop-step")  # it ran beside

@@ -39,8 +39,6 @@ compiles it: a few seconds).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -49,6 +47,7 @@ from numpy.typing import NDArray
 
 from swarmlink._kernels import ix as _ix
 from swarmlink._kernels import prefetch as _prefetch
+from swarmlink._threads import kept_pool
 
 __all__ = ["TwoHopStore", "merge_chunks", "merge_chunks_and_robustness", "robustness_from_store"]
 
@@ -604,21 +603,6 @@ def _main_is_buffered(store: TwoHopStore) -> bool:
     return True
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-# A forked child inherits the pools but not their threads: it would wait forever on its
-# first task (the fleet forks nodes from a zygote). It starts its own pools instead.
-os.register_at_fork(after_in_child=_POOLS.clear)
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    """A process-wide pool of ``threads`` workers (kept: starting threads every step
-    would cost more than a small step)."""
-    pool = _POOLS.get(threads)
-    if pool is None:
-        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="two-hop")
-    return pool
-
-
 @numba.njit(cache=True, nogil=True)
 def _advance_receivers(
     i0,
@@ -1074,7 +1058,8 @@ def _advance(
         )  # fmt: skip
         return tuple(a[:written] for a in out)
 
-    outs = [part(0)] if parts == 1 else list(_pool(parts).map(part, range(parts)))
+    pool = kept_pool("two-hop", parts) if parts > 1 else None
+    outs = [part(0)] if pool is None else list(pool.map(part, range(parts)))
     # Copies even from one thread: views would keep the kernel's whole buffers alive.
     dkey, dval, darr = (np.concatenate([o[c] for o in outs]) for c in range(3))
     new = TwoHopStore(

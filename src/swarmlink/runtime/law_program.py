@@ -19,8 +19,7 @@ Everything it reads is its own state or something it received.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass
 
@@ -29,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from swarmlink._kernels import COMPILE_MIN_ITEMS
+from swarmlink._threads import kept_pool
 from swarmlink.estimation.base import (
     Broadcast,
     FloodRecords,
@@ -432,107 +432,80 @@ class LawProgram:
             (table, in_range, rng) if robustness_now else None,
         )  # fmt: skip
         try:
-            out = self._estimate_and_terms(
-                state, step_index, estimates, records, table, in_range, n, dim,
-                tab_rec, tab_snd, tab_range, tab_off, width,
-            )  # fmt: skip
+            # 2. estimator over the neighbour table (believed links, own range measurements).
+            if width:
+                neighbors = estimates.view(
+                    step_index,
+                    tab_rec,
+                    tab_snd,
+                    gaussian_weights(tab_range, p.width_m),
+                    n_receivers=n,
+                    # Every held value goes in; the estimator applies its own missing-value
+                    # policy (it needs the whole believed neighbourhood for its degree).
+                    policy=MissingPolicy.HOLD,
+                    max_age_steps=p.max_age_steps,
+                )
+            else:
+                fresh = table.age <= p.max_age_steps
+                keep = in_range & fresh
+                rows = keep.nonzero()[0]
+                neighbors = NeighborValues(
+                    table.receiver[rows],
+                    table.sender[rows],
+                    gaussian_weights(table.range_m[rows], p.width_m),
+                    np.zeros((rows.size, 0)),
+                    table.age[rows],
+                    n,
+                    # Each entry's place among the in-range ones (the table is sorted by
+                    # receiver and sender, so this is what the key search below would find).
+                    fresh[in_range].nonzero()[0],
+                )
+            est_state = est.step(state.estimator, neighbors, records)
+            lambda2 = np.asarray(est.lambda2(est_state), dtype=np.float64)
+            fiedler = np.asarray(est.fiedler_entry(est_state), dtype=np.float64)
+            valid = np.isfinite(lambda2) & np.isfinite(fiedler)
+            if hasattr(est, "valid"):
+                valid &= np.asarray(est.valid(est_state), dtype=bool)
+
+            # 3. control terms.
+            u_lj = coverage_control(
+                tab_rec, tab_off, n, a=p.lj_a, b=p.lj_b, delta_m=p.lj_delta_m, iota=p.lj_iota
+            )
+            # u_c over the neighbours whose estimator values the robot holds.
+            if neighbors.link is not None:  # the view says which in-range entry each is
+                pos = neighbors.link
+            else:
+                key_tab = tab_rec * (1 << 32) + tab_snd
+                key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
+                pos = key_tab.searchsorted(key_nb)  # neighbour-table rows are sorted
+            nb_off = tab_off.take(pos, axis=0)  # take(): same rows, faster than [pos]
+            # u_c needs only v_i − v_j per link, as the robot believes it.
+            if hasattr(est, "edge_fiedler_diff"):
+                diff = np.asarray(est.edge_fiedler_diff(est_state, neighbors), dtype=np.float64)
+            else:
+                nb_fied = np.asarray(est.neighbor_fiedler(neighbors), dtype=np.float64)
+                diff = fiedler[neighbors.receiver] - nb_fied
+            # Only valid estimates act (issue 7): others get no u_c and the link guard.
+            diff = np.where(np.isfinite(diff) & valid[neighbors.receiver], diff, 0.0)
+            lam_safe = np.where(valid, lambda2, np.inf)
+            u_c = connectivity_control(
+                neighbors.receiver,
+                nb_off,
+                lam_safe,
+                np.zeros(n),
+                -diff,
+                p.width_m,
+                p.epsilon,
+                n,
+                comm_range_m=p.comm_range_m,
+                below_epsilon_gain=p.below_epsilon_gain,
+                dead_zone=p.dead_zone,
+                cap_above_epsilon=p.cap_above_epsilon,
+            )
         except BaseException:
-            store_job.wait()  # it rewrites the store's buffers: never left running
+            futures_wait([store_job])  # it rewrites the store's buffers: never left running
             raise
         reports, terms = store_job.result()
-        est_state, lambda2, fiedler, valid, u_lj, u_c = out
-        return self._finish_step(
-            state, step_index, table, in_range, rng, alive, own_pos, n, estimates,
-            reports, terms, robustness_now, est_state, lambda2, fiedler, valid, u_lj, u_c,
-            tab_rec, tab_off, width,
-        )  # fmt: skip
-
-    def _estimate_and_terms(
-        self, state, step_index, estimates, records, table, in_range, n, dim,
-        tab_rec, tab_snd, tab_range, tab_off, width,
-    ):  # fmt: skip
-        """Steps 2-3 of :meth:`step` but u_r: the estimator, u_LJ and u_c."""
-        p = self.params
-        est = self.estimator
-        # 2. estimator over the neighbour table (believed links, own range measurements).
-        if width:
-            neighbors = estimates.view(
-                step_index,
-                tab_rec,
-                tab_snd,
-                gaussian_weights(tab_range, p.width_m),
-                n_receivers=n,
-                # Every held value goes in; the estimator applies its own missing-value
-                # policy (it needs the whole believed neighbourhood for its degree).
-                policy=MissingPolicy.HOLD,
-                max_age_steps=p.max_age_steps,
-            )
-        else:
-            fresh = table.age <= p.max_age_steps
-            keep = in_range & fresh
-            rows = keep.nonzero()[0]
-            neighbors = NeighborValues(
-                table.receiver[rows],
-                table.sender[rows],
-                gaussian_weights(table.range_m[rows], p.width_m),
-                np.zeros((rows.size, 0)),
-                table.age[rows],
-                n,
-                # Each entry's place among the in-range ones (the table is sorted by
-                # receiver and sender, so this is what the key search below would find).
-                fresh[in_range].nonzero()[0],
-            )
-        est_state = est.step(state.estimator, neighbors, records)
-        lambda2 = np.asarray(est.lambda2(est_state), dtype=np.float64)
-        fiedler = np.asarray(est.fiedler_entry(est_state), dtype=np.float64)
-        valid = np.isfinite(lambda2) & np.isfinite(fiedler)
-        if hasattr(est, "valid"):
-            valid &= np.asarray(est.valid(est_state), dtype=bool)
-
-        # 3. control terms.
-        u_lj = coverage_control(
-            tab_rec, tab_off, n, a=p.lj_a, b=p.lj_b, delta_m=p.lj_delta_m, iota=p.lj_iota
-        )
-        # u_c over the neighbours whose estimator values the robot holds.
-        if neighbors.link is not None:  # the view says which in-range entry each is
-            pos = neighbors.link
-        else:
-            key_tab = tab_rec * (1 << 32) + tab_snd
-            key_nb = neighbors.receiver * (1 << 32) + neighbors.sender
-            pos = key_tab.searchsorted(key_nb)  # neighbour-table rows are sorted
-        nb_off = tab_off.take(pos, axis=0)  # take(): same rows, faster than [pos]
-        # u_c needs only v_i − v_j per link, as the robot believes it.
-        if hasattr(est, "edge_fiedler_diff"):
-            diff = np.asarray(est.edge_fiedler_diff(est_state, neighbors), dtype=np.float64)
-        else:
-            nb_fied = np.asarray(est.neighbor_fiedler(neighbors), dtype=np.float64)
-            diff = fiedler[neighbors.receiver] - nb_fied
-        # Only valid estimates act (issue 7): others get no u_c and the link guard.
-        diff = np.where(np.isfinite(diff) & valid[neighbors.receiver], diff, 0.0)
-        lam_safe = np.where(valid, lambda2, np.inf)
-        u_c = connectivity_control(
-            neighbors.receiver,
-            nb_off,
-            lam_safe,
-            np.zeros(n),
-            -diff,
-            p.width_m,
-            p.epsilon,
-            n,
-            comm_range_m=p.comm_range_m,
-            below_epsilon_gain=p.below_epsilon_gain,
-            dead_zone=p.dead_zone,
-            cap_above_epsilon=p.cap_above_epsilon,
-        )
-        return est_state, lambda2, fiedler, valid, u_lj, u_c
-
-    def _finish_step(
-        self, state, step_index, table, in_range, rng, alive, own_pos, n, estimates,
-        reports, terms, robustness_now, est_state, lambda2, fiedler, valid, u_lj, u_c,
-        tab_rec, tab_off, width,
-    ):  # fmt: skip
-        """Step 3's u_r and the combined command, then step 4 (see :meth:`step`)."""
-        p = self.params
         if robustness_now:
             if terms is None:
                 terms = self._robustness(state, reports, step_index, table, in_range, rng)
@@ -613,10 +586,11 @@ class LawProgram:
 
     def _store_reports_job(
         self, state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness=None
-    ) -> _Pending:
-        """:meth:`_store_reports` (``robustness = (table, in_range, rng)``), run now, or
-        with ``threads`` ≥ 2 and the compiled store on the 2-hop thread. The thresholds
-        are drawn here, in the step's order of draws: the thread never touches rng.
+    ) -> Future:
+        """:meth:`_store_reports` (``robustness = (table, in_range, rng)``), run now (a
+        done future), or with ``threads`` ≥ 2 and the compiled store on the 2-hop
+        thread. The thresholds are drawn here, in the step's order of draws: the thread
+        never touches rng.
         While it runs, the main thread must not read what it reads (the inbox, above all
         ``inbox.values``, which gathers and rewrites the batch's rows on first read)."""
         rows = (inbox.kind == _NEIGHBORS).nonzero()[0]
@@ -624,14 +598,12 @@ class LawProgram:
         if robustness is not None and compiled and rows.size:
             table, in_range, rng = robustness
             robustness = (table, in_range, self._thresholds(state.ids.size, rng))
-        elif robustness is not None:
-            robustness = (*robustness[:2], None)
         args = (state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness, rows)
-        if self.threads < 2 or not compiled or rows.size == 0:
-            return _Pending(value=self._store_reports(*args))
-        if not _TWO_HOP_JOBS:
-            _TWO_HOP_JOBS.append(ThreadPoolExecutor(1, thread_name_prefix="two-hop-step"))
-        return _Pending(future=_TWO_HOP_JOBS[0].submit(self._store_reports, *args))
+        if self.threads >= 2 and compiled and rows.size:
+            return kept_pool("two-hop-step", 1).submit(self._store_reports, *args)
+        done = Future()
+        done.set_result(self._store_reports(*args))
+        return done
 
     def _store_reports(
         self, state, step_index, inbox_receiver, inbox, inbox_sender_id, robustness, rows
@@ -921,29 +893,6 @@ class LawProgram:
             3 * take,
             np.asarray(size, dtype=np.int64),
         )
-
-
-#: The 2-hop thread (``threads`` ≥ 2): one step's 2-hop pass beside the estimator.
-_TWO_HOP_JOBS: list[ThreadPoolExecutor] = []
-os.register_at_fork(after_in_child=_TWO_HOP_JOBS.clear)  # (see two_hop._POOLS)
-
-
-class _Pending:
-    """A 2-hop pass's (reports, terms): computed already, or on the 2-hop thread."""
-
-    __slots__ = ("_future", "_value")
-
-    def __init__(self, *, value=None, future: Future | None = None) -> None:
-        self._value = value
-        self._future = future
-
-    def result(self):
-        return self._value if self._future is None else self._future.result()
-
-    def wait(self) -> None:
-        """Until the pass has ended (its outcome, or error, is dropped)."""
-        if self._future is not None:
-            futures_wait([self._future])
 
 
 def in_range_links(

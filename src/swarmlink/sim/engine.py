@@ -22,9 +22,8 @@ estimators are the library's kernels.
 
 from __future__ import annotations
 
-import os
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 
 import numba
@@ -34,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from swarmlink import graph
 from swarmlink._kernels import COMPILE_MIN_ITEMS, ix, prefetch
+from swarmlink._threads import kept_pool
 from swarmlink.law import saturate
 from swarmlink.radio import latency as radio_latency
 from swarmlink.radio import stack as radio_stack
@@ -113,8 +113,6 @@ _ARRIVAL_BINS = 256
 #: finds the step's neighbour pairs (cKDTree, which releases the GIL) on it while the
 #: robots' programs run; below, the hand-off costs about what it saves.
 PAIRS_AHEAD_MIN_ROBOTS = 1000
-_PAIRS_POOL: list[ThreadPoolExecutor] = []
-os.register_at_fork(after_in_child=_PAIRS_POOL.clear)  # a forked child starts its own
 #: How many links ahead :func:`_bucket_order` prefetches the receiver it will read.
 _BUCKET_AHEAD = 16
 
@@ -462,10 +460,9 @@ class Engine:
         alive = self.alive
         if self.pairs_ahead and self.n >= 2:
             # Positions stay until step 5 (the move): the channel's pairs can be found now.
-            if not _PAIRS_POOL:
-                _PAIRS_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="pairs"))
             # (A copy for the thread: nothing may write into the array it reads.)
-            job = _PAIRS_POOL[0].submit(_pairs, self.positions.copy(), self.candidate_range_m)
+            pool = kept_pool("pairs", 1)
+            job = pool.submit(_pairs, self.positions.copy(), self.candidate_range_m)
             self._pairs_job = (self.positions, job)
 
         # 1. deliveries due now.
