@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from swarmlink import geo
@@ -13,6 +16,7 @@ from swarmlink.fleet import flight_controller as fc
 from swarmlink.fleet import vehicle as fv
 from swarmlink.fleet.vehicle import FlightState
 from swarmlink.sim.scenario import load_scenario
+from swarmlink.transport import mavlink as transport_mavlink
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
@@ -331,3 +335,60 @@ def test_handle_never_raises_on_odd_values(scenario, params):
         for state in states:
             result = ack_of(send(state, 0, command(0, cmd, *values), params))
             assert result in (ACCEPTED, DENIED, BUSY, UNSUPPORTED)
+
+
+_COORD = st.floats(-5e3, 5e3) | st.sampled_from([0.0, -0.0, 1e-9, 2.5e-5])
+_SPEED = st.floats(-400.0, 400.0) | st.sampled_from([0.0, 327.67, -327.675, 1e6])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(*[_COORD] * 3, *[_SPEED] * 3), min_size=1, max_size=6),
+    st.floats(-5.0, 5e6),
+    st.booleans(),
+    st.booleans(),
+    st.lists(st.sampled_from(list(FlightState)), min_size=6, max_size=6),
+    st.integers(0, 255),
+)
+def test_telemetry_frames_are_pymavlinks_bytes(rows, now_s, status, position, flights, seq):
+    """The world's struct-packed telemetry (fixes converted in one call) against
+    pymavlink packing each vehicle's messages: the same bytes, vehicle by vehicle."""
+    n = len(rows)
+    sc = load_scenario("ghedini-2017", [f"robots.count={n}", "robots.init='uniform'"])
+    params = fv.params_from_scenario(sc, origin_alt_m=50.0)
+    arr = np.array(rows, dtype=np.float64)
+    state = fv.initial_state(sc)
+    state = dataclasses.replace(
+        state,
+        position_m=arr[:, :3],
+        velocity_mps=arr[:, 3:],
+        flight=np.array([int(f) for f in flights[:n]], dtype=state.flight.dtype),
+        failsafe=np.array([k % 2 == 1 for k in range(n)]),  # CRITICAL when landing
+    )
+    indices = list(range(n))[::-1]  # any order, any subset
+    mavs = [mavlink.MAVLink(None, srcSystem=fc.sysid_for_index(i), srcComponent=1) for i in indices]
+    for mav in mavs:
+        mav.seq = seq
+    kwargs = {"params": params, "status": status, "position": position}
+    frames = fc.telemetry_frames(state, indices, now_s, mavs, **kwargs)
+    expected = [
+        [m.pack(mav) for m in fc.telemetry(state, i, now_s, **kwargs)]
+        for i, mav in zip(indices, mavs, strict=True)
+    ]
+    assert frames == expected
+
+
+def test_telemetry_frames_on_a_signed_link_are_pymavlinks(scenario, params):
+    state = fv.initial_state(scenario)
+    mav = companion(0)
+    mav.signing.secret_key = bytes(32)
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = 1
+    (frames,) = fc.telemetry_frames(state, [0], 1.0, [mav], params=params)
+    assert len(frames) == 3
+    assert all(f[2] == mavlink.MAVLINK_IFLAG_SIGNED for f in frames)  # signed: pymavlink's
+
+
+def test_message_frame_refuses_array_fields():
+    with pytest.raises(TypeError, match="array fields"):
+        transport_mavlink.message_frame(mavlink.MAVLink_statustext_message, companion(0), 0, b"x")

@@ -136,6 +136,7 @@ def test_latency_is_the_models():
     for tx, data in ((tx1, short), (tx2, long)):
         delay = float(medium.latency.link_delay_s(len(data), medium.frames_for(len(data))))
         assert delay > 0
+        assert medium.frame_plan(len(data)) == (medium.frames_for(len(data)), delay)
         assert len(tx.deliveries) == 2
         for d in tx.deliveries:
             assert d.deliver_at_s == d.send_time_s + delay

@@ -323,8 +323,34 @@ def test_channel_inputs_are_checked():
         channel.deliver(state, np.array([0]), np.array([1]), np.array([-1.0]), 0)
     with pytest.raises(TypeError, match="integer"):
         channel.deliver(state, np.array([0.5]), np.array([1]), np.array([1.0]), 0)
-    with pytest.raises(ValueError, match="n_frames"):
-        channel.deliver(state, np.array([0]), np.array([1]), np.array([1.0]), 0, n_frames=0)
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(ValueError, match="finite"):
+            channel.deliver(state, np.array([0, 1]), np.array([1, 0]), np.array([1.0, bad]), 0)
+    for frames in (0, np.int64(0), np.array([0])):
+        with pytest.raises(ValueError, match="n_frames"):
+            channel.deliver(state, np.array([0]), np.array([1]), np.array([1.0]), 0, frames)
+
+
+@pytest.mark.parametrize(
+    "channel",
+    [
+        ch.BernoulliDisk(range_m=50.0, loss_probability=0.3),
+        ch.GilbertElliott(p_good_to_bad=0.2, p_bad_to_good=0.3, loss_bad=0.9, loss_good=0.1),
+    ],
+)
+def test_one_frame_count_for_all_links_is_the_array_of_it(channel):
+    snd, rcv = grid_links(12, 50)
+    d = np.full(snd.size, 10.0)
+    state = channel.init_state(3)
+    for frames in (1, 3):
+        a_state, a = channel.deliver(state, snd, rcv, d, 5, n_frames=frames)
+        b_state, b = channel.deliver(state, snd, rcv, d, 5, np.full(snd.size, frames))
+        np.testing.assert_array_equal(a, b)
+        for name in ("link_key", "bad", "last_step"):
+            np.testing.assert_array_equal(getattr(a_state, name), getattr(b_state, name))
+    # The channel's draws skip link_uniform's checks, not its numbers.
+    u = rng.link_uniform(state.key, 0, 5, snd, rcv)
+    np.testing.assert_array_equal(u, rng._link_uniform_checked(state.key, 0, 5, snd, rcv))
     with pytest.raises(ValueError, match="loss_probability"):
         ch.BernoulliDisk(range_m=10, loss_probability=1.5)
 

@@ -51,6 +51,7 @@ configurable rate).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -59,6 +60,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from swarmlink import geo
 from swarmlink.fleet import vehicle as fleet_vehicle
 from swarmlink.fleet.vehicle import FlightState, VehicleParams, VehicleState
+from swarmlink.transport import mavlink as transport_mavlink
 
 __all__ = [
     "AUTOPILOT_COMPONENT",
@@ -288,6 +290,10 @@ def _land(state: VehicleState, index: int) -> tuple[VehicleState, int]:
 
 def heartbeat(state: VehicleState, index: int) -> mavlink.MAVLink_heartbeat_message:
     """HEARTBEAT of vehicle ``index``: armed flag, GUIDED/LAND custom mode, status."""
+    return mavlink.MAVLink_heartbeat_message(*_heartbeat_fields(state, index))
+
+
+def _heartbeat_fields(state: VehicleState, index: int) -> tuple[int, ...]:
     flight = state.flight_state(index)
     armed = bool(state.armed[index])
     base_mode = (
@@ -304,13 +310,14 @@ def heartbeat(state: VehicleState, index: int) -> mavlink.MAVLink_heartbeat_mess
     else:
         status = mavlink.MAV_STATE_STANDBY
     mode = COPTER_MODE_LAND if flight == FlightState.LANDING else COPTER_MODE_GUIDED
-    return mavlink.MAVLink_heartbeat_message(
-        type=mavlink.MAV_TYPE_QUADROTOR,
-        autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-        base_mode=base_mode,
-        custom_mode=mode,
-        system_status=status,
-        mavlink_version=3,
+    # type, autopilot, base_mode, custom_mode, system_status, mavlink_version
+    return (
+        mavlink.MAV_TYPE_QUADROTOR,
+        mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode,
+        mode,
+        status,
+        3,
     )
 
 
@@ -328,10 +335,12 @@ def extended_sys_state(
     state: VehicleState, index: int
 ) -> mavlink.MAVLink_extended_sys_state_message:
     """EXTENDED_SYS_STATE: on ground / taking off / in air / landing."""
-    return mavlink.MAVLink_extended_sys_state_message(
-        vtol_state=mavlink.MAV_VTOL_STATE_UNDEFINED,
-        landed_state=_LANDED_STATE[state.flight_state(index)],
-    )
+    return mavlink.MAVLink_extended_sys_state_message(*_extended_sys_state_fields(state, index))
+
+
+def _extended_sys_state_fields(state: VehicleState, index: int) -> tuple[int, int]:
+    # vtol_state, landed_state
+    return mavlink.MAV_VTOL_STATE_UNDEFINED, _LANDED_STATE[state.flight_state(index)]
 
 
 def _cm_s(value_mps: float) -> int:
@@ -348,20 +357,51 @@ def global_position_int(
     level (``origin_alt_m`` + z), relative_alt: mm above the ground, vx/vy/vz: cm/s
     north/east/down, hdg: 65535 (unknown), time_boot_ms: world time (wraps at 2³²).
     """
-    east, north, up = (float(c) for c in state.position_m[index])
-    lat, lon = geo.local_to_geodetic(north, east, *params.geo_origin)
-    v_east, v_north, v_up = (float(c) for c in state.velocity_mps[index])
     return mavlink.MAVLink_global_position_int_message(
-        time_boot_ms=int(max(now_s, 0.0) * 1000.0) % _UINT32,
-        lat=round(float(lat) * 1e7),
-        lon=round(float(lon) * 1e7),
-        alt=round((params.origin_alt_m + up) * 1000.0),
-        relative_alt=round(up * 1000.0),
-        vx=_cm_s(v_north),
-        vy=_cm_s(v_east),
-        vz=_cm_s(-v_up),
-        hdg=65535,
+        *_global_position_int_fields(state, index, now_s, params)
     )
+
+
+def _global_position_int_fields(
+    state: VehicleState, index: int, now_s: float, params: VehicleParams
+) -> tuple[int, ...]:
+    return _global_position_int_rows(state, [index], now_s, params)[0]
+
+
+def _global_position_int_rows(
+    state: VehicleState, indices: Sequence[int], now_s: float, params: VehicleParams
+) -> list[tuple[int, ...]]:
+    """GLOBAL_POSITION_INT fields (constructor order) of each vehicle in ``indices``,
+    their geodetic fixes in one conversion (element-wise: the same bits as one by one)."""
+    index = np.asarray(indices, dtype=np.int64)
+    position = state.position_m[index]
+    east, north = position[:, 0], position[:, 1]
+    lat, lon = geo.local_to_geodetic(north, east, *params.geo_origin)
+    time_boot_ms = int(max(now_s, 0.0) * 1000.0) % _UINT32
+    alt0 = params.origin_alt_m
+    rows = []
+    for (_, _, z), (v_east, v_north, v_up), la, lo in zip(
+        position.tolist(),
+        state.velocity_mps[index].tolist(),
+        lat.tolist(),
+        lon.tolist(),
+        strict=True,
+    ):
+        # time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
+        rows.append(
+            (
+                time_boot_ms,
+                round(la * 1e7),
+                round(lo * 1e7),
+                round((alt0 + z) * 1000.0),
+                round(z * 1000.0),
+                _cm_s(v_north),
+                _cm_s(v_east),
+                _cm_s(-v_up),
+                65535,
+            )
+        )
+    return rows
 
 
 def telemetry(
@@ -380,4 +420,50 @@ def telemetry(
         out += [heartbeat(state, index), extended_sys_state(state, index)]
     if position:
         out.append(global_position_int(state, index, now_s, params=params))
+    return out
+
+
+def telemetry_frames(
+    state: VehicleState,
+    indices: Sequence[int],
+    now_s: float,
+    mavs: Sequence[mavlink.MAVLink],
+    *,
+    params: VehicleParams,
+    status: bool = True,
+    position: bool = True,
+) -> list[list[bytes]]:
+    """For each vehicle ``indices[k]``: ``[m.pack(mavs[k]) for m in telemetry(...)]``.
+
+    On unsigned links with fastcrc's C checksum the frames are packed with struct and
+    the fixes converted in one call (the same bytes: a test binds them), ~4× less CPU
+    than pymavlink's messages one by one: the world sends them for every vehicle at once.
+    """
+    if not transport_mavlink.FAST_CRC or any(mav.signing.sign_outgoing for mav in mavs):
+        return [
+            [
+                m.pack(mav)
+                for m in telemetry(state, i, now_s, params=params, status=status, position=position)
+            ]
+            for i, mav in zip(indices, mavs, strict=True)
+        ]
+    frame = transport_mavlink.message_frame
+    fixes = _global_position_int_rows(state, indices, now_s, params) if position else None
+    out = []
+    for k, (i, mav) in enumerate(zip(indices, mavs, strict=True)):
+        frames = []
+        if status:
+            frames.append(
+                frame(mavlink.MAVLink_heartbeat_message, mav, *_heartbeat_fields(state, i))
+            )
+            frames.append(
+                frame(
+                    mavlink.MAVLink_extended_sys_state_message,
+                    mav,
+                    *_extended_sys_state_fields(state, i),
+                )
+            )
+        if fixes is not None:
+            frames.append(frame(mavlink.MAVLink_global_position_int_message, mav, *fixes[k]))
+        out.append(frames)
     return out

@@ -29,7 +29,7 @@ extra frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,6 +82,14 @@ class Medium:
         if not (self.step_s > 0 and math.isfinite(self.step_s)):
             raise ValueError(f"step_s must be finite and > 0, got {self.step_s}")
         object.__setattr__(self, "ids", np.asarray(self.ids, dtype=np.int64))
+        # What transmit asks of every frame, answered once: the (immutable) channel's
+        # candidate range, and (frames, delay s) per frame length.
+        object.__setattr__(
+            self,
+            "_candidate_range_m",
+            float(self.channel.candidate_range_m(CANDIDATE_MIN_PROBABILITY)),
+        )
+        object.__setattr__(self, "_frame_plans", {})
 
     @property
     def n(self) -> int:
@@ -90,7 +98,16 @@ class Medium:
     @property
     def candidate_range_m(self) -> float:
         """Links longer than this (m) are not tried."""
-        return float(self.channel.candidate_range_m(CANDIDATE_MIN_PROBABILITY))
+        return self._candidate_range_m
+
+    def frame_plan(self, frame_bytes: int) -> tuple[int, float]:
+        """``(frames, send-to-arrival delay s)`` of a frame of ``frame_bytes`` bytes."""
+        plan = self._frame_plans.get(frame_bytes)
+        if plan is None:
+            n_frames = self.frames_for(frame_bytes)
+            plan = (n_frames, float(self.latency.link_delay_s(frame_bytes, n_frames)))
+            self._frame_plans[frame_bytes] = plan
+        return plan
 
     def init_state(self) -> MediumState:
         """The state before any frame was sent."""
@@ -232,18 +249,16 @@ def transmit(
 
     channel_state = state.channel
     if receiver.size:
-        frame_bytes = len(payload)
-        n_frames = medium.frames_for(frame_bytes)
+        n_frames, delay = medium.frame_plan(len(payload))
         channel_state, ok = medium.channel.deliver(
             channel_state,
             np.full(receiver.size, medium.ids[sender]),
             medium.ids[receiver],
             link_d,
             step,
-            np.full(receiver.size, n_frames, dtype=np.int64),
+            n_frames,
         )
         delivered = np.asarray(ok, dtype=bool)
-        delay = float(medium.latency.link_delay_s(frame_bytes, n_frames))
     else:
         delivered = np.zeros(0, dtype=bool)
         delay = 0.0
@@ -251,8 +266,7 @@ def transmit(
         Delivery(int(r), sender, payload, t, t + delay, float(d))
         for r, d in zip(receiver[delivered], link_d[delivered], strict=True)
     )
-    new_state = replace(
-        state,
+    new_state = MediumState(
         channel=channel_state,
         next_step=next_step,
         frames=state.frames + 1,

@@ -79,9 +79,6 @@ _FAST_TELEMETRY = {
         (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, struct.Struct("<4xii4xi")),
     )
 }
-_SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
-_SETPOINT = mavlink.mavlink_map[_SETPOINT_ID].unpacker
-_SETPOINT_CRC_EXTRA = bytes((mavlink.mavlink_map[_SETPOINT_ID].crc_extra,))
 
 
 def _airborne(landed_state: int) -> bool:
@@ -287,9 +284,10 @@ class Autopilot:
         except OSError:
             pass  # the world is down: the next heartbeat tries again
 
-    def _velocity_message(self, vx: float, vy: float, vz: float):
-        """The SET_POSITION_TARGET_LOCAL_NED velocity setpoint (NED, m/s)."""
-        return mavlink.MAVLink_set_position_target_local_ned_message(
+    def _velocity_fields(self, vx: float, vy: float, vz: float) -> tuple:
+        """SET_POSITION_TARGET_LOCAL_NED's fields (constructor order): a velocity
+        setpoint, NED, m/s."""
+        return (
             0,
             self.sysid,
             1,
@@ -308,31 +306,20 @@ class Autopilot:
             0,
         )
 
+    def _velocity_message(self, vx: float, vy: float, vz: float):
+        """The SET_POSITION_TARGET_LOCAL_NED velocity setpoint (NED, m/s)."""
+        return mavlink.MAVLink_set_position_target_local_ned_message(
+            *self._velocity_fields(vx, vy, vz)
+        )
+
     def _velocity_frame(self, vx: float, vy: float, vz: float) -> bytes:
         """``self._velocity_message(...).pack(self.mav)`` (unsigned), packed with struct:
         the same bytes (a test binds the two) without pymavlink's message object, ~60 µs
         a loop in a node whose caches the engine evicts."""
-        payload = _SETPOINT.pack(
-            0,
-            0.0,
-            0.0,
-            0.0,
-            vx,
-            vy,
-            vz,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            fc.VELOCITY_ONLY_TYPE_MASK,
-            self.sysid,
-            1,
-            mavlink.MAV_FRAME_LOCAL_NED,
-        )
-        mav = self.mav
-        return transport_mavlink.v2_frame(
-            payload, mav.seq, mav.srcSystem, mav.srcComponent, _SETPOINT_ID, _SETPOINT_CRC_EXTRA
+        return transport_mavlink.message_frame(
+            mavlink.MAVLink_set_position_target_local_ned_message,
+            self.mav,
+            *self._velocity_fields(vx, vy, vz),
         )
 
     def poll(self, now_s: float) -> None:

@@ -270,6 +270,7 @@ class World:
         ]
         self.transport = transport
         self.node_address: list[tuple | None] = [None] * n
+        self._listening = np.zeros(n, dtype=bool)  # node_address[i] is not None
         self._node_of_address: dict[tuple, int] = {}
 
         self._sockets: list[_Socket] = []
@@ -417,7 +418,7 @@ class World:
             data,
             stamp_s,
             self.vehicles.position_m,
-            listening=np.array([a is not None for a in self.node_address]),
+            listening=self._listening,
         )
         for d in tx.deliveries:
             heapq.heappush(self._pending, (d.deliver_at_s, self._pending_seq, d.receiver, d.data))
@@ -437,7 +438,9 @@ class World:
         previous = self._node_of_address.get(address)
         if previous is not None and previous != index:
             self.node_address[previous] = None  # one address speaks for one vehicle
+            self._listening[previous] = False
         self.node_address[index] = address
+        self._listening[index] = True
         self._node_of_address[address] = index
         welcome = Welcome(
             robot_id, index, fc.sysid_for_index(index), self._mav_sockets[index].getsockname()[1]
@@ -464,21 +467,30 @@ class World:
             self._next_position_s = _next_time(self._next_position_s, self._position_period, now_s)
         if not (status or position):
             return
+        heard = []
         for index in range(self.n):
             peers = self._peers[index]
             for address, seen in list(peers.items()):
                 if now_s - seen > self._peer_timeout_s:
                     del peers[address]
-            if not peers:
-                continue
-            messages = fc.telemetry(
-                self.vehicles, index, now_s, params=self.params, status=status, position=position
-            )
-            encoder = self._encoders[index]
-            for msg in messages:
-                data = msg.pack(encoder)
-                for address in peers:
-                    self._send(self._mav_sockets[index], data, address)
+            if peers:
+                heard.append(index)
+        if not heard:
+            return
+        frames = fc.telemetry_frames(
+            self.vehicles,
+            heard,
+            now_s,
+            [self._encoders[i] for i in heard],
+            params=self.params,
+            status=status,
+            position=position,
+        )
+        for index, vehicle_frames in zip(heard, frames, strict=True):
+            sock = self._mav_sockets[index]
+            for data in vehicle_frames:
+                for address in self._peers[index]:
+                    self._send(sock, data, address)
 
     def _record_truth(self, now_s: float) -> None:
         if now_s < self._next_truth_step * self._truth_period - 1e-9:

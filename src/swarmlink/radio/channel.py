@@ -48,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr, ndtri
 
 from swarmlink.radio.latency import LatencyModel
-from swarmlink.radio.rng import link_uniform, seed_key
+from swarmlink.radio.rng import _link_uniform_checked, seed_key
 
 __all__ = [
     "BernoulliDisk",
@@ -147,13 +147,19 @@ def _check_links(
             f"sender, receiver and distance_m must have one shape, got "
             f"{snd.shape}, {rcv.shape}, {dist.shape}"
         )
-    if dist.size and (not np.all(np.isfinite(dist)) or dist.min() < 0):
+    # min() is NaN if any is: both comparisons fail (two reductions, no isfinite pass).
+    if dist.size and not (dist.min() >= 0.0 and dist.max() < math.inf):
         raise ValueError("distance_m must be finite and >= 0")
     step = int(step)
     if step < 0:
         raise ValueError(f"step must be >= 0, got {step}")
     if n_frames is None:
         frames = np.ones(snd.shape, dtype=np.int64)
+    elif isinstance(n_frames, (int, np.integer)):  # one count for every link
+        if n_frames < 1:
+            raise ValueError("n_frames must be >= 1")
+        frames = np.empty(snd.shape, dtype=np.int64)
+        frames.fill(n_frames)
     else:
         frames = np.broadcast_to(np.asarray(n_frames, dtype=np.int64), snd.shape)
         if frames.size and frames.min() < 1:
@@ -199,7 +205,8 @@ class _Memoryless:
         """Delivered flag per link; the state is returned unchanged (no memory)."""
         snd, rcv, dist, step, frames = _check_links(sender, receiver, distance_m, step, n_frames)
         p = self.frame_success_probability(dist) ** frames
-        u = link_uniform(
+        # The ids were checked above: the draws skip link_uniform's own checks.
+        u = _link_uniform_checked(
             state.key, self.stream * _STREAMS_PER_CHANNEL + _PURPOSE_DELIVERY, step, snd, rcv
         )
         return state, u < p
@@ -504,11 +511,14 @@ class GilbertElliott:
                 raise ValueError(f"step {step} precedes a link's last evaluated step")
             p_bad[found] = pi_b + (state.bad[hit] - pi_b) * np.power(self.memory, elapsed)
         base_stream = self.stream * _STREAMS_PER_CHANNEL
-        bad = link_uniform(state.key, base_stream + _PURPOSE_TRANSITION, step, snd, rcv) < p_bad
+        bad = (
+            _link_uniform_checked(state.key, base_stream + _PURPOSE_TRANSITION, step, snd, rcv)
+            < p_bad
+        )
         p = base_p * np.where(bad, 1.0 - self.loss_bad, 1.0 - self.loss_good)
         if frames.max(initial=1) > 1:
             p = p**frames
-        ok = link_uniform(state.key, base_stream + _PURPOSE_DELIVERY, step, snd, rcv) < p
+        ok = _link_uniform_checked(state.key, base_stream + _PURPOSE_DELIVERY, step, snd, rcv) < p
         if all_live:
             delivered = ok
         else:

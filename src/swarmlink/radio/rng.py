@@ -107,17 +107,31 @@ def link_hash(
             raise ValueError(f"step must be >= 0, got {step_int}")
     snd = _as_ids("sender", sender)
     rcv = _as_ids("receiver", receiver)
-    h0 = _mix64_int(_mix64_int(int(key) + _GOLDEN) ^ ((stream * _C_STREAM) & _MASK64))
     if steps is None:
-        h1: NDArray[np.uint64] | int = _mix64_int(h0 ^ ((step_int * _C_STEP) & _MASK64))
-    else:
-        h1 = mix64(np.uint64(h0) ^ (steps.astype(np.uint64) * np.uint64(_C_STEP)))
-    h1 = np.asarray(h1, dtype=np.uint64)
-    if snd.shape == rcv.shape and h1.ndim == 0 and snd.size >= COMPILE_MIN_ITEMS:
+        return _link_hash_checked(int(key), stream, step_int, snd, rcv)
+    h0 = _stream_hash(int(key), stream)
+    h1 = mix64(np.uint64(h0) ^ (steps.astype(np.uint64) * np.uint64(_C_STEP)))
+    return _link_hash_reference(h1, snd, rcv)
+
+
+def _stream_hash(key: int, stream: int) -> int:
+    return _mix64_int(_mix64_int(key + _GOLDEN) ^ ((stream * _C_STREAM) & _MASK64))
+
+
+def _link_hash_checked(
+    key: int, stream: int, step: int, sender: NDArray[np.int64], receiver: NDArray[np.int64]
+) -> NDArray[np.uint64]:
+    """:func:`link_hash` of one step for ids its caller checked: int64 arrays in
+    ``[0, 2^32)``, ``stream`` and ``step`` ≥ 0 (the channels check their links once and
+    call this, not the checks again)."""
+    h1 = _mix64_int(_stream_hash(int(key), int(stream)) ^ ((int(step) * _C_STEP) & _MASK64))
+    if sender.shape == receiver.shape and sender.size >= COMPILE_MIN_ITEMS:
         # The engine's case (one step, one id pair per link): one compiled pass instead of
         # a dozen numpy passes over the links.
-        return _link_hash_kernel(np.uint64(h1), snd.ravel(), rcv.ravel()).reshape(snd.shape)
-    return _link_hash_reference(h1, snd, rcv)
+        return _link_hash_kernel(np.uint64(h1), sender.ravel(), receiver.ravel()).reshape(
+            sender.shape
+        )
+    return _link_hash_reference(np.asarray(h1, dtype=np.uint64), sender, receiver)
 
 
 def _link_hash_reference(
@@ -160,5 +174,15 @@ def link_uniform(
     key: int, stream: int, step: ArrayLike, sender: ArrayLike, receiver: ArrayLike
 ) -> NDArray[np.float64]:
     """Uniform floats in ``[0, 1)`` (53 random bits) from :func:`link_hash`."""
-    h = link_hash(key, stream, step, sender, receiver)
+    return _to_unit(link_hash(key, stream, step, sender, receiver))
+
+
+def _link_uniform_checked(
+    key: int, stream: int, step: int, sender: NDArray[np.int64], receiver: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """:func:`link_uniform` for checked ids (see :func:`_link_hash_checked`)."""
+    return _to_unit(_link_hash_checked(key, stream, step, sender, receiver))
+
+
+def _to_unit(h: NDArray[np.uint64]) -> NDArray[np.float64]:
     return (h >> np.uint64(11)).astype(np.float64) * _TWO_POW_M53

@@ -50,6 +50,7 @@ the last accepted one of its stream, so late (reordered) frames are dropped as r
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import math
@@ -97,6 +98,7 @@ __all__ = [
     "framed_size_max",
     "load_swarm_key",
     "mavlink_timestamp",
+    "message_frame",
     "peek_sender",
     "robot_stream",
 ]
@@ -581,6 +583,25 @@ def v2_frame(
         + payload[:plen]
     )
     return frame + _CRC16.pack(frame_crc(frame[1:], crc_extra))
+
+
+@functools.cache
+def _message_layout(msg_cls: type) -> tuple[struct.Struct, tuple[int, ...], int, bytes]:
+    """(payload struct, constructor index per wire field, msgid, CRC_EXTRA byte)."""
+    if any(msg_cls.array_lengths):
+        raise TypeError(f"{msg_cls.__name__} has array fields: pack it with pymavlink")
+    order = tuple(msg_cls.fieldnames.index(name) for name in msg_cls.ordered_fieldnames)
+    return msg_cls.unpacker, order, msg_cls.id, bytes((msg_cls.crc_extra,))
+
+
+def message_frame(msg_cls: type, mav: _mavlink.MAVLink, *fields: float) -> bytes:
+    """``msg_cls(*fields).pack(mav)`` for an unsigned link and a message of scalar
+    fields (in the constructor's order), packed with struct: the same bytes (tests bind
+    the two) without pymavlink's message object (~5× less CPU with fastcrc). Like
+    ``pack``, it leaves ``mav.seq`` as it is."""
+    unpacker, order, msgid, crc_extra = _message_layout(msg_cls)
+    payload = unpacker.pack(*[fields[i] for i in order])
+    return v2_frame(payload, mav.seq, mav.srcSystem, mav.srcComponent, msgid, crc_extra)
 
 
 class Verifier:
