@@ -389,6 +389,11 @@ def test_telemetry_frames_on_a_signed_link_are_pymavlinks(scenario, params):
     assert all(f[2] == mavlink.MAVLINK_IFLAG_SIGNED for f in frames)  # signed: pymavlink's
 
 
-def test_message_frame_refuses_array_fields():
+def test_message_frame_refuses_array_fields_and_signed_links():
     with pytest.raises(TypeError, match="array fields"):
         transport_mavlink.message_frame(mavlink.MAVLink_statustext_message, companion(0), 0, b"x")
+    mav = companion(0)
+    mav.signing.secret_key = bytes(32)
+    mav.signing.sign_outgoing = True
+    with pytest.raises(ValueError, match="unsigned"):
+        transport_mavlink.message_frame(mavlink.MAVLink_heartbeat_message, mav, 2, 3, 0, 0, 4, 3)

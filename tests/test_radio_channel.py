@@ -326,9 +326,12 @@ def test_channel_inputs_are_checked():
     for bad in (np.nan, np.inf, -np.inf):
         with pytest.raises(ValueError, match="finite"):
             channel.deliver(state, np.array([0, 1]), np.array([1, 0]), np.array([1.0, bad]), 0)
+    none = np.zeros(0, dtype=np.int64)
     for frames in (0, np.int64(0), np.array([0])):
         with pytest.raises(ValueError, match="n_frames"):
             channel.deliver(state, np.array([0]), np.array([1]), np.array([1.0]), 0, frames)
+        # No link, nothing to count: as before (an empty deliver is not an error).
+        assert channel.deliver(state, none, none, np.zeros(0), 0, frames)[1].size == 0
 
 
 @pytest.mark.parametrize(

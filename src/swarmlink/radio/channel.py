@@ -156,7 +156,7 @@ def _check_links(
     if n_frames is None:
         frames = np.ones(snd.shape, dtype=np.int64)
     elif isinstance(n_frames, (int, np.integer)):  # one count for every link
-        if n_frames < 1:
+        if snd.size and n_frames < 1:
             raise ValueError("n_frames must be >= 1")
         frames = np.empty(snd.shape, dtype=np.int64)
         frames.fill(n_frames)

@@ -599,6 +599,8 @@ def message_frame(msg_cls: type, mav: _mavlink.MAVLink, *fields: float) -> bytes
     fields (in the constructor's order), packed with struct: the same bytes (tests bind
     the two) without pymavlink's message object (~5× less CPU with fastcrc). Like
     ``pack``, it leaves ``mav.seq`` as it is."""
+    if mav.signing.sign_outgoing:
+        raise ValueError("message_frame writes unsigned frames: pack with pymavlink to sign")
     unpacker, order, msgid, crc_extra = _message_layout(msg_cls)
     payload = unpacker.pack(*[fields[i] for i in order])
     return v2_frame(payload, mav.seq, mav.srcSystem, mav.srcComponent, msgid, crc_extra)
