@@ -26,7 +26,11 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
   counts 1/k to each);
 * host steal: the share of this VM's CPU time that the hypervisor gave to others over
   the run (``steal`` in ``/proc/stat``; None off Linux). On a shared host it swings
-  from ~0 to 30 % between hours, and loop timings mean nothing without it.
+  from ~0 to 30 % between hours, and loop timings mean nothing without it;
+* host busy: the share of the host's cores that was busy over the flight window (stolen
+  time included), and the fleet's one-line timing verdict — the same
+  :mod:`swarmlink.fleet.timing` numbers ``swarmlink fleet`` prints and writes to
+  ``summary.json`` (``timing``).
 
 ``SWARMLINK_PROFILE_DIR=DIR`` runs every process under cProfile (``DIR/node-<id>.prof``,
 ``DIR/world.prof``).
@@ -39,7 +43,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import tempfile
 import time
@@ -48,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmlink.fleet.launch import NODE_STARTS, run_fleet
+from swarmlink.fleet.timing import cpu_times, steal_fraction, window_cpu_fraction
 from swarmlink.sim.scenario import load_scenario
 
 GHEDINI_AREA_PER_ROBOT_M2 = 50.0 * 50.0 / 20
@@ -66,45 +70,6 @@ def scenario_for(n: int, flight_s: float):
             f"duration_s={flight_s}",
         ],
     )
-
-
-def cpu_times() -> list[int] | None:
-    """The machine's CPU time split (``/proc/stat``'s first line, in ticks), or None."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
-        return None
-
-
-def steal_fraction(before: list[int] | None, after: list[int] | None) -> float | None:
-    """Share of the CPU time between two :func:`cpu_times` that was stolen (0..1)."""
-    if before is None or after is None:
-        return None
-    delta = [b - a for a, b in zip(before, after, strict=True)]
-    total = sum(delta)
-    return delta[7] / total if total > 0 else None
-
-
-def window_cpu_fraction(
-    ticks_s: list[float], cpu_s: list[float], lo: float, hi: float
-) -> float | None:
-    """A node's CPU time / wall time between its loop starts in ``[lo, hi]`` (s of the
-    monotonic clock), from the CPU time it sampled at each (``ticks_cpu_s``). Pairs of
-    loop starts that straddle a restart (CPU time going back) are left out; None
-    without two loop starts in the window."""
-    if len(ticks_s) != len(cpu_s):
-        return None
-    t = np.asarray(ticks_s, dtype=float)
-    c = np.asarray(cpu_s, dtype=float)
-    order = np.argsort(t, kind="stable")
-    t, c = t[order], c[order]
-    inside = (t >= lo) & (t <= hi)
-    pair = inside[1:] & inside[:-1]
-    dt, dc = np.diff(t)[pair], np.diff(c)[pair]
-    keep = dc >= 0
-    wall = float(dt[keep].sum())
-    return float(dc[keep].sum()) / wall if wall > 0 else None
 
 
 def pss_mb(pid: int) -> float | None:
@@ -145,16 +110,7 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
         wall = time.monotonic() - start
         steal = steal_fraction(cpu_before, cpu_times())
         lo, hi = result.summary["flight_window_monotonic_s"]
-        periods, late = [], 0
-        for ticks in result.ticks_s.values():
-            t = np.asarray(sorted(ticks))
-            t = t[(t >= lo) & (t <= hi)]
-            if t.size > 1:
-                p = np.diff(t)
-                periods.append(p)
-                late += int(np.count_nonzero(p > 0.15))
-        period = 1.0 / sc.loop_rate_hz
-        dev = np.abs(np.concatenate(periods) - period) / period if periods else np.zeros(0)
+        t = result.summary["timing"]  # fleet.timing: the same numbers the CLI reports
         nodes = result.nodes.values()
         samples = [
             np.asarray(v, dtype=float).reshape(-1, 2) for v in result.latency_samples.values()
@@ -172,24 +128,21 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
             for k in ("receive", "engine", "other")
         }
         received = sum(v["packets_received"] for v in nodes)
-        world_json = result.out_dir / "world" / "world.json"
-        world = json.loads(world_json.read_text()) if world_json.is_file() else {}
-        world_cpu = world["cpu_s"] / world["wall_s"] if world.get("wall_s") else None
         return {
             "nodes": n,
             "node_start": node_start,
             "flight_s": flight_s,
-            "loops_measured": int(dev.size),
-            "loop_deviation_median": float(np.median(dev)) if dev.size else None,
-            "loop_deviation_p99": float(np.quantile(dev, 0.99)) if dev.size else None,
-            "late_loops": late,
+            "loops_measured": t["loops"],
+            "loop_deviation_median": t["deviation_median"],
+            "loop_deviation_p99": t["deviation_p99"],
+            "late_loops": t["late_loops"],
             "latency_median_ms": 1e3 * float(np.median(lat)) if lat.size else None,
             "latency_p99_ms": 1e3 * float(np.quantile(lat, 0.99)) if lat.size else None,
             # Over the flight window; cpu_per_node_run over each node's whole run.
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
             "cpu_per_node_run": float(np.mean(cpu_run)) if cpu_run else None,
             # The world process (physics + air for every vehicle), over its whole run.
-            "cpu_world": world_cpu,
+            "cpu_world": t["world_cpu_cores"],
             # Median over nodes of each node's median loop phase (wall ms).
             "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},
             "packets_received": received,
@@ -197,8 +150,11 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
             # All node processes together once airborne (shared pages split between them).
             "nodes_memory_mb": memory.get("nodes_pss_mb"),
             "wall_s": wall,
-            "cores": os.cpu_count(),
+            "cores": t["cores"],
             "host_steal": steal,
+            # The host's cores over the flight window (stolen time counts as busy).
+            "host_busy_flight": t["host_busy"],
+            "timing_verdict": t["verdict"],
         }
 
 
@@ -229,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{'nodes':>5} {'start':>5} {'dev med':>8} {'dev p99':>8} {'late':>5} {'lat med':>8} "
-        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'start s':>7} "
+        f"{'lat p99':>8} {'CPU/node':>8} {'CPU wld':>7} {'steal':>6} {'busy':>5} {'start s':>7} "
         f"{'mem MB':>6}  "
         "loop ms: receive/engine/other"
     )
@@ -244,10 +200,18 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['cpu_per_node']:>8.1%} "
             + (f"{r['cpu_world']:>7.1%}" if r["cpu_world"] is not None else f"{'-':>7}")
             + (f" {r['host_steal']:>6.1%}" if r["host_steal"] is not None else f" {'-':>6}")
+            + (
+                f" {r['host_busy_flight']:>5.0%}"
+                if r["host_busy_flight"] is not None
+                else f" {'-':>5}"
+            )
             + f" {r['startup_s']:>7.1f} "
             + (f"{r['nodes_memory_mb']:>6.0f}  " if r["nodes_memory_mb"] else f"{'-':>6}  ")
             + "/".join(f"{v:.2f}" if v else "-" for v in r["loop_phase_ms"].values())
         )
+    for r in rows:
+        if "timing_verdict" in r:
+            print(f"{r['nodes']} nodes: {r['timing_verdict']}")
     return 0
 
 

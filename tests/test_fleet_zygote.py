@@ -117,6 +117,9 @@ def test_closing_the_zygote_stops_the_nodes_it_forked_and_the_zygote(tmp_path):
     z.close(10.0)  # as when the launcher dies: its end of the pipe closes
     assert z.proc.returncode == 0 and not z.alive()
     assert running.poll() == -signal.SIGTERM and not _exists(running.pid)
+    # Both pipes closed: no ResourceWarning (`swarmlink fleet` reported one as a
+    # numerical warning that "may affect" its results).
+    assert z.proc.stdin.closed and z.proc.stdout.closed
 
 
 def _exists(pid: int) -> bool:

@@ -516,6 +516,9 @@ def fleet(
             f"{(n['cpu_fraction'] or 0):.0%}",
         )
     console.print(table)
+    verdict = result.summary["timing"]["verdict"]
+    style = "green" if result.summary["timing"]["held"] else "yellow"
+    console.print(f"[{style}]{escape(verdict)}[/{style}]", highlight=False, soft_wrap=True)
     console.print(f"run directory: [bold]{out_dir}[/bold] (swarmlink analyze {out_dir})")
 
 

@@ -6,5 +6,7 @@
   ``telemetry``);
 * :mod:`swarmlink.fleet.medium`: the air — the simulator's channel and latency models on
   the true positions (pure ``transmit``);
-* :mod:`swarmlink.fleet.world`: the UDP sockets and the fixed-rate scheduler around them.
+* :mod:`swarmlink.fleet.world`: the UDP sockets and the fixed-rate scheduler around them;
+* :mod:`swarmlink.fleet.timing`: how well a fleet's loops kept time, and whether the
+  host's cores let them.
 """

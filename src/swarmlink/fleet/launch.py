@@ -45,6 +45,7 @@ import pyarrow.compute
 import pyarrow.parquet as pq
 
 from swarmlink.errors import SwarmlinkError
+from swarmlink.fleet import timing
 from swarmlink.fleet.air import (
     AIR_KINDS,
     RadioSpec,
@@ -633,6 +634,7 @@ def run_fleet(
     flight_s = scenario.duration_s if duration_s is None else duration_s
     start = time.monotonic()
     flight_start = flight_end = None
+    host_before = host_after = None
     with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
         env = fleet_key_env(Path(tmp))
         ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
@@ -665,9 +667,11 @@ def run_fleet(
                 )
             if on_airborne is not None:
                 on_airborne(procs, ground)
+            host_before = timing.cpu_times()
             flight_start = time.monotonic()
             ground.watch(flight_s, live=live)
             flight_end = time.monotonic()
+            host_after = timing.cpu_times()
             ground.send("land")
             ground.wait_until(lambda s: not any(v.get("in_air") for v in s.values()), 30.0)
         finally:
@@ -681,6 +685,17 @@ def run_fleet(
             tick_cpu.setdefault(robot_id, []).extend(doc.pop("ticks_cpu_s", []))
             latency.setdefault(robot_id, []).extend(doc.pop("latency_samples", []))
             nodes.setdefault(robot_id, doc)
+    world_json = out / "world" / "world.json"
+    world = json.loads(world_json.read_text()) if world_json.is_file() else {}
+    flight_timing = timing.flight_timing(
+        ticks,
+        tick_cpu,
+        (flight_start, flight_end),
+        1.0 / scenario.loop_rate_hz,
+        host_before=host_before,
+        host_after=host_after,
+        world_cpu_fraction=world["cpu_s"] / world["wall_s"] if world.get("wall_s") else None,
+    )
     summary = {
         "scenario": scenario.name,
         "kind": "fleet",
@@ -692,6 +707,8 @@ def run_fleet(
         "flight_window_monotonic_s": [flight_start, flight_end],
         "nodes": nodes,
         "ground": ground.summary(),
+        # Loop timing over the flight and the host's cores meanwhile (fleet.timing).
+        "timing": flight_timing.as_dict(),
     }
     assemble_run_directory(out, scenario, summary)
     return FleetResult(out, summary, nodes, ticks, latency, tick_cpu)

@@ -317,6 +317,10 @@ class NodeZygote:
             self.proc.kill()
             self.proc.wait()
         self._reader.join(timeout_s)
+        if not self._reader.is_alive() and self.proc.stdout is not None:
+            # The reader has seen its end: close the pipe (else a ResourceWarning, which
+            # `swarmlink fleet` reports as a numerical warning that may affect results).
+            self.proc.stdout.close()
 
 
 class ForkedProcess:
