@@ -8,7 +8,8 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 
 * loop period deviation |T − 100 ms| / 100 ms: median and p99 over every node's loops
   (the field's Buzz loop deviated ≤ 1 %);
-* late loops: loops that started after their successor's slot (the node skips, as Buzz);
+* late loops: loop periods longer than 1.5 nominal periods (a late loop starts at once and
+  skips the ticks it missed, as Buzz does);
 * packet latency node → node: receipt time − signing time (wall clock), median and p99
   over every packet received in the flight window.
   It includes the radio model's own delay (the world forwards a frame at its modelled
@@ -17,7 +18,8 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 * CPU per node: process CPU time / wall time over the flight window, mean over nodes
   (from the CPU time each node samples at every loop start; ``cpu_per_node_run`` is
   over each node's whole run, its first steps included); CPU of the world process
-  (physics and air for every vehicle) over its whole run;
+  (physics and air for every vehicle) over the flight window (sampled from
+  ``/proc/PID/stat`` at its ends; before 2026-12-24's last round: over its whole run);
 * start-up: from launch until every vehicle was airborne;
 * loop phases: wall ms per loop receiving (verify + decode), in the engine step, and
   in the rest (autopilot, ground link, logs): the median over nodes of each node's median;
@@ -27,10 +29,11 @@ the flight window only (every vehicle airborne, ``--flight`` seconds):
 * host steal: the share of this VM's CPU time that the hypervisor gave to others over
   the run (``steal`` in ``/proc/stat``; None off Linux). On a shared host it swings
   from ~0 to 30 % between hours, and loop timings mean nothing without it;
-* host busy: the share of the host's cores that was busy over the flight window (stolen
-  time included), and the fleet's one-line timing verdict — the same
-  :mod:`swarmlink.fleet.timing` numbers ``swarmlink fleet`` prints and writes to
-  ``summary.json`` (``timing``).
+* host busy: the share of the fleet's cores (its affinity mask, also ``cores``) that was
+  busy over the flight window (stolen time included; at least the fleet's own exact
+  share, since ``/proc/stat`` is tick-sampled), and the fleet's one-line timing verdict
+  — the same :mod:`swarmlink.fleet.timing` numbers ``swarmlink fleet`` prints and
+  writes to ``summary.json`` (``timing``).
 
 ``SWARMLINK_PROFILE_DIR=DIR`` runs every process under cProfile (``DIR/node-<id>.prof``,
 ``DIR/world.prof``).
@@ -141,7 +144,7 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
             # Over the flight window; cpu_per_node_run over each node's whole run.
             "cpu_per_node": float(np.mean(cpu)) if cpu else None,
             "cpu_per_node_run": float(np.mean(cpu_run)) if cpu_run else None,
-            # The world process (physics + air for every vehicle), over its whole run.
+            # The world process (physics + air for every vehicle), over the flight.
             "cpu_world": t["world_cpu_cores"],
             # Median over nodes of each node's median loop phase (wall ms).
             "loop_phase_ms": {k: float(np.median(v)) if v else None for k, v in phases.items()},

@@ -117,19 +117,23 @@ def test_a_fleet_flies_survives_a_killed_node_and_lands_on_command(tmp_path):
         assert len(cpu) == len(ticks) > 0, robot
         assert int(np.count_nonzero(np.diff(cpu) < 0)) <= 1, robot
     # The flight's loop timing and the host meanwhile, as `swarmlink fleet` prints it:
-    # the loops of the flight window of every node (the restarted one's both runs).
+    # every node's loops in the flight window (the SIGKILLed process left no node.json,
+    # and it was killed before the window: one process per node here).
     timing = summary["timing"]
     lo, hi = summary["flight_window_monotonic_s"]
     in_window = sum(
         max(int(np.count_nonzero((np.asarray(t) >= lo) & (np.asarray(t) <= hi))) - 1, 0)
         for t in result.ticks_s.values()
     )
-    assert 0 < timing["loops"] <= in_window and timing["cores"] >= 1
+    assert timing["loops"] == in_window > 0
     assert timing["nodes_cpu_cores"] > 0 and timing["world_cpu_cores"] > 0
-    assert timing["verdict"].startswith("loop timing ")
     assert timing["held"] == (
         timing["deviation_median"] <= 0.01 and timing["deviation_p99"] <= 0.05
     )
+    verdict = timing["verdict"]
+    assert verdict.startswith("loop timing held" if timing["held"] else "loop timing did not")
+    assert f"p99 {timing['deviation_p99']:.2%}" in verdict
+    assert f"{timing['late_loops']} late loop" in verdict
     # The key never reaches the run directory (nor the processes' logs in it).
     key = events["key"]
     assert len(key) == 64

@@ -608,6 +608,21 @@ def assemble_run_directory(out: Path, scenario: Scenario, summary: dict[str, Any
     write_summary(out / "summary.json", summary)
 
 
+def _world_cpu_cores(
+    out: Path, before_s: float | None, after_s: float | None, flight_s: float
+) -> float | None:
+    """The world process's CPU over the flight, in cores (sampled at its ends); else
+    over its whole run from its ``world.json``; None if neither is known (a world
+    killed while it wrote the file leaves it unreadable: no reason to lose the run)."""
+    if before_s is not None and after_s is not None and after_s >= before_s and flight_s > 0:
+        return (after_s - before_s) / flight_s
+    try:
+        world = json.loads((out / "world" / "world.json").read_text())
+        return float(world["cpu_s"]) / float(world["wall_s"]) if world["wall_s"] > 0 else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def run_fleet(
     scenario: Scenario,
     out_dir: Path,
@@ -634,7 +649,7 @@ def run_fleet(
     flight_s = scenario.duration_s if duration_s is None else duration_s
     start = time.monotonic()
     flight_start = flight_end = None
-    host_before = host_after = None
+    host_before = host_after = world_cpu_before = world_cpu_after = None
     with tempfile.TemporaryDirectory(prefix="swarmlink-key-") as tmp:
         env = fleet_key_env(Path(tmp))
         ground = GroundStation.for_fleet(env["SWARMLINK_SWARM_KEY_FILE"])
@@ -667,11 +682,16 @@ def run_fleet(
                 )
             if on_airborne is not None:
                 on_airborne(procs, ground)
+            world_pid = procs.world.pid if procs.world is not None else None
+            world_cpu_before = timing.process_cpu_s(world_pid) if world_pid else None
             host_before = timing.cpu_times()
             flight_start = time.monotonic()
             ground.watch(flight_s, live=live)
             flight_end = time.monotonic()
             host_after = timing.cpu_times()
+            # The same world process at both ends (a restarted one has another pid).
+            if procs.world is not None and procs.world.pid == world_pid:
+                world_cpu_after = timing.process_cpu_s(world_pid)
             ground.send("land")
             ground.wait_until(lambda s: not any(v.get("in_air") for v in s.values()), 30.0)
         finally:
@@ -685,8 +705,6 @@ def run_fleet(
             tick_cpu.setdefault(robot_id, []).extend(doc.pop("ticks_cpu_s", []))
             latency.setdefault(robot_id, []).extend(doc.pop("latency_samples", []))
             nodes.setdefault(robot_id, doc)
-    world_json = out / "world" / "world.json"
-    world = json.loads(world_json.read_text()) if world_json.is_file() else {}
     flight_timing = timing.flight_timing(
         ticks,
         tick_cpu,
@@ -694,7 +712,9 @@ def run_fleet(
         1.0 / scenario.loop_rate_hz,
         host_before=host_before,
         host_after=host_after,
-        world_cpu_fraction=world["cpu_s"] / world["wall_s"] if world.get("wall_s") else None,
+        world_cpu_cores=_world_cpu_cores(
+            out, world_cpu_before, world_cpu_after, flight_end - flight_start
+        ),
     )
     summary = {
         "scenario": scenario.name,

@@ -9,21 +9,23 @@ are looking at, so :func:`flight_timing` puts the timing over the flight window 
 what the host's cores did meanwhile (``/proc/stat``: busy and stolen shares) and what
 the fleet's own processes took of them, and :func:`timing_verdict` says it in one line.
 
-Everything here is pure but :func:`cpu_times` (which reads ``/proc/stat``; None off
-Linux) and :func:`usable_cores`.
+Everything here is pure but :func:`cpu_times` and :func:`process_cpu_s` (which read
+``/proc``; None off Linux), :func:`usable_cores`, and :func:`flight_timing` when it is
+not told the cores. A cgroup CPU quota (``cpu.max``) is seen by none of them.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 __all__ = [
     "BUZZ_MEDIAN_DEVIATION",
-    "BUZZ_P99_DEVIATION",
+    "GOAL_P99_DEVIATION",
     "LATE_PERIODS",
     "SATURATED_BUSY",
     "FlightTiming",
@@ -31,16 +33,18 @@ __all__ = [
     "cpu_times",
     "flight_timing",
     "loop_deviations",
+    "parse_cpu_times",
+    "process_cpu_s",
     "steal_fraction",
     "timing_verdict",
     "usable_cores",
     "window_cpu_fraction",
 ]
 
-#: The field's Buzz loop: median |T − T₀| / T₀ at most this (1 %)…
+#: The field's Buzz loop: median |T − T₀| / T₀ at most this (1 %).
 BUZZ_MEDIAN_DEVIATION = 0.01
-#: …and its 99th percentile at most this (5 %).
-BUZZ_P99_DEVIATION = 0.05
+#: The fleet's goal for the 99th percentile of |T − T₀| / T₀ (5 %; not a field figure).
+GOAL_P99_DEVIATION = 0.05
 #: A loop period longer than this many nominal periods counts as a late loop.
 LATE_PERIODS = 1.5
 #: Host cores busier than this share (stolen time included) over the flight: saturated.
@@ -50,15 +54,62 @@ SATURATED_BUSY = 0.85
 _IDLE, _IOWAIT, _STEAL = 3, 4, 7
 
 
-def cpu_times() -> list[int] | None:
-    """The host's CPU time split (``/proc/stat``'s first eight counters, in ticks), or
-    None where it cannot be read."""
+def parse_cpu_times(stat_text: str, cpus: Iterable[int] | None = None) -> list[int] | None:
+    """The first eight CPU time counters (ticks) of a ``/proc/stat`` text: of the
+    ``cpu`` line (every online CPU) where ``cpus`` is None, else the sum of the
+    ``cpuN`` lines of those CPUs; None if the text has none of them."""
+    want = None if cpus is None else set(cpus)
+    total: list[int] | None = None
+    for line in stat_text.splitlines():
+        name, _, rest = line.partition(" ")
+        if not name.startswith("cpu"):
+            continue
+        if want is None:
+            if name != "cpu":
+                continue
+        elif not (name[3:].isdigit() and int(name[3:]) in want):
+            continue
+        try:
+            values = [int(x) for x in rest.split()[:8]]
+        except ValueError:
+            return None
+        if len(values) != 8:
+            return None
+        total = values if total is None else [a + b for a, b in zip(total, values, strict=True)]
+    return total
+
+
+def cpu_times(cpus: Iterable[int] | None = None) -> list[int] | None:
+    """The CPU time split (eight ``/proc/stat`` counters: user nice system idle iowait irq
+    softirq steal, in ticks) of the CPUs this process may run on (``cpus``: those CPUs
+    instead), or None where it cannot be read."""
+    if cpus is None:
+        cpus = _affinity()
     try:
         with open("/proc/stat") as f:
-            values = [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
+            return parse_cpu_times(f.read(), cpus)
+    except OSError:
         return None
-    return values if len(values) == 8 else None
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, s) a process has used so far, from
+    ``/proc/PID/stat``; None where unavailable (no such process, not Linux)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+        # Fields after the command name (which may hold spaces, in parentheses).
+        fields = stat[stat.rindex(b")") + 2 :].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+def _affinity() -> set[int] | None:
+    try:
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
 
 
 def _elapsed(before: Sequence[int] | None, after: Sequence[int] | None) -> list[int] | None:
@@ -86,11 +137,10 @@ def busy_fraction(before: Sequence[int] | None, after: Sequence[int] | None) -> 
 
 
 def usable_cores() -> int:
-    """Cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+    """Cores this process may run on (its affinity mask where the OS has one): the
+    CPUs whose counters :func:`cpu_times` sums by default."""
+    mask = _affinity()
+    return len(mask) if mask else os.cpu_count() or 1
 
 
 def window_cpu_fraction(
@@ -115,17 +165,31 @@ def window_cpu_fraction(
 
 
 def loop_deviations(
-    ticks_by_robot: Mapping[int, Sequence[float]], lo: float, hi: float, period_s: float
+    ticks_by_robot: Mapping[int, Sequence[float]],
+    lo: float,
+    hi: float,
+    period_s: float,
+    tick_cpu_by_robot: Mapping[int, Sequence[float]] | None = None,
 ) -> tuple[np.ndarray, int]:
     """Every node's loop periods between its loop starts in ``[lo, hi]``, as
     ``|T − period| / period`` (one array over all nodes), and how many periods were
-    longer than :data:`LATE_PERIODS` periods (late loops)."""
+    longer than :data:`LATE_PERIODS` periods (late loops).
+
+    A node's ticks may come from several processes (a restarted node): with its CPU
+    times at those ticks (``tick_cpu_by_robot``), the gap between two processes (CPU
+    time going back) is not a loop period."""
     periods = []
-    for ticks in ticks_by_robot.values():
-        t = np.sort(np.asarray(ticks, dtype=float))
-        t = t[(t >= lo) & (t <= hi)]
-        if t.size > 1:
-            periods.append(np.diff(t))
+    for robot, ticks in ticks_by_robot.items():
+        t = np.asarray(ticks, dtype=float)
+        order = np.argsort(t, kind="stable")
+        t = t[order]
+        cpu = None if tick_cpu_by_robot is None else tick_cpu_by_robot.get(robot)
+        same_process = np.ones(max(t.size - 1, 0), dtype=bool)
+        if cpu is not None and len(cpu) == t.size:
+            same_process = np.diff(np.asarray(cpu, dtype=float)[order]) >= 0
+        inside = (t >= lo) & (t <= hi)
+        pair = inside[1:] & inside[:-1] & same_process
+        periods.append(np.diff(t)[pair])
     p = np.concatenate(periods) if periods else np.zeros(0)
     late = int(np.count_nonzero(p > LATE_PERIODS * period_s))
     return np.abs(p - period_s) / period_s, late
@@ -140,17 +204,17 @@ class FlightTiming:
         deviation_median: median |T − T₀| / T₀ (None without loops).
         deviation_p99: its 99th percentile (None without loops).
         late_loops: periods longer than :data:`LATE_PERIODS` · T₀.
-        held: the Buzz loop's timing held (median ≤ 1 %, p99 ≤ 5 %).
-        cores: cores the fleet could run on.
+        held: the goal held: median ≤ 1 % (the field's Buzz loop) and p99 ≤ 5 %.
+        cores: cores the fleet could run on (its affinity mask).
         host_busy: share of those cores' time that was busy (stolen time included),
             0..1; None off Linux. At least the fleet's own share: ``/proc/stat`` is
             sampled at the kernel's tick, and loops of a few ms that run between ticks
             go partly uncounted there, while the processes' CPU times are exact.
-        host_steal: share stolen by the hypervisor, 0..1; None off Linux.
+        host_steal: share of it stolen by the hypervisor, 0..1; None off Linux.
         nodes_cpu_cores: the node processes' CPU over the window, in cores (None
             without node CPU samples).
-        world_cpu_cores: the world process's CPU over its run, in cores (None if it
-            left no record).
+        world_cpu_cores: the world process's CPU, in cores: over the window where it
+            was sampled at both ends, else over its whole run (None: no record).
     """
 
     loops: int
@@ -165,13 +229,23 @@ class FlightTiming:
     world_cpu_cores: float | None
 
     @property
-    def saturated(self) -> bool:
-        """The host's cores were busier than :data:`SATURATED_BUSY` over the flight."""
-        return self.host_busy is not None and self.host_busy > SATURATED_BUSY
+    def fleet_cpu_cores(self) -> float | None:
+        """Nodes and world together, in cores (None if neither is known)."""
+        known = [c for c in (self.nodes_cpu_cores, self.world_cpu_cores) if c is not None]
+        return float(sum(known)) if known else None
 
-    def as_dict(self) -> dict:
-        """JSON-ready fields, ``saturated`` and the one-line ``verdict`` included."""
-        out = {name: getattr(self, name) for name in self.__dataclass_fields__}
+    @property
+    def saturated(self) -> bool:
+        """The cores were busier than :data:`SATURATED_BUSY` over the flight (off Linux:
+        the fleet's own share was)."""
+        busy = self.host_busy
+        if busy is None and self.fleet_cpu_cores is not None:
+            busy = self.fleet_cpu_cores / self.cores
+        return busy is not None and busy > SATURATED_BUSY
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready fields, with ``saturated`` and the one-line ``verdict``."""
+        out: dict[str, Any] = {name: getattr(self, name) for name in self.__dataclass_fields__}
         out["saturated"] = self.saturated
         out["verdict"] = timing_verdict(self)
         return out
@@ -185,30 +259,37 @@ def flight_timing(
     *,
     host_before: Sequence[int] | None = None,
     host_after: Sequence[int] | None = None,
-    world_cpu_fraction: float | None = None,
+    world_cpu_cores: float | None = None,
     cores: int | None = None,
 ) -> FlightTiming:
-    """The loop timing of a fleet's nodes over ``window_s`` (monotonic s) and what the
-    host did meanwhile.
+    """The loop timing of a fleet's nodes over ``window_s`` and what the host did
+    meanwhile.
 
     Args:
-        ticks_by_robot: each node's loop start times (monotonic clock, s).
+        ticks_by_robot: each node's loop start times (monotonic clock, s; a restarted
+            node's processes one after the other).
         tick_cpu_by_robot: each node's process CPU time at those starts (s).
-        window_s: the flight window ``(lo, hi)``.
+        window_s: the flight window ``(lo, hi)``, monotonic s.
         period_s: the nominal loop period T₀ (s).
         host_before, host_after: :func:`cpu_times` at the window's ends (None: unknown).
-        world_cpu_fraction: the world process's CPU time / wall time.
-        cores: the cores the fleet ran on (None: :func:`usable_cores`).
+        world_cpu_cores: the world process's CPU time / wall time (None: unknown).
+        cores: the cores the fleet ran on, ≥ 1 (None: :func:`usable_cores`).
+
+    Returns:
+        The :class:`FlightTiming`.
     """
+    n_cores = usable_cores() if cores is None else int(cores)
+    if n_cores < 1:
+        raise ValueError(f"cores must be >= 1, got {cores}")
     lo, hi = window_s
-    dev, late = loop_deviations(ticks_by_robot, lo, hi, period_s)
+    dev, late = loop_deviations(ticks_by_robot, lo, hi, period_s, tick_cpu_by_robot)
     median = float(np.median(dev)) if dev.size else None
     p99 = float(np.quantile(dev, 0.99)) if dev.size else None
     held = (
         median is not None
         and p99 is not None
         and median <= BUZZ_MEDIAN_DEVIATION
-        and p99 <= BUZZ_P99_DEVIATION
+        and p99 <= GOAL_P99_DEVIATION
     )
     node_cpu = [
         f
@@ -217,8 +298,7 @@ def flight_timing(
     ]
     nodes_cores = float(sum(node_cpu)) if node_cpu else None
     busy = busy_fraction(host_before, host_after)
-    n_cores = int(cores) if cores is not None else usable_cores()
-    fleet_cores = sum(c for c in (nodes_cores, world_cpu_fraction) if c is not None)
+    fleet_cores = sum(c for c in (nodes_cores, world_cpu_cores) if c is not None)
     if busy is not None:
         busy = min(max(busy, fleet_cores / n_cores), 1.0)
     return FlightTiming(
@@ -231,40 +311,53 @@ def flight_timing(
         host_busy=busy,
         host_steal=steal_fraction(host_before, host_after),
         nodes_cpu_cores=nodes_cores,
-        world_cpu_cores=world_cpu_fraction,
+        world_cpu_cores=None if world_cpu_cores is None else float(world_cpu_cores),
     )
+
+
+# What the fleet's own share of the busy time must reach for the verdict to say the
+# fleet itself, rather than other work on the host, filled the cores.
+_FLEET_OWN_SHARE = 0.75
 
 
 def timing_verdict(timing: FlightTiming) -> str:
-    """One line for the user: did the loops keep the Buzz loop's timing, and if not,
-    was the host's CPU the reason."""
+    """One line for the user: did the loops keep the goal's timing, and if not, how
+    busy the cores were and whose work filled them."""
     if timing.deviation_median is None or timing.deviation_p99 is None:
         return "loop timing: no loops measured in the flight window"
+    late = timing.late_loops
     numbers = (
         f"median deviation {timing.deviation_median:.2%}, p99 {timing.deviation_p99:.2%} "
-        f"(the field's Buzz loop: ≤ {BUZZ_MEDIAN_DEVIATION:.0%}, ≤ {BUZZ_P99_DEVIATION:.0%}), "
-        f"{timing.late_loops} late loop{'s' if timing.late_loops != 1 else ''}"
+        f"(goal: median ≤ {BUZZ_MEDIAN_DEVIATION:.0%} as the field's Buzz loop, p99 ≤ "
+        f"{GOAL_P99_DEVIATION:.0%}), {late} late loop{'' if late == 1 else 's'}"
     )
-    fleet_cores = [c for c in (timing.nodes_cpu_cores, timing.world_cpu_cores) if c is not None]
-    use = f"the fleet used {sum(fleet_cores):.2f} of {timing.cores} cores" if fleet_cores else ""
+    cores = f"{timing.cores} core{'' if timing.cores == 1 else 's'}"
+    fleet = timing.fleet_cpu_cores
+    use = f"the fleet used {fleet:.2f} cores" if fleet is not None else ""
     if timing.host_busy is None:
-        host = use or f"{timing.cores} cores"
+        host = f"{use} of {cores} (host load unknown)" if use else f"{cores}, host load unknown"
     else:
-        host = f"the host's {timing.cores} cores were {timing.host_busy:.0%} busy"
-        if timing.host_steal:
+        host = f"the {cores} were {timing.host_busy:.0%} busy"
+        if timing.host_steal is not None and timing.host_steal >= 0.0005:
             host += f" ({timing.host_steal:.1%} stolen by the hypervisor)"
         if use:
             host += f", {use}"
     if timing.held:
         return f"loop timing held: {numbers}; {host}"
-    if timing.saturated:
+    head = f"loop timing did not hold: {numbers}; {host}"
+    if not timing.saturated:
         return (
-            f"loop timing did not hold: {numbers}; {host}: the lateness is the host's, "
-            "not the robots' (fly fewer nodes, or on more cores)"
+            f"{head}: not saturated on average, but a loop that wakes while every core "
+            "is briefly busy waits (the fleet's own bursts, or other work)"
         )
-    if timing.host_busy is None:
-        return f"loop timing did not hold: {numbers}; {host} (host load unknown)"
+    busy_cores = timing.host_busy * timing.cores if timing.host_busy is not None else (fleet or 0.0)
+    if fleet is not None and fleet >= _FLEET_OWN_SHARE * busy_cores:
+        return (
+            f"{head}: the fleet needs more CPU than the {cores} give (fly fewer nodes, or "
+            "on more cores)"
+        )
+    other = busy_cores - (fleet or 0.0)
     return (
-        f"loop timing did not hold: {numbers}; {host}: the loops woke late with cores to "
-        "spare (bursts of other work, or the scheduler)"
+        f"{head}: other work on the host took {other:.2f} of the {cores} (fly when it is "
+        "quieter, or on more cores)"
     )
