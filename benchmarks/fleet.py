@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmlink.fleet.launch import NODE_STARTS, run_fleet
-from swarmlink.fleet.timing import cpu_times, steal_fraction, window_cpu_fraction
+from swarmlink.fleet.timing import cpu_times, node_cpu_fractions, steal_fraction
 from swarmlink.sim.scenario import load_scenario
 
 GHEDINI_AREA_PER_ROBOT_M2 = 50.0 * 50.0 / 20
@@ -121,11 +121,7 @@ def measure(n: int, flight_s: float, node_start: str = "auto") -> dict:
         lat = np.concatenate(samples) if samples else np.zeros((0, 2))
         lat = lat[(lat[:, 0] >= lo) & (lat[:, 0] <= hi), 1]
         cpu_run = [v["cpu_fraction"] for v in nodes if v["cpu_fraction"] is not None]
-        cpu = [
-            f
-            for r, ticks in result.ticks_s.items()
-            if (f := window_cpu_fraction(ticks, result.tick_cpu_s.get(r, []), lo, hi)) is not None
-        ]
+        cpu = node_cpu_fractions(result.ticks_s, result.tick_cpu_s, lo, hi)
         phases = {
             k: [v["loop_phase_median_ms"][k] for v in nodes if v["loop_phase_median_ms"][k]]
             for k in ("receive", "engine", "other")

@@ -73,6 +73,8 @@ def test_process_cpu_s_follows_this_process_cpu_time():
     after = timing.process_cpu_s(os.getpid())
     assert 0.15 <= after - before <= 1.0  # ticks of 10 ms
     assert timing.process_cpu_s(2**22 + 12345) is None  # no such process
+    assert timing.proc_stat_fields(os.getpid())[0] == b"R"  # the state field first
+    assert timing.proc_stat_fields(2**22 + 12345) is None
 
 
 def test_window_cpu_fraction_counts_only_loops_inside_the_window():

@@ -33,7 +33,9 @@ __all__ = [
     "cpu_times",
     "flight_timing",
     "loop_deviations",
+    "node_cpu_fractions",
     "parse_cpu_times",
+    "proc_stat_fields",
     "process_cpu_s",
     "steal_fraction",
     "timing_verdict",
@@ -92,16 +94,26 @@ def cpu_times(cpus: Iterable[int] | None = None) -> list[int] | None:
         return None
 
 
-def process_cpu_s(pid: int) -> float | None:
-    """CPU time (user + system, s) a process has used so far, from
-    ``/proc/PID/stat``; None where unavailable (no such process, not Linux)."""
+def proc_stat_fields(pid: int) -> list[bytes] | None:
+    """The fields of ``/proc/PID/stat`` after the command name (state first), or None
+    where it cannot be read (no such process, not Linux)."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
             stat = f.read()
-        # Fields after the command name (which may hold spaces, in parentheses).
-        fields = stat[stat.rindex(b")") + 2 :].split()
+    except OSError:
+        return None
+    # The command name may hold spaces and parentheses: the fields follow the last ")".
+    _, paren, rest = stat.rpartition(b")")
+    return rest.split() if paren else None
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, s) a process has used so far, from
+    ``/proc/PID/stat``; None where unavailable (no such process, not Linux)."""
+    fields = proc_stat_fields(pid)
+    try:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, AttributeError):
+    except (TypeError, ValueError, IndexError, AttributeError, OSError):
         return None
 
 
@@ -162,6 +174,20 @@ def window_cpu_fraction(
     keep = dc >= 0
     wall = float(dt[keep].sum())
     return float(dc[keep].sum()) / wall if wall > 0 else None
+
+
+def node_cpu_fractions(
+    ticks_by_robot: Mapping[int, Sequence[float]],
+    tick_cpu_by_robot: Mapping[int, Sequence[float]],
+    lo: float,
+    hi: float,
+) -> list[float]:
+    """:func:`window_cpu_fraction` of every node that has one in ``[lo, hi]``."""
+    return [
+        f
+        for robot, ticks in ticks_by_robot.items()
+        if (f := window_cpu_fraction(ticks, tick_cpu_by_robot.get(robot, ()), lo, hi)) is not None
+    ]
 
 
 def loop_deviations(
@@ -291,11 +317,7 @@ def flight_timing(
         and median <= BUZZ_MEDIAN_DEVIATION
         and p99 <= GOAL_P99_DEVIATION
     )
-    node_cpu = [
-        f
-        for robot, ticks in ticks_by_robot.items()
-        if (f := window_cpu_fraction(ticks, tick_cpu_by_robot.get(robot, ()), lo, hi)) is not None
-    ]
+    node_cpu = node_cpu_fractions(ticks_by_robot, tick_cpu_by_robot, lo, hi)
     nodes_cores = float(sum(node_cpu)) if node_cpu else None
     busy = busy_fraction(host_before, host_after)
     fleet_cores = sum(c for c in (nodes_cores, world_cpu_cores) if c is not None)

@@ -38,6 +38,8 @@ import traceback
 from pathlib import Path
 from typing import IO, Any
 
+from swarmlink.fleet.timing import proc_stat_fields
+
 #: How often (s) the zygote looks for children that ended while no request came in.
 REAP_EVERY_S = 0.1
 #: After its input ends, the zygote SIGKILLs children still running this long (s) after
@@ -375,9 +377,7 @@ def _exists(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            state = f.read().rsplit(b")", 1)[1].split()[0]
-    except (OSError, IndexError):
+    fields = proc_stat_fields(pid)
+    if not fields:
         return True
-    return state not in (b"Z", b"X")
+    return fields[0] not in (b"Z", b"X")
